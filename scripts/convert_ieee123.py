@@ -116,7 +116,10 @@ def build_net(csv_dir: Path) -> pp.pandapowerNet:
         )
     for bus_id, root_id in fused.items():
         index_of[bus_id] = index_of[root_id]
-    pp.create_ext_grid(net, bus=0, vm_pu=1.0, va_degree=0.0, name=f"substation {name_of[1]}")
+    substation = index_of[int(bus.loc[0, "id"])]
+    pp.create_ext_grid(
+        net, bus=substation, vm_pu=1.0, va_degree=0.0, name=f"substation {bus.loc[0, 'name']}"
+    )
 
     for row in branch[branch["type"] == "line"].itertuples():
         r1, x1 = positive_sequence_pu(branch.loc[row.Index])
@@ -131,6 +134,8 @@ def build_net(csv_dir: Path) -> pp.pandapowerNet:
             max_i_ka=MAX_I_KA,
             name=row.name,
         )
+    if substation != 0 or len(net.line) != len(net.bus) - 1:
+        raise ValueError("the converted feeder is not radial with the substation at bus 0")
 
     p = bus[[f"pl_{ph}" for ph in PHASES]].sum(axis=1) * s_base_mva
     q = bus[[f"ql_{ph}" for ph in PHASES]].sum(axis=1) * s_base_mva
