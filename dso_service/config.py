@@ -1,0 +1,44 @@
+"""The DSO process's private configuration file (written by ``deploy``, read by the DSO only).
+
+It holds what the DSO may know: the network, the agents' bus names (not their loads), the
+bus timing and where to write its state. Nothing about an agent's utility, allowance or meter
+data is here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class DSOConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    run: str = Field(description="run id (the key prefix lcdm/<run>)")
+    network: Literal["ieee33", "ieee123"]
+    zenoh_config: Path = Field(description="this process's Zenoh client config (json5)")
+    agent_ids: list[str] = Field(min_length=1, description="agent ids = their bus names")
+    episodes: int = Field(ge=0, description="episodes to run in this phase")
+    n_envs: int = Field(ge=1, le=365, description="E parallel days per episode")
+    split: Literal["train", "eval"] = "train"
+    seed: int = Field(ge=0, default=0)
+    horizon: int = Field(ge=1, le=24, default=24)
+    agent_power_factor: float = Field(
+        gt=0.0, le=1.0, default=0.95, description="power factor of agent demand (Q = P tan phi)"
+    )
+    start_deadline_s: float = Field(gt=0, default=120.0, description="wait for agents at start")
+    bid_deadline_s: float = Field(gt=0, default=10.0, description="wait for bids of one hour")
+    ready_deadline_s: float = Field(
+        gt=0, default=300.0, description="wait for Ready after an episode"
+    )
+    state_dir: Path = Field(description="checkpoints of the DSO's own state")
+    results_file: Path = Field(description="JSON-lines file of network results per hour")
+    log_file: Path | None = None
+
+    @model_validator(mode="after")
+    def _unique_agents(self) -> DSOConfig:
+        if len(set(self.agent_ids)) != len(self.agent_ids):
+            raise ValueError(f"agent_ids: duplicates in {self.agent_ids}")
+        return self

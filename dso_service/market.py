@@ -1,0 +1,154 @@
+"""One hour of market clearing for E parallel days, and the book of bids: pure, no bus.
+
+The DSO process feeds bids in and publishes what comes out; ``lcdm verify`` re-runs the same
+functions on a recording, so one code path serves live clearing and its audit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dso_service.carbon import nodal_intensity
+from dso_service.grid import Grid
+from dso_service.opf import OPF, OPFResult
+from dso_service.profiles import Profiles
+
+
+@dataclass(frozen=True)
+class HourInputs:
+    """The DSO's private data for one hour of E days (background load, RES, prices)."""
+
+    hour_of_day: int
+    p_bg_mw: np.ndarray  # [E, n_bus] background load
+    q_bg_mvar: np.ndarray  # [E, n_bus]
+    res_avail_mw: np.ndarray  # [E, R] available renewable output (public forecast)
+    price_usd_per_mwh: np.ndarray  # [E] wholesale price (public)
+    grid_ci_t_per_mwh: np.ndarray  # [E] grid carbon intensity (public)
+
+
+def hour_inputs(grid: Grid, profiles: Profiles, days: np.ndarray, hour: int) -> HourInputs:
+    """Background load = nominal bus load x the day's load shape; RES = capacity x availability."""
+    rows = np.asarray(days, dtype=np.int64) * 24 + hour
+    shape = profiles.load_shape[rows][:, None]
+    avail = np.stack([getattr(profiles, unit.kind)[rows] for unit in grid.res], axis=1)
+    return HourInputs(
+        hour_of_day=hour,
+        p_bg_mw=shape * grid.p_load_mw[None, :],
+        q_bg_mvar=shape * grid.q_load_mvar[None, :],
+        res_avail_mw=avail * grid.res_capacity_mw[None, :],
+        price_usd_per_mwh=profiles.price_usd_per_mwh[rows].astype(float),
+        grid_ci_t_per_mwh=profiles.grid_ci_t_per_mwh[rows].astype(float),
+    )
+
+
+@dataclass(frozen=True)
+class ClearedHour:
+    """What the DSO publishes about one cleared hour, at the agent buses, plus the raw results."""
+
+    dlmp_usd_per_mwh: np.ndarray  # [E, A]
+    ci_t_per_mwh: np.ndarray  # [E, A]
+    shed_mw: np.ndarray  # [E, A]
+    v_pu_min: np.ndarray  # [E]
+    v_pu_max: np.ndarray  # [E]
+    results: list[OPFResult]
+
+    @property
+    def ok(self) -> bool:
+        return all(r.status == "optimal" for r in self.results)
+
+
+def clear_hour(
+    opf: OPF,
+    grid: Grid,
+    inputs: HourInputs,
+    agent_bus: np.ndarray,
+    demand_mw: np.ndarray,
+    power_factor: float,
+) -> ClearedHour:
+    """Clear E copies of one hour: agents' demand [E, A] added at their buses, one batched OPF.
+
+    Agent reactive demand is P tan(acos(pf)). DLMP is the OPF's dual of (12), carbon intensity
+    the carbon emission flow (26) of the cleared dispatch.
+    """
+    tan_phi = np.tan(np.arccos(power_factor))
+    p = inputs.p_bg_mw.copy()
+    q = inputs.q_bg_mvar.copy()
+    np.add.at(p, (slice(None), agent_bus), demand_mw)
+    np.add.at(q, (slice(None), agent_bus), demand_mw * tan_phi)
+    results = opf.solve_batch(
+        p, q, inputs.res_avail_mw, inputs.price_usd_per_mwh, inputs.grid_ci_t_per_mwh
+    )
+    n_envs = demand_mw.shape[0]
+    dlmp = np.zeros((n_envs, len(agent_bus)))
+    ci = np.zeros_like(dlmp)
+    shed = np.zeros_like(dlmp)
+    v_min = np.zeros(n_envs)
+    v_max = np.zeros(n_envs)
+    for e, res in enumerate(results):
+        if res.status != "optimal":
+            continue
+        dlmp[e] = res.dlmp[agent_bus]
+        ci[e] = nodal_intensity(grid, res)[agent_bus]
+        shed[e] = res.shed_mw[agent_bus]
+        v_min[e] = res.v_pu.min()
+        v_max[e] = res.v_pu.max()
+    return ClearedHour(dlmp, ci, shed, v_min, v_max, results)
+
+
+class BidBook:
+    """Bids of one hour, and each agent's last valid bid per hour of day for imputation.
+
+    A missing or rejected bid is imputed with that agent's last valid bid for the same hour of
+    day, else its last valid bid of any hour, else zero demand.
+    """
+
+    def __init__(self, agent_ids: list[str], n_envs: int, horizon: int) -> None:
+        self.agent_ids = list(agent_ids)
+        self.n_envs = n_envs
+        self.horizon = horizon
+        self.last_by_hour = np.full((len(agent_ids), horizon, n_envs), np.nan)
+        self.last_any = np.full((len(agent_ids), n_envs), np.nan)
+        self._pending: dict[str, np.ndarray] = {}
+
+    def open_hour(self) -> None:
+        self._pending = {}
+
+    def offer(self, agent_id: str, demand_mw: np.ndarray) -> bool:
+        """Take a valid bid; a second bid of the same agent for the same hour is ignored."""
+        if agent_id not in self.agent_ids or agent_id in self._pending:
+            return False
+        self._pending[agent_id] = np.asarray(demand_mw, dtype=float)
+        return True
+
+    def has(self, agent_id: str) -> bool:
+        return agent_id in self._pending
+
+    def close_hour(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """Demand [E, A] for hour t and the imputed mask [E, A]; remembers the valid bids."""
+        demand = np.zeros((self.n_envs, len(self.agent_ids)))
+        imputed = np.zeros_like(demand, dtype=bool)
+        for a, agent_id in enumerate(self.agent_ids):
+            bid = self._pending.get(agent_id)
+            if bid is not None:
+                demand[:, a] = bid
+                self.last_by_hour[a, t] = bid
+                self.last_any[a] = bid
+                continue
+            imputed[:, a] = True
+            for fallback in (self.last_by_hour[a, t], self.last_any[a]):
+                if not np.isnan(fallback).any():
+                    demand[:, a] = fallback
+                    break
+        return demand, imputed
+
+    def state(self) -> dict[str, list]:
+        return {"last_by_hour": self.last_by_hour.tolist(), "last_any": self.last_any.tolist()}
+
+    def load_state(self, state: dict[str, list]) -> None:
+        last_by_hour = np.asarray(state["last_by_hour"], dtype=float)
+        last_any = np.asarray(state["last_any"], dtype=float)
+        if last_by_hour.shape != self.last_by_hour.shape or last_any.shape != self.last_any.shape:
+            raise ValueError("bid book state: shapes do not match this deployment")
+        self.last_by_hour, self.last_any = last_by_hour, last_any

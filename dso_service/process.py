@@ -1,0 +1,318 @@
+"""The DSO process: the clock of every episode (DESIGN section 4), wired to the bus.
+
+Per episode: publish EpisodeStart, then for t = 0..T publish Signal(t) (cleared results of
+hour t-1, forecast for hour t), collect the live agents' bids for hour t until a deadline,
+impute the missing ones, clear the E days in one batched OPF. After hour T-1, wait for every
+live agent's Ready, then checkpoint. All the physics is in ``market``; this file only moves
+bytes and keeps time.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel
+
+from bus_schema import (
+    Bid,
+    Cleared,
+    EpisodeStart,
+    Forecast,
+    Ready,
+    Signal,
+    agent_of,
+    alive_dso_key,
+    encode,
+    episode_key,
+    run_prefix,
+    signal_key,
+)
+from bus_schema.files import atomic_write_text
+from bus_schema.inbox import Inbox, Liveliness, Received
+from bus_schema.jsonlog import log_event, setup_logging
+from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_subscriber
+from dso_service.config import DSOConfig
+from dso_service.grid import load_grid
+from dso_service.market import BidBook, clear_hour, hour_inputs
+from dso_service.opf import OPF
+from dso_service.profiles import load_profiles
+
+
+class DSOState(BaseModel):
+    """What the DSO needs to resume exactly: the episode counter, its RNG and the bid book."""
+
+    episode: int = 0
+    rng: dict
+    bid_book: dict | None = None
+
+
+def _state_path(cfg: DSOConfig) -> Path:
+    return cfg.state_dir / "dso_state.json"
+
+
+def _load_state(cfg: DSOConfig) -> DSOState:
+    path = _state_path(cfg)
+    if path.exists():
+        return DSOState.model_validate_json(path.read_text())
+    return DSOState(rng=np.random.default_rng(cfg.seed).bit_generator.state)
+
+
+def episode_days(cfg: DSOConfig, episode: int, rng: np.random.Generator) -> np.ndarray:
+    """Training: E distinct training days drawn by the DSO's RNG; evaluation: the held-out
+    test days in order, E per episode (the last episode wraps around to fill E)."""
+    profiles = load_profiles()
+    if cfg.split == "train":
+        return rng.choice(profiles.train_days, size=cfg.n_envs, replace=False).astype(np.int64)
+    test = np.asarray(profiles.test_days, dtype=np.int64)
+    idx = (episode * cfg.n_envs + np.arange(cfg.n_envs)) % len(test)
+    return test[idx]
+
+
+def eval_episodes(n_envs: int) -> int:
+    """Episodes needed to cover every held-out test day once with E days per episode."""
+    return math.ceil(len(load_profiles().test_days) / n_envs)
+
+
+class DSOService:
+    def __init__(self, cfg: DSOConfig) -> None:
+        self.cfg = cfg
+        self.logger = setup_logging("dso", cfg.log_file)
+        self.grid = load_grid(cfg.network)
+        self.opf = OPF(self.grid)
+        self.profiles = load_profiles()
+        self.agent_bus = np.array([self.grid.bus_index(a) for a in cfg.agent_ids])
+        self.state = _load_state(cfg)
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = self.state.rng
+        self.book = BidBook(cfg.agent_ids, cfg.n_envs, cfg.horizon)
+        if self.state.bid_book is not None:
+            self.book.load_state(self.state.bid_book)
+        self.live: set[str] = set()
+        self.prefix = run_prefix(cfg.run)
+
+    # --- bus plumbing -------------------------------------------------------------------
+    def _handle(self, item: Received | Liveliness | None) -> Received | None:
+        """Track liveliness; pass messages through."""
+        if isinstance(item, Liveliness):
+            agent_id = item.key.rsplit("/", 1)[-1]
+            if agent_id in self.cfg.agent_ids:
+                (self.live.add if item.alive else self.live.discard)(agent_id)
+                log_event(self.logger, "agent liveliness", agent=agent_id, alive=item.alive)
+            return None
+        return item
+
+    def _wait_for_agents(self, inbox: Inbox) -> None:
+        deadline = time.monotonic() + self.cfg.start_deadline_s
+        while set(self.cfg.agent_ids) - self.live and time.monotonic() < deadline:
+            self._handle(inbox.next(min(0.5, max(0.0, deadline - time.monotonic()))))
+        missing = sorted(set(self.cfg.agent_ids) - self.live)
+        log_event(
+            self.logger,
+            "agents live",
+            level=logging.WARNING if missing else logging.INFO,
+            live=sorted(self.live),
+            missing=missing,
+        )
+
+    def _collect_bids(self, inbox: Inbox, episode: int, t: int) -> None:
+        """Take bids for (episode, t) until every live agent has bid or the deadline passes."""
+        self.book.open_hour()
+        deadline = time.monotonic() + self.cfg.bid_deadline_s
+        while any(not self.book.has(a) for a in self.live):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            item = self._handle(inbox.next(remaining))
+            if item is None or not isinstance(item.message, Bid):
+                continue
+            bid = item.message
+            agent_id = agent_of(item.key)
+            if bid.episode != episode or bid.t != t:
+                log_event(
+                    self.logger,
+                    "stale bid ignored",
+                    agent=agent_id,
+                    bid_episode=bid.episode,
+                    bid_t=bid.t,
+                    episode=episode,
+                    t=t,
+                )
+                continue
+            if agent_id is not None:
+                self.book.offer(agent_id, bid.demand_mw)
+
+    def _wait_ready(self, inbox: Inbox, episode: int) -> set[str]:
+        ready: set[str] = set()
+        deadline = time.monotonic() + self.cfg.ready_deadline_s
+        while self.live - ready:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                log_event(
+                    self.logger,
+                    "ready deadline passed",
+                    logging.WARNING,
+                    episode=episode,
+                    missing=sorted(self.live - ready),
+                )
+                break
+            item = self._handle(inbox.next(remaining))
+            if (
+                item is not None
+                and isinstance(item.message, Ready)
+                and item.message.episode == episode
+                and (agent_id := agent_of(item.key))
+            ):
+                ready.add(agent_id)
+        return ready
+
+    # --- the clock ----------------------------------------------------------------------
+    def run(self) -> int:
+        cfg = self.cfg
+        log_event(
+            self.logger,
+            "dso starting",
+            run=cfg.run,
+            network=cfg.network,
+            split=cfg.split,
+            episodes=cfg.episodes,
+            n_envs=cfg.n_envs,
+            resume_episode=self.state.episode,
+        )
+        with Bus(cfg.zenoh_config) as bus:
+            session = bus.session
+            inbox = Inbox(session, self.logger, n_envs=cfg.n_envs)
+            inbox.subscribe(f"{self.prefix}/agent/*/bid")
+            inbox.subscribe(f"{self.prefix}/agent/*/ready")
+            inbox.watch_liveliness(f"{self.prefix}/alive/agent/*")
+            pub_episode = declare_publisher(session, episode_key(cfg.run))
+            pub_signal = declare_publisher(session, signal_key(cfg.run))
+            token = declare_token(session, alive_dso_key(cfg.run))
+            try:
+                self._wait_for_agents(inbox)
+                for pub in (pub_episode, pub_signal):
+                    wait_for_subscriber(pub, cfg.start_deadline_s)
+                with cfg.results_file.open("a", encoding="utf-8") as results:
+                    while self.state.episode < cfg.episodes:
+                        self._run_episode(inbox, pub_episode, pub_signal, results)
+                        self.state.episode += 1
+                        self.state.rng = self.rng.bit_generator.state
+                        self.state.bid_book = self.book.state()
+                        atomic_write_text(_state_path(cfg), self.state.model_dump_json())
+            finally:
+                token.undeclare()
+                inbox.close()
+        log_event(
+            self.logger,
+            "dso done",
+            episodes=self.state.episode,
+            rejected=sum(inbox.rejected.values()),
+        )
+        return 0
+
+    def _run_episode(self, inbox: Inbox, pub_episode, pub_signal, results) -> None:  # noqa: ANN001
+        cfg = self.cfg
+        episode = self.state.episode
+        days = episode_days(cfg, episode, self.rng)
+        seed = int(self.rng.integers(0, 2**31 - 1))
+        started = time.monotonic()
+        pub_episode.put(
+            encode(
+                EpisodeStart(
+                    run=cfg.run,
+                    episode=episode,
+                    split=cfg.split,
+                    days=days,
+                    seed=seed,
+                    horizon=cfg.horizon,
+                )
+            )
+        )
+        cleared: Cleared | None = None
+        n_imputed = 0
+        opf_s = 0.0
+        for t in range(cfg.horizon + 1):
+            inputs = hour_inputs(self.grid, self.profiles, days, t) if t < cfg.horizon else None
+            forecast = (
+                None
+                if inputs is None
+                else Forecast(
+                    hour_of_day=t % 24,
+                    price_usd_per_mwh=inputs.price_usd_per_mwh,
+                    grid_ci_t_per_mwh=inputs.grid_ci_t_per_mwh,
+                    res_avail_mw=inputs.res_avail_mw,
+                )
+            )
+            signal = Signal(
+                run=cfg.run,
+                episode=episode,
+                t=t,
+                horizon=cfg.horizon,
+                agent_ids=cfg.agent_ids,
+                cleared=cleared,
+                forecast=forecast,
+            )
+            pub_signal.put(encode(signal))
+            if inputs is None:
+                break
+            self._collect_bids(inbox, episode, t)
+            demand, imputed = self.book.close_hour(t)
+            n_imputed += int(imputed[0].sum())
+            tic = time.perf_counter()
+            hour = clear_hour(
+                self.opf, self.grid, inputs, self.agent_bus, demand, cfg.agent_power_factor
+            )
+            opf_s += time.perf_counter() - tic
+            cleared = Cleared(
+                dlmp_usd_per_mwh=hour.dlmp_usd_per_mwh,
+                ci_t_per_mwh=hour.ci_t_per_mwh,
+                demand_mw=demand,
+                imputed=imputed,
+                shed_mw=hour.shed_mw,
+                v_pu_min=hour.v_pu_min,
+            )
+            statuses = sorted({r.status for r in hour.results})
+            results.write(
+                json.dumps(
+                    {
+                        "split": cfg.split,
+                        "episode": episode,
+                        "t": t,
+                        "days": days.tolist(),
+                        "status": statuses,
+                        "v_pu_min": hour.v_pu_min.tolist(),
+                        "v_pu_max": hour.v_pu_max.tolist(),
+                        "shed_mw": [float(r.shed_mw.sum()) for r in hour.results],
+                        "cost_usd": [float(r.cost) for r in hour.results],
+                        "gap": max(float(r.gap) for r in hour.results),
+                        "imputed": [cfg.agent_ids[a] for a in np.flatnonzero(imputed[0])],
+                    }
+                )
+                + "\n"
+            )
+            if not hour.ok:
+                log_event(
+                    self.logger,
+                    "opf not optimal",
+                    logging.WARNING,
+                    episode=episode,
+                    t=t,
+                    status=statuses,
+                )
+        results.flush()
+        ready = self._wait_ready(inbox, episode)
+        log_event(
+            self.logger,
+            "episode done",
+            episode=episode,
+            split=cfg.split,
+            days=days.tolist(),
+            imputed_hours=n_imputed,
+            ready=sorted(ready),
+            opf_s=round(opf_s, 3),
+            wall_s=round(time.monotonic() - started, 3),
+        )

@@ -1,0 +1,364 @@
+"""The agent process: acts for E days each hour, settles privately, learns, runs consensus.
+
+DESIGN section 4 from the agent's side. On EpisodeStart it begins E days of its own meter
+data; on Signal(t) it settles hour t-1 from the cleared DLMP and carbon intensity at its
+bus, then bids for hour t; after hour T-1 it updates its learner, averages its critic with
+the neighbours heard from before a deadline (53), checkpoints atomically and says Ready.
+Everything private (rewards, costs, parameters) stays in this process and its run files.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bus_schema import (
+    Bid,
+    Critic,
+    EpisodeStart,
+    Ready,
+    Signal,
+    agent_of,
+    alive_agent_key,
+    alive_dso_key,
+    bid_key,
+    critic_key,
+    encode,
+    episode_key,
+    ready_key,
+    signal_key,
+)
+from bus_schema.files import atomic_write_bytes, atomic_write_text
+from bus_schema.inbox import Inbox, Liveliness, Received
+from bus_schema.jsonlog import log_event, setup_logging
+from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_subscriber
+from load_agent.config import AgentConfig
+from load_agent.consensus import consensus_distance, mix
+from load_agent.learners import make_learner
+from load_agent.observation import PublicInputs
+
+METRIC_FIELDS = [
+    "episode",
+    "agent",
+    "return",
+    "cost",
+    "allowance",
+    "kl",
+    "cpo_case",
+    "lam",
+    "nu",
+    "accepted_fraction",
+    "loss_v",
+    "loss_c",
+    "consensus_distance",
+    "neighbours_heard",
+    "imputed_hours",
+]
+
+CHECKPOINT = "checkpoint.pt"
+
+
+def save_checkpoint(path: Path, learner_state: dict, episodes_done: int) -> None:
+    """Atomically write everything needed to resume exactly (temp file + rename)."""
+    buf = io.BytesIO()
+    torch.save({"learner": learner_state, "episodes_done": episodes_done}, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: Path) -> dict | None:
+    if not path.exists():
+        return None
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+class AgentProcess:
+    def __init__(self, cfg: AgentConfig) -> None:
+        torch.set_num_threads(1)
+        self.cfg = cfg
+        self.logger = setup_logging(cfg.process, cfg.log_file)
+        self.own = cfg.own_ids
+        self.cols = np.array([cfg.agent_ids.index(a) for a in self.own])
+        self.uc_mw = np.asarray(cfg.uc_mw, dtype=float)  # [n_loads, 365, 24]
+        self.learner = make_learner(cfg.learner, cfg.loads, len(cfg.agent_ids), cfg.n_res)
+        self.checkpoint_path = cfg.checkpoint_dir / CHECKPOINT
+        self.episodes_done = 0
+        if (ckpt := load_checkpoint(self.checkpoint_path)) is not None:
+            self.learner.load_state_dict(ckpt["learner"])
+            self.episodes_done = int(ckpt["episodes_done"])
+        self.episode: EpisodeStart | None = None
+        self.next_t = 0
+        self.last_inputs: PublicInputs | None = None
+        self.rewards: list[np.ndarray] = []
+        self.costs: list[np.ndarray] = []
+        self.imputed_hours = 0
+        self.dso_gone_since: float | None = None
+        self.neighbours_live: set[str] = set()
+
+    # --- episode steps ------------------------------------------------------------------
+    def _begin(self, start: EpisodeStart) -> None:
+        uc = self.uc_mw[:, start.days, : start.horizon]  # [n_loads, E, T]
+        self.learner.begin_episode(np.transpose(uc, (1, 2, 0)), train=start.split == "train")
+        self.episode, self.next_t = start, 0
+        self.rewards, self.costs, self.imputed_hours = [], [], 0
+        log_event(
+            self.logger,
+            "episode begins",
+            episode=start.episode,
+            split=start.split,
+            n_envs=start.n_envs,
+        )
+
+    def _settle(self, signal: Signal) -> None:
+        cleared = signal.cleared
+        assert cleared is not None
+        valid = ~cleared.imputed[:, self.cols]
+        reward, cost = self.learner.settle(
+            cleared.dlmp_usd_per_mwh[:, self.cols], cleared.ci_t_per_mwh[:, self.cols], valid
+        )
+        self.rewards.append(reward)
+        self.costs.append(cost)
+        self.imputed_hours += int((~valid).any(axis=0).sum())
+
+    def _act(self, signal: Signal, pubs: dict[str, dict]) -> None:
+        fc = signal.forecast
+        assert fc is not None
+        n_envs, n_agents = fc.price_usd_per_mwh.shape[0], len(signal.agent_ids)
+        if signal.cleared is not None:
+            last = (
+                signal.cleared.dlmp_usd_per_mwh,
+                signal.cleared.ci_t_per_mwh,
+                signal.cleared.demand_mw,
+            )
+        else:
+            last = tuple(np.zeros((n_envs, n_agents)) for _ in range(3))
+        inputs = PublicInputs(
+            hour_of_day=fc.hour_of_day,
+            price_usd_per_mwh=fc.price_usd_per_mwh,
+            grid_ci_t_per_mwh=fc.grid_ci_t_per_mwh,
+            res_avail_mw=fc.res_avail_mw,
+            last_dlmp=last[0],
+            last_ci=last[1],
+            last_demand_mw=last[2],
+        )
+        assert self.episode is not None
+        demand = self.learner.act(inputs, deterministic=self.episode.split == "eval")
+        for i, agent_id in enumerate(self.own):
+            pub = pubs[agent_id]
+            if not pub["matched"]:
+                pub["matched"] = wait_for_subscriber(pub["bid"], 10.0)
+            bid = Bid(run=self.cfg.run, episode=signal.episode, t=signal.t, demand_mw=demand[:, i])
+            pub["bid"].put(encode(bid))
+
+    def _finish(self, session_pubs: dict[str, dict], critics: Inbox) -> None:
+        """After hour T-1: learn (train) or record (eval), then Ready."""
+        start = self.episode
+        assert start is not None
+        ret = (
+            np.sum(self.rewards, axis=0)
+            if self.rewards
+            else np.zeros((start.n_envs, len(self.own)))
+        )
+        cost = np.sum(self.costs, axis=0) if self.costs else np.zeros_like(ret)
+        if start.split == "train":
+            diag = self.learner.update()
+            distance, heard = self._consensus(start.episode, session_pubs, critics)
+            self.episodes_done = start.episode + 1
+            save_checkpoint(self.checkpoint_path, self.learner.state_dict(), self.episodes_done)
+            self._write_metrics(start.episode, ret, cost, diag, distance, heard)
+        else:
+            self._write_eval(start, ret, cost)
+        for agent_id in self.own:
+            session_pubs[agent_id]["ready"].put(
+                encode(Ready(run=self.cfg.run, episode=start.episode))
+            )
+        log_event(
+            self.logger,
+            "episode done",
+            episode=start.episode,
+            split=start.split,
+            mean_return=float(ret.mean()),
+            mean_cost_t=float(cost.mean()),
+        )
+        self.episode = None
+
+    def _consensus(self, episode: int, pubs: dict[str, dict], critics: Inbox) -> tuple[float, int]:
+        """Average the shared critic with the neighbours heard from before the deadline (53)."""
+        if not (self.learner.shares_critic and self.cfg.neighbours):
+            return math.nan, 0
+        own_id = self.own[0]
+        own = self.learner.critic_vector()
+        pub = pubs[own_id]["critic"]
+        wait_for_subscriber(pub, self.cfg.consensus_deadline_s)
+        pub.put(encode(Critic(run=self.cfg.run, episode=episode, round=0, params=own)))
+        received: dict[str, np.ndarray] = {}
+        deadline = time.monotonic() + self.cfg.consensus_deadline_s
+        while set(self.cfg.neighbours) - set(received) and time.monotonic() < deadline:
+            item = critics.next(max(0.0, deadline - time.monotonic()))
+            if isinstance(item, Received) and isinstance(item.message, Critic):
+                sender = agent_of(item.key)
+                if (
+                    item.message.episode == episode
+                    and sender in self.cfg.neighbours
+                    and item.message.params.shape == own.shape
+                ):
+                    received[sender] = item.message.params
+        if len(received) < len(self.cfg.neighbours):
+            log_event(
+                self.logger,
+                "consensus partial",
+                logging.WARNING,
+                episode=episode,
+                heard=sorted(received),
+                missing=sorted(set(self.cfg.neighbours) - set(received)),
+            )
+        mixed = mix(own_id, own, received, self.cfg.weights)
+        self.learner.load_critic_vector(mixed.astype(np.float32))
+        distance = consensus_distance([own, *received.values()]) if received else 0.0
+        return float(distance), len(received)
+
+    # --- files ---------------------------------------------------------------------------
+    def _write_metrics(
+        self,
+        episode: int,
+        ret: np.ndarray,
+        cost: np.ndarray,
+        diag: dict,
+        distance: float,
+        heard: int,
+    ) -> None:
+        path = self.cfg.metrics_file
+        new = not path.exists()
+        with path.open("a", newline="", encoding="utf-8") as f:
+            writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+            if new:
+                writer.writeheader()
+            for i, load in enumerate(self.cfg.loads):
+                writer.writerow(
+                    {
+                        "episode": episode,
+                        "agent": load.agent_id,
+                        "return": float(ret[:, i].mean()),
+                        "cost": float(cost[:, i].mean()),
+                        "allowance": load.allowance_t,
+                        "kl": diag.get("kl", math.nan),
+                        "cpo_case": diag.get("cpo_case", ""),
+                        "lam": diag.get("lam", math.nan),
+                        "nu": diag.get("nu", math.nan),
+                        "accepted_fraction": diag.get("accepted_fraction", math.nan),
+                        "loss_v": diag.get("loss_v", math.nan),
+                        "loss_c": diag.get("loss_c", math.nan),
+                        "consensus_distance": distance,
+                        "neighbours_heard": heard,
+                        "imputed_hours": self.imputed_hours,
+                    }
+                )
+
+    def _write_eval(self, start: EpisodeStart, ret: np.ndarray, cost: np.ndarray) -> None:
+        """Append this eval episode's per-day profit, emission and violation (paper's rate)."""
+        path = self.cfg.eval_file
+        book = json.loads(path.read_text()) if path.exists() else {}
+        for i, load in enumerate(self.cfg.loads):
+            entry = book.setdefault(load.agent_id, {"allowance_t": load.allowance_t, "days": {}})
+            for e, day in enumerate(start.days.tolist()):
+                emission = float(cost[e, i])
+                entry["days"][str(day)] = {
+                    "profit_usd": float(ret[e, i]),
+                    "emission_t": emission,
+                    "violation": max(0.0, emission - load.allowance_t) / load.allowance_t,
+                }
+        atomic_write_text(path, json.dumps(book, indent=1))
+
+    # --- the loop ------------------------------------------------------------------------
+    def run(self) -> int:
+        cfg = self.cfg
+        prefix_alive_agents = alive_agent_key(cfg.run, "*")
+        log_event(
+            self.logger,
+            "agent starting",
+            run=cfg.run,
+            loads=self.own,
+            algo=cfg.learner.algo,
+            resume_episodes_done=self.episodes_done,
+        )
+        with Bus(cfg.zenoh_config) as bus:
+            session = bus.session
+            inbox = Inbox(session, self.logger)
+            inbox.subscribe(episode_key(cfg.run))
+            inbox.subscribe(signal_key(cfg.run))
+            inbox.watch_liveliness(alive_dso_key(cfg.run))
+            inbox.watch_liveliness(prefix_alive_agents)
+            critics = Inbox(session, self.logger)
+            for neighbour in cfg.neighbours:
+                critics.subscribe(critic_key(cfg.run, neighbour))
+            pubs = {
+                a: {
+                    "bid": declare_publisher(session, bid_key(cfg.run, a)),
+                    "ready": declare_publisher(session, ready_key(cfg.run, a)),
+                    "critic": declare_publisher(session, critic_key(cfg.run, a)),
+                    "matched": False,
+                }
+                for a in self.own
+            }
+            tokens = [declare_token(session, alive_agent_key(cfg.run, a)) for a in self.own]
+            try:
+                return self._loop(inbox, critics, pubs)
+            finally:
+                for token in tokens:
+                    token.undeclare()
+                inbox.close()
+                critics.close()
+
+    def _loop(self, inbox: Inbox, critics: Inbox, pubs: dict[str, dict]) -> int:
+        dso_key = alive_dso_key(self.cfg.run)
+        while True:
+            item = inbox.next(1.0)
+            if isinstance(item, Liveliness):
+                if item.key == dso_key:
+                    self.dso_gone_since = None if item.alive else time.monotonic()
+                continue
+            if item is None:
+                gone = self.dso_gone_since
+                if gone is not None and time.monotonic() - gone > self.cfg.dso_grace_s:
+                    log_event(self.logger, "dso gone, exiting", episodes_done=self.episodes_done)
+                    return 0
+                continue
+            msg = item.message
+            if isinstance(msg, EpisodeStart):
+                self._begin(msg)
+            elif isinstance(msg, Signal):
+                self._on_signal(msg, pubs, critics)
+
+    def _on_signal(self, signal: Signal, pubs: dict[str, dict], critics: Inbox) -> None:
+        start = self.episode
+        if start is None or signal.episode != start.episode:
+            if signal.t == signal.horizon:  # an episode this process joined late: say Ready
+                for agent_id in self.own:
+                    pubs[agent_id]["ready"].put(
+                        encode(Ready(run=self.cfg.run, episode=signal.episode))
+                    )
+            return
+        if signal.t != self.next_t or signal.n_envs != start.n_envs:
+            log_event(
+                self.logger,
+                "unexpected signal ignored",
+                logging.WARNING,
+                episode=signal.episode,
+                t=signal.t,
+                expected_t=self.next_t,
+            )
+            return
+        self.next_t += 1
+        if signal.cleared is not None:
+            self._settle(signal)
+        if signal.forecast is not None:
+            self._act(signal, pubs)
+        else:
+            self._finish(pubs, critics)
