@@ -1,0 +1,116 @@
+"""Thin helpers every bus process uses to talk to the router (DESIGN section 3).
+
+Zenoh rules these helpers encode (measured on eclipse-zenoh 1.10):
+
+- open the session from the client config written by ``lcdm router`` (client mode, scouting
+  off, the process's own credentials); never fork after a session is open (spawn instead);
+- close every session, or the interpreter hangs at exit: use ``Bus`` as a context manager, it
+  also turns SIGTERM into a clean close;
+- publish reliably with congestion control BLOCK (the default drops large messages);
+- a put right after a remote subscriber appears can be lost: ``wait_for_subscriber`` first.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+from types import FrameType, TracebackType
+
+import zenoh
+
+
+def open_session(config_path: Path) -> zenoh.Session:
+    """Open a Zenoh session from a client config file (``.json5``); raises if it cannot connect."""
+    return zenoh.open(zenoh.Config.from_file(str(config_path)))
+
+
+class Bus:
+    """One process's bus session as a context manager; SIGTERM closes it and exits (code 143).
+
+    ``with Bus(path) as bus: ...`` opens ``bus.session``; leaving the block, an exception, or
+    SIGTERM (raised as ``SystemExit`` in the main thread, so ``finally`` blocks still run)
+    closes the session. Install it from the main thread.
+    """
+
+    def __init__(self, config_path: Path) -> None:
+        self.config_path = Path(config_path)
+        self._session: zenoh.Session | None = None
+        self._previous: signal.Handlers | None | object = None
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("Bus is not open: use it as a context manager")
+        return self._session
+
+    def __enter__(self) -> Bus:
+        self._session = open_session(self.config_path)
+        self._previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        signal.signal(signal.SIGTERM, self._previous)  # type: ignore[arg-type]
+        session, self._session = self._session, None
+        if session is not None:
+            session.close()
+
+
+def _exit_on_sigterm(signum: int, _frame: FrameType | None) -> None:
+    raise SystemExit(128 + signum)
+
+
+def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher with reliable delivery and congestion control BLOCK (nothing is dropped)."""
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+
+
+def wait_for_subscriber(publisher: zenoh.Publisher, timeout_s: float) -> bool:
+    """Wait until some subscriber matches ``publisher``; False if none did within ``timeout_s``.
+
+    Matching is reported only for subscribers the router lets this process know about, so a
+    publisher on a key the process may not publish never matches.
+    """
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status.matching:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def declare_subscriber(
+    session: zenoh.Session, key: str, ring_capacity: int | None = None
+) -> zenoh.Subscriber:
+    """A subscriber with a channel handler: FIFO by default (blocks the sender when full), or a
+    ring of ``ring_capacity`` samples keeping the newest (critic subscribers: a slow consumer
+    drops stale parameters instead of stalling the neighbours). Read with ``recv``/``try_recv``.
+    """
+    handler = zenoh.handlers.RingChannel(ring_capacity) if ring_capacity else None
+    return session.declare_subscriber(key, handler)
+
+
+def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
+    """Announce this process alive on ``key`` (e.g. ``keys.alive_agent_key``) until closed."""
+    return session.liveliness().declare_token(key)
+
+
+def declare_liveliness_subscriber(session: zenoh.Session, key: str) -> zenoh.Subscriber:
+    """Watch liveliness tokens under ``key``: PUT samples when one appears (including the ones
+    already alive), DELETE when it disappears."""
+    return session.liveliness().declare_subscriber(key, history=True)
+
+
+def live_tokens(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> set[str]:
+    """The keys of the liveliness tokens alive under ``key`` right now (a liveliness query)."""
+    replies = session.liveliness().get(key, timeout=timeout_s)
+    return {str(r.ok.key_expr) for r in replies if r.ok is not None}

@@ -1,0 +1,237 @@
+"""The embedded Zenoh router: credentials, client configs, and the router process itself.
+
+``write_router_files`` generates, under ``<run_dir>/zenoh/`` (directory mode 0700, files 0600):
+
+- ``credentials.txt``: the router's user/password dictionary (``user:password`` per line);
+- ``router.json5``: the router's own config (listen endpoint, no scouting, auth, ACL);
+- ``<process>.json5``: one client config per process (``dso``, ``agent-<id>``, ``recorder``),
+  client mode, connecting only to the router, multicast and gossip scouting off, and the
+  process's own user and password.
+
+The router is a Python Zenoh session in router mode (``serve``), run as its own OS process by
+``start_router_process`` (``python -m deploy.router --config <run_dir>/zenoh/router.json5``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from pydantic import BaseModel
+
+from bus_schema import keys
+from deploy import acl
+
+LOCALHOST = "127.0.0.1"
+_ROUTER_USER = "router"
+
+
+class RouterFiles(BaseModel):
+    """Where ``write_router_files`` put everything, and the endpoint clients connect to."""
+
+    endpoint: str
+    listen: str
+    router_config: Path
+    credentials: Path
+    clients: dict[str, Path]
+
+
+def free_port(host: str = LOCALHOST) -> int:
+    """A TCP port that is free right now on ``host`` (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def _no_scouting() -> dict[str, Any]:
+    """Multicast and gossip scouting off: a process only ever talks to the router it is given."""
+    return {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+
+
+def client_config(user: str, password: str | None, connect: str) -> dict[str, Any]:
+    """Config of one client process; ``password=None`` leaves authentication out."""
+    cfg: dict[str, Any] = {
+        "mode": "client",
+        "connect": {"endpoints": [connect]},
+        "listen": {"endpoints": []},
+        "scouting": _no_scouting(),
+    }
+    if password is not None:
+        cfg["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+    return cfg
+
+
+def router_config(
+    listen: str, dictionary_file: Path, password: str, access_control: Mapping[str, Any]
+) -> dict[str, Any]:
+    """Config of the router: listens on ``listen`` only, no scouting, user/password auth, ACL."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [listen]},
+        "connect": {"endpoints": []},
+        "scouting": _no_scouting(),
+        "transport": {
+            "auth": {
+                "usrpwd": {
+                    "user": _ROUTER_USER,
+                    "password": password,
+                    "dictionary_file": str(dictionary_file),
+                }
+            }
+        },
+        "access_control": dict(access_control),
+    }
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` with mode 0600 (temp file + rename, never world-readable)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.fchmod(fd, 0o600)
+        os.write(fd, text.encode())
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+
+
+def write_router_files(
+    run_dir: Path,
+    speakers: Mapping[str, Sequence[str]],
+    edges: Sequence[tuple[str, str]],
+    run: str = keys.ANY_RUN,
+    port: int | None = None,
+    connect: str | None = None,
+    host: str = LOCALHOST,
+) -> RouterFiles:
+    """Generate fresh credentials, the router config and one client config per process.
+
+    The router listens on ``tcp/<host>:<port>`` (a free port if ``port`` is None); clients
+    connect there, or to ``connect`` (e.g. ``tcp/HOST:PORT`` of a router on another machine).
+    Processes: ``dso``, ``recorder`` and every key of ``speakers`` (see ``deploy.acl``).
+    """
+    policy = acl.access_control(speakers, edges, run)
+    listen = f"tcp/{host}:{port if port is not None else free_port(host)}"
+    endpoint = connect or listen
+    zdir = Path(run_dir) / "zenoh"
+    zdir.mkdir(parents=True, exist_ok=True)
+    os.chmod(zdir, 0o700)
+
+    processes = [acl.DSO, acl.RECORDER, *speakers]
+    passwords = {p: secrets.token_urlsafe(24) for p in [_ROUTER_USER, *processes]}
+    credentials = zdir / "credentials.txt"
+    _write_private(credentials, "".join(f"{p}:{passwords[p]}\n" for p in processes))
+    clients = {}
+    for p in processes:
+        clients[p] = zdir / f"{p}.json5"
+        _write_private(clients[p], json.dumps(client_config(p, passwords[p], endpoint), indent=2))
+    router_path = zdir / "router.json5"
+    cfg = router_config(listen, credentials.resolve(), passwords[_ROUTER_USER], policy)
+    _write_private(router_path, json.dumps(cfg, indent=2))
+    return RouterFiles(
+        endpoint=endpoint,
+        listen=listen,
+        router_config=router_path,
+        credentials=credentials,
+        clients=clients,
+    )
+
+
+def serve(config_path: Path) -> None:
+    """Run the router session from ``config_path`` until SIGTERM or SIGINT, then close it."""
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        with zenoh.open(zenoh.Config.from_file(str(config_path))):
+            while not stop.wait(1.0):
+                pass
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def run_router(
+    agent_ids: list[str],
+    edges: list[tuple[str, str]],
+    port: int | None,
+    run_dir: Path,
+    speakers: Mapping[str, Sequence[str]] | None = None,
+    run: str = keys.ANY_RUN,
+    connect: str | None = None,
+) -> None:
+    """``lcdm router``: write the client configs under ``run_dir/zenoh`` and serve until killed."""
+    files = write_router_files(
+        run_dir, speakers or acl.default_speakers(agent_ids), edges, run, port, connect
+    )
+    print(
+        f"router listening on {files.listen}; client configs in {files.router_config.parent}",
+        file=sys.stderr,
+        flush=True,
+    )
+    serve(files.router_config)
+
+
+def _wait_for_port(proc: subprocess.Popen, listen: str, timeout_s: float) -> None:
+    host, port = listen.removeprefix("tcp/").rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"router exited with code {proc.returncode} before listening")
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.2):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                proc.terminate()
+                raise TimeoutError(
+                    f"router not listening on {listen} after {timeout_s} s"
+                ) from None
+            time.sleep(0.05)
+
+
+def start_router_process(
+    agent_ids: list[str],
+    edges: list[tuple[str, str]],
+    run_dir: Path,
+    port: int | None = None,
+    speakers: Mapping[str, Sequence[str]] | None = None,
+    run: str = keys.ANY_RUN,
+    connect: str | None = None,
+    timeout_s: float = 20.0,
+) -> tuple[subprocess.Popen, str]:
+    """Write the router files, spawn the router as its own OS process, wait until it listens.
+
+    Returns the process and the endpoint the clients connect to. Stop it with ``terminate()``
+    (SIGTERM: the router closes its session and exits 0).
+    """
+    files = write_router_files(
+        run_dir, speakers or acl.default_speakers(agent_ids), edges, run, port, connect
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.router", "--config", str(files.router_config)]
+    )
+    _wait_for_port(proc, files.listen, timeout_s)
+    return proc, files.endpoint
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m deploy.router --config FILE``: serve a router config written beforehand."""
+    parser = argparse.ArgumentParser(prog="python -m deploy.router", description=main.__doc__)
+    parser.add_argument("--config", type=Path, required=True, help="router.json5 to serve")
+    serve(parser.parse_args(argv).config)
+
+
+if __name__ == "__main__":
+    main()
