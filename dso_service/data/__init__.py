@@ -1,0 +1,1 @@
+"""Packaged data files of the DSO (profiles.npz; see README.md)."""
