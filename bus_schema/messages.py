@@ -79,6 +79,8 @@ def _from_wire(value: dict[Any, Any], dtype: str) -> np.ndarray:
     expected = math.prod(shape) * le.itemsize
     if len(data) != expected:
         raise ValueError(f"data has {len(data)} bytes, shape {shape} of {dtype} needs {expected}")
+    if dtype == "bool" and data and max(data) > 1:
+        raise ValueError("bool data must be bytes 0 or 1")
     return np.frombuffer(data, dtype=le).astype(dtype).reshape(shape)
 
 

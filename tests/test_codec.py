@@ -270,6 +270,12 @@ def test_rejects_the_python_name_of_the_schema_field() -> None:
     rejects(BID_KEY, pack(w), "schema_version")
 
 
+def test_rejects_bool_data_other_than_zero_or_one() -> None:
+    w = wire(good_signal(E=2, A=3))
+    w["cleared"]["imputed"]["data"] = b"\x00\x01\x02\x00\x00\x00"
+    rejects(SIGNAL_KEY, pack(w), "cleared.imputed")
+
+
 def test_rejects_a_wrongly_typed_scalar() -> None:
     w = wire(good_bid())
     w["episode"] = "1"
