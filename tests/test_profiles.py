@@ -18,6 +18,7 @@ from dso_service.profiles import (
     N_DAYS,
     N_HOURS,
     Profiles,
+    _validated,
     load_profiles,
 )
 
@@ -110,6 +111,22 @@ def test_day_slices_rows(profiles: Profiles) -> None:
 def test_arrays_are_read_only(profiles: Profiles) -> None:
     with pytest.raises(ValueError):
         profiles.day("load_shape", 0)[0] = 2.0
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "message"),
+    [
+        ("version", np.array("0.9.0"), "version"),
+        ("price_usd_per_mwh", np.full(N_HOURS, np.nan), "non-finite"),
+        ("pv", np.full(N_HOURS, 1.5), r"leaves \[0, 1\]"),
+        ("agent_load", np.zeros((N_HOURS, 5)), "shape"),
+        ("test_days", np.arange(0, N_DAYS, 7)[1:], "disjoint"),
+    ],
+)
+def test_loader_rejects_a_damaged_file(name: str, value: np.ndarray, message: str) -> None:
+    arrays = packaged_arrays() | {name: value}
+    with pytest.raises(ValueError, match=message):
+        _validated(arrays)
 
 
 def test_writer_is_byte_reproducible(build_script: ModuleType, tmp_path: Path) -> None:
