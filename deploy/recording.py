@@ -295,6 +295,7 @@ class RecordingWriter:
         self._fsync = fsync
         self._lock = threading.Lock()
         keys.check_run(run)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         if append and self.path.exists() and self.path.stat().st_size > 0:
             reader = RecordingReader(self.path)
             for _ in reader:
