@@ -1,0 +1,230 @@
+"""``lcdm``: run, evaluate and inspect local multi-process deployments."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import secrets
+import sys
+import time
+from pathlib import Path
+
+from bus_schema.files import atomic_write_text
+
+
+def _run_dir(args: argparse.Namespace) -> Path:
+    if args.run_dir is not None:
+        return Path(args.run_dir)
+    return Path("runs") / f"{Path(args.scenario).stem}-{args.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from deploy.launcher import Phase, RunSpec, run_phase
+    from deploy.metrics import progress_line
+    from deploy.scenario import load_scenario
+
+    load_scenario(args.scenario)  # fail early, naming the field
+    run_dir = _run_dir(args)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    spec_path = run_dir / "run.json"
+    if spec_path.exists():
+        spec = RunSpec.model_validate_json(spec_path.read_text())
+        print(f"resuming {run_dir} (run {spec.run})", file=sys.stderr)
+        spec = spec.model_copy(update={"episodes": args.episodes})
+    else:
+        spec = RunSpec(
+            scenario=args.scenario,
+            algo=args.algo,
+            episodes=args.episodes,
+            n_envs=args.envs,
+            seed=args.seed,
+            run=f"r{secrets.token_hex(4)}",
+            kl_delta=args.kl_delta,
+        )
+    atomic_write_text(spec_path, spec.model_dump_json(indent=1))
+    phase = Phase(run_dir, "train")
+    print(
+        f"lcdm up: {spec.scenario}, {spec.algo}, {spec.episodes} episodes x {spec.n_envs} days, "
+        f"run dir {run_dir}",
+        file=sys.stderr,
+    )
+    result = run_phase(
+        spec,
+        phase,
+        spec.episodes,
+        spec.n_envs,
+        record=args.record,
+        progress=lambda: progress_line(phase.metrics, spec.episodes),
+    )
+    atomic_write_text(run_dir / "train_result.json", result.model_dump_json(indent=1))
+    if not result.ok:
+        print(f"training did not finish: {result.exit_codes}", file=sys.stderr)
+        return 1
+    if args.no_eval:
+        return 0
+    return _evaluate(run_dir, args.eval_envs)
+
+
+def _evaluate(run_dir: Path, n_envs: int) -> int:
+    from deploy.launcher import Phase, RunSpec, run_phase
+    from deploy.metrics import eval_table, summarize_eval
+    from dso_service.profiles import load_profiles
+
+    spec_path = run_dir / "run.json"
+    if not spec_path.exists():
+        print(f"error: --run-dir {run_dir}: no run.json (not a run directory)", file=sys.stderr)
+        return 2
+    spec = RunSpec.model_validate_json(spec_path.read_text())
+    n_test = len(load_profiles().test_days)
+    n_envs = n_envs or n_test
+    episodes = -(-n_test // n_envs)
+    phase = Phase(run_dir, "eval")
+    for stale in (phase.dso_results, *phase.eval_file("x").parent.glob("*.json")):
+        stale.unlink(missing_ok=True)
+    for state in (phase.dir / "dso").glob("*.json"):
+        state.unlink()
+    print(f"lcdm eval: {n_test} test days, {episodes} episode(s) x {n_envs}", file=sys.stderr)
+    result = run_phase(spec, phase, episodes, n_envs)
+    if not result.ok:
+        print(f"evaluation did not finish: {result.exit_codes}", file=sys.stderr)
+        return 1
+    summary = summarize_eval(phase.eval_file("x").parent, phase.dso_results)
+    summary["algo"], summary["scenario"] = spec.algo, spec.scenario
+    atomic_write_text(run_dir / "eval.json", json.dumps(summary, indent=1))
+    print(eval_table(summary))
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    return _evaluate(Path(args.run_dir), args.envs)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from deploy.launcher import speakers
+    from deploy.router import run_router
+    from deploy.scenario import load_scenario
+
+    scn = load_scenario(args.scenario)
+    run_router(
+        scn.agent_ids, scn.edges, args.port, Path(args.run_dir), speakers=speakers(scn, args.algo)
+    )
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from deploy.metrics import episode_totals, eval_table
+
+    run_dir = Path(args.run_dir)
+    totals = episode_totals(run_dir / "metrics")
+    if not totals:
+        print(f"error: --run-dir {run_dir}: no training metrics", file=sys.stderr)
+        return 2
+    print(f"{'episode':>7} {'return $/day':>13} {'emission t/day':>15} {'violation':>10}")
+    for t in totals:
+        print(
+            f"{t['episode']:7d} {t['return']:13.2f} {t['emission_t']:15.3f} "
+            f"{100 * t['violation']:9.1f}%"
+        )
+    if (run_dir / "eval.json").exists():
+        print(eval_table(json.loads((run_dir / "eval.json").read_text())))
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "opf":
+        from dso_service.bench import main as bench_opf
+
+        return bench_opf([]) or 0
+    from deploy.bench import bench_train
+
+    return bench_train(args.envs, args.episodes)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from deploy.launcher import CENTRALISED
+
+    algos = ["cmacpo", "macpo", *sorted(CENTRALISED), "case1", "case2"]
+    parser = argparse.ArgumentParser(
+        prog="lcdm",
+        description="Low-carbon demand management: a DSO and flexible-load agents that learn "
+        "CMACPO, each its own process on a Zenoh bus.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    up = sub.add_parser(
+        "up",
+        help="start router, DSO and agents; train; then evaluate on the test days",
+        description="Start the router, the DSO and the agent processes (and the recorder), "
+        "supervise them, train for --episodes, then evaluate (unless --no-eval).",
+    )
+    up.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
+    up.add_argument("--algo", default="cmacpo", choices=algos, help="learner (default cmacpo)")
+    up.add_argument("--episodes", type=int, default=20, help="training episodes (default 20)")
+    up.add_argument("--envs", type=int, default=4, help="parallel days per episode E (default 4)")
+    up.add_argument("--seed", type=int, default=0, help="seed of the DSO and the learners")
+    up.add_argument("--kl-delta", type=float, default=0.02, help="trust region (default 0.02)")
+    up.add_argument(
+        "--run-dir", type=Path, default=None, help="default runs/<scenario>-<algo>-<time>"
+    )
+    up.add_argument("--record", type=Path, default=None, help="record all bus traffic to FILE")
+    up.add_argument("--no-eval", action="store_true", help="skip the evaluation after training")
+    up.add_argument(
+        "--eval-envs", type=int, default=0, help="E of the evaluation (default: all test days)"
+    )
+    up.set_defaults(func=cmd_up)
+
+    ev = sub.add_parser(
+        "eval",
+        help="run the trained policies deterministically on the held-out days",
+        description="Evaluate a run directory's checkpoints on the held-out test days over a "
+        "fresh deployment; writes DIR/eval.json and prints the table.",
+    )
+    ev.add_argument("--run-dir", required=True, type=Path, help="a directory made by lcdm up")
+    ev.add_argument("--split", default="test", choices=["test"], help="days to evaluate on")
+    ev.add_argument("--envs", type=int, default=0, help="days per episode (default: all)")
+    ev.set_defaults(func=cmd_eval)
+
+    rt = sub.add_parser(
+        "router",
+        help="start the embedded router and write every process's client config",
+        description="Start the embedded Zenoh router with authentication and the scenario's "
+        "access-control policy; write DIR/zenoh/<process>.json5 (mode 0600) for every process.",
+    )
+    rt.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
+    rt.add_argument("--port", type=int, default=None, help="TCP port (default: a free one)")
+    rt.add_argument("--run-dir", required=True, type=Path, help="where zenoh/ is written")
+    rt.add_argument("--algo", default="cmacpo", choices=algos, help="decides the process set")
+    rt.set_defaults(func=cmd_router)
+
+    rp = sub.add_parser(
+        "report",
+        help="print the training curve and the evaluation table of a run",
+        description="Print per-episode team return, emission and violation, and eval.json.",
+    )
+    rp.add_argument("--run-dir", required=True, type=Path)
+    rp.set_defaults(func=cmd_report)
+
+    bn = sub.add_parser(
+        "bench",
+        help="benchmarks: OPF throughput, or training over the bus",
+        description="opf: OPF time per instance vs Clarabel's own time; train: env-steps/s of "
+        "a short training over the bus vs the DSO's bare OPF throughput at the same E.",
+    )
+    bn.add_argument("what", choices=["opf", "train"])
+    bn.add_argument("--envs", type=int, default=4, help="train: E (default 4)")
+    bn.add_argument("--episodes", type=int, default=3, help="train: episodes (default 3)")
+    bn.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

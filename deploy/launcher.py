@@ -1,0 +1,353 @@
+"""The local multi-process deployment: split a scenario, start and supervise the processes.
+
+One *phase* (training or evaluation) is: a router with an access-control policy for this
+run, the DSO, the agent processes and optionally the recorder, each a spawned OS process
+with only its own private file. The supervisor restarts a crashed process with backoff; the
+phase ends when the DSO has run its episodes, then every process is stopped with SIGTERM.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from bus_schema.files import atomic_write_text
+from bus_schema.jsonlog import read_log
+from deploy.router import start_router_process
+from deploy.scenario import Scenario, load_scenario
+from dso_service.config import DSOConfig
+from dso_service.profiles import load_profiles
+from load_agent.config import AgentConfig
+from load_agent.consensus import weights_row
+from load_agent.learners import LearnerConfig
+
+Algo = Literal["cmacpo", "macpo", "cpo", "ppo-penalty", "ppo-lag", "case1", "case2"]
+CENTRALISED: frozenset[str] = frozenset({"cpo", "ppo-penalty", "ppo-lag"})
+CENTRAL_PROCESS = "agent-central"
+
+
+class RunSpec(BaseModel):
+    """What ``lcdm up`` was asked for; saved as DIR/run.json so ``lcdm eval`` can follow."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    scenario: str
+    algo: Algo
+    episodes: int = Field(ge=0)
+    n_envs: int = Field(ge=1, le=365)
+    seed: int = Field(ge=0)
+    run: str
+    kl_delta: float = Field(0.02, gt=0)
+
+
+def speakers(scn: Scenario, algo: str) -> dict[str, list[str]]:
+    """Process name -> the agent ids it holds (all of them for a centralised learner)."""
+    if algo in CENTRALISED:
+        return {CENTRAL_PROCESS: scn.agent_ids}
+    return {f"agent-{a}": [a] for a in scn.agent_ids}
+
+
+@dataclass(frozen=True)
+class Phase:
+    """Directory layout of one phase under the run directory."""
+
+    run_dir: Path
+    split: Literal["train", "eval"]
+
+    @property
+    def dir(self) -> Path:
+        return self.run_dir if self.split == "train" else self.run_dir / "eval"
+
+    @property
+    def private(self) -> Path:
+        return self.dir / "private"
+
+    @property
+    def logs(self) -> Path:
+        return self.dir / "logs"
+
+    @property
+    def metrics(self) -> Path:
+        return self.run_dir / "metrics"
+
+    def checkpoints(self, process: str) -> Path:
+        return self.run_dir / "checkpoints" / process
+
+    @property
+    def dso_results(self) -> Path:
+        return self.dir / "dso_results.jsonl"
+
+    def eval_file(self, process: str) -> Path:
+        return self.dir / "agent_eval" / f"{process}.json"
+
+
+def _write_private(path: Path, model: BaseModel) -> Path:
+    atomic_write_text(path, model.model_dump_json(indent=1), mode=0o600)
+    return path
+
+
+def write_private_files(
+    spec: RunSpec, scn: Scenario, phase: Phase, episodes: int, n_envs: int, run: str
+) -> dict[str, Path]:
+    """Split the scenario: one private config per process, each with only what it may know."""
+    from dso_service.grid import load_grid
+
+    for d in (phase.private, phase.logs, phase.metrics):
+        d.mkdir(parents=True, exist_ok=True)
+    os.chmod(phase.private, 0o700)
+    zenoh = phase.dir / "zenoh"
+    files = {
+        "dso": _write_private(
+            phase.private / "dso.json",
+            DSOConfig(
+                run=run,
+                network=scn.network,
+                zenoh_config=zenoh / "dso.json5",
+                agent_ids=scn.agent_ids,
+                episodes=episodes,
+                n_envs=n_envs,
+                split=phase.split,
+                seed=spec.seed,
+                horizon=scn.horizon,
+                agent_power_factor=scn.agent_power_factor,
+                start_deadline_s=scn.timing.start_deadline_s,
+                bid_deadline_s=scn.timing.bid_deadline_s,
+                ready_deadline_s=scn.timing.ready_deadline_s,
+                state_dir=phase.checkpoints("dso") if phase.split == "train" else phase.dir / "dso",
+                results_file=phase.dso_results,
+                log_file=phase.logs / "dso.jsonl",
+            ),
+        )
+    }
+    profiles = load_profiles()
+    n_res = len(load_grid(scn.network).res_capacity_mw)
+    by_id = {a.agent_id: a for a in scn.agents}
+    for k, (process, ids) in enumerate(speakers(scn, spec.algo).items()):
+        specs = [by_id[a] for a in ids]
+        shares = spec.algo in ("cmacpo", "case2")
+        own = ids[0]
+        neighbours = sorted(
+            {b for a, b in scn.edges if a == own} | {a for a, b in scn.edges if b == own}
+        )
+        files[process] = _write_private(
+            phase.private / f"{process}.json",
+            AgentConfig(
+                run=run,
+                process=process,
+                zenoh_config=zenoh / f"{process}.json5",
+                agent_ids=scn.agent_ids,
+                loads=[s.model_dump(exclude={"profile"}) for s in specs],
+                uc_mw=[
+                    (profiles.agent_load[:, s.profile].reshape(-1, 24) * s.p_uc_mw).tolist()
+                    for s in specs
+                ],
+                n_res=n_res,
+                learner=LearnerConfig(
+                    algo=spec.algo, seed=spec.seed * 1000 + k, kl_delta=spec.kl_delta
+                ),
+                neighbours=neighbours if shares and len(ids) == 1 else [],
+                weights=weights_row(own, scn.agent_ids, scn.edges)
+                if shares and len(ids) == 1
+                else {},
+                consensus_deadline_s=scn.timing.consensus_deadline_s,
+                checkpoint_dir=phase.checkpoints(process),
+                metrics_file=phase.metrics / f"{process}.csv",
+                eval_file=phase.eval_file(process),
+                log_file=phase.logs / f"{process}.jsonl",
+            ),
+        )
+    return files
+
+
+@dataclass
+class Supervised:
+    """One supervised OS process: restarted with exponential backoff when it crashes."""
+
+    name: str
+    argv: list[str]
+    max_restarts: int = 5
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    restart_at: float | None = None
+    stopping: bool = False
+    exit_codes: list[int] = field(default_factory=list)
+
+    def start(self, stderr_path: Path) -> None:
+        stderr_path.parent.mkdir(parents=True, exist_ok=True)
+        with stderr_path.open("ab") as err:
+            self.proc = subprocess.Popen(
+                self.argv, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True
+            )
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc else None
+
+    def poll(self, stderr_path: Path, log: Callable[[str], None]) -> int | None:
+        """Exit code once it has ended for good (clean exit or out of restarts), else None."""
+        if self.proc is None:
+            if self.restart_at is not None and time.monotonic() >= self.restart_at:
+                self.restart_at = None
+                self.start(stderr_path)
+                log(f"{self.name}: restarted (restart {self.restarts})")
+            return None
+        code = self.proc.poll()
+        if code is None:
+            return None
+        self.exit_codes.append(code)
+        self.proc = None
+        if code == 0 or self.stopping or self.restarts >= self.max_restarts:
+            return code
+        self.restarts += 1
+        delay = min(30.0, 2.0 ** (self.restarts - 1))
+        self.restart_at = time.monotonic() + delay
+        log(f"{self.name}: exited with {code}; restarting in {delay:.0f} s")
+        return None
+
+    def stop(self, timeout_s: float = 20.0) -> int | None:
+        self.stopping = True
+        self.restart_at = None
+        if self.proc is None:
+            return self.exit_codes[-1] if self.exit_codes else None
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            code = self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            code = self.proc.wait()
+        self.exit_codes.append(code)
+        self.proc = None
+        return code
+
+
+def _python(*args: str) -> list[str]:
+    return [sys.executable, *args]
+
+
+def _dso_agents_live(log_file: Path) -> bool:
+    return log_file.exists() and any(e.get("event") == "agents live" for e in read_log(log_file))
+
+
+class PhaseResult(BaseModel):
+    ok: bool
+    exit_codes: dict[str, list[int]]
+    restarts: dict[str, int]
+
+
+def run_phase(
+    spec: RunSpec,
+    phase: Phase,
+    episodes: int,
+    n_envs: int,
+    record: Path | None = None,
+    progress: Callable[[], str | None] | None = None,
+    log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True),
+) -> PhaseResult:
+    """Run one phase to the end of the DSO's episodes; stop everything on return or signal."""
+    scn = load_scenario(spec.scenario)
+    run = spec.run if phase.split == "train" else f"{spec.run}-eval"
+    procs_of = speakers(scn, spec.algo)
+    files = write_private_files(spec, scn, phase, episodes, n_envs, run)
+    router, endpoint = start_router_process(
+        scn.agent_ids, scn.edges, phase.dir, speakers=procs_of, run=run
+    )
+    zdir = phase.dir / "zenoh"
+    sup: dict[str, Supervised] = {}
+    if record is not None:
+        sup["recorder"] = Supervised(
+            "recorder",
+            _python(
+                "-m",
+                "deploy.recorder",
+                "--zenoh-config",
+                str(zdir / "recorder.json5"),
+                "--run",
+                run,
+                "--out",
+                str(record),
+                "--log",
+                str(phase.logs / "recorder.jsonl"),
+            ),
+        )
+    for process in procs_of:
+        sup[process] = Supervised(
+            process, _python("-m", "load_agent", "--config", str(files[process]))
+        )
+    sup["dso"] = Supervised("dso", _python("-m", "dso_service", "--config", str(files["dso"])))
+
+    stop_requested: list[int] = []
+    previous = {
+        s: signal.signal(s, lambda signum, _f: stop_requested.append(signum))
+        for s in (signal.SIGINT, signal.SIGTERM)
+    }
+    wrote_deployment = False
+    last_progress = ""
+    dso_code: int | None = None
+    try:
+        for name, s in sup.items():
+            s.start(phase.logs / f"{name}.stderr")
+            if name == "recorder":
+                _wait_for_event(phase.logs / "recorder.jsonl", "recording", 20.0)
+        while dso_code is None and not stop_requested:
+            for name, s in sup.items():
+                code = s.poll(phase.logs / f"{name}.stderr", log)
+                if name == "dso" and code is not None:
+                    dso_code = code
+            if not wrote_deployment and _dso_agents_live(phase.logs / "dso.jsonl"):
+                _write_deployment(phase, endpoint, router, sup, scn)
+                wrote_deployment = True
+            if progress is not None and (line := progress()) and line != last_progress:
+                log(line)
+                last_progress = line
+            time.sleep(0.2)
+        if stop_requested:
+            log(f"stopping on signal {stop_requested[0]}")
+    finally:
+        for name, s in sup.items():
+            if name != "dso":
+                s.stop()
+        sup["dso"].stop()
+        router.send_signal(signal.SIGTERM)
+        try:
+            router.wait(20.0)
+        except subprocess.TimeoutExpired:
+            router.kill()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    codes = {name: s.exit_codes for name, s in sup.items()}
+    return PhaseResult(
+        ok=dso_code == 0 and not stop_requested,
+        exit_codes=codes,
+        restarts={name: s.restarts for name, s in sup.items()},
+    )
+
+
+def _wait_for_event(log_file: Path, event: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if log_file.exists() and any(e.get("event") == event for e in read_log(log_file)):
+            return
+        time.sleep(0.1)
+    raise TimeoutError(f"{log_file.name}: no {event!r} within {timeout_s} s")
+
+
+def _write_deployment(
+    phase: Phase, endpoint: str, router: subprocess.Popen, sup: dict[str, Supervised], scn: Scenario
+) -> None:
+    info = {
+        "router": {"endpoint": endpoint, "pid": router.pid},
+        "processes": [{"name": name, "pid": s.pid} for name, s in sup.items()],
+        "comm_edges": [list(e) for e in scn.edges],
+        "split": phase.split,
+    }
+    atomic_write_text(phase.dir / "deployment.json", json.dumps(info, indent=1))
