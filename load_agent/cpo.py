@@ -45,7 +45,12 @@ _TINY = 1e-12
 
 
 class CPOCase(IntEnum):
-    """The five cases of the CPO step, numbered as in OmniSafe / safety-starter-agents."""
+    """The five cases of the CPO step, numbered as in OmniSafe / safety-starter-agents.
+
+    One refinement: OmniSafe labels every feasible instance whose constraint boundary crosses
+    the trust region 2, even when the TRPO step satisfies the constraint (nu = 0); here those
+    are 3, so 2 always means the constraint binds (nu > 0).
+    """
 
     INFEASIBLE_RECOVERY = 0
     """c > 0 and no x in the trust region satisfies c + b'x <= 0: recovery step (52)."""
@@ -64,7 +69,8 @@ class CPOCase(IntEnum):
 @dataclass(frozen=True)
 class CPOInfo:
     """Diagnostics of one CPO step. For case 0, lam = 0 and nu is the recovery scale
-    sqrt(2 delta / s) (step = -nu H^-1 b); for the TRPO cases nu = 0 and lam = sqrt(q/(2 delta))."""
+    sqrt(2 delta / s) (step = -nu H^-1 b); for the TRPO cases nu = 0 and lam = sqrt(q/(2 delta));
+    for case 4, r = s = 0 (H^-1 b is not computed)."""
 
     case: CPOCase
     lam: float
@@ -140,6 +146,8 @@ def solve_cpo_step(
     """
     x_g = conjugate_gradient(hvp, g, cg_iters, cg_tol)
     q = float(torch.dot(x_g, hvp(x_g)))
+    if not (math.isfinite(q) and q >= 0.0):
+        raise ValueError(f"CPO needs a finite g and a positive definite H: q = g'H^-1 g = {q}")
     trpo_lam = math.sqrt(max(q, _TINY) / (2.0 * delta))
     trpo_step = x_g / trpo_lam
 
@@ -153,6 +161,8 @@ def solve_cpo_step(
     p = conjugate_gradient(hvp, b, cg_iters, cg_tol)
     r = float(torch.dot(g, p))
     s = float(torch.dot(b, p))
+    if not (math.isfinite(r) and math.isfinite(s) and s > 0.0):
+        raise ValueError(f"CPO needs a finite b and a positive definite H: r = {r}, s = {s}")
     B = 2.0 * delta - c * c / s
 
     if c > 0.0 and B < 0.0:

@@ -76,8 +76,9 @@ def make_instance(case: CPOCase, seed: int):
     H, g, b = random_spd(rng, n), rng.normal(size=n), rng.normal(size=n)
     delta = float(rng.uniform(0.005, 0.3))
     x_trpo = math.sqrt(2.0 * delta / (g @ np.linalg.solve(H, g))) * np.linalg.solve(H, g)
-    if b @ x_trpo < 0.0:
-        b = -b  # the TRPO step raises the cost, so the constraint can bind
+    trpo_recovers = case is CPOCase.INFEASIBLE_RECOVERABLE and seed % 3 == 2
+    if (b @ x_trpo < 0.0) != trpo_recovers:
+        b = -b  # the TRPO step raises the cost (so the constraint can bind), or lowers it
     cut = math.sqrt(2.0 * delta * (b @ np.linalg.solve(H, b)))  # |c| where the hyperplane touches
     u = float(rng.uniform(0.05, 0.95))
     if case is CPOCase.NO_COST_GRADIENT:
@@ -88,7 +89,7 @@ def make_instance(case: CPOCase, seed: int):
     elif case is CPOCase.FEASIBLE_BINDING:
         c = -u * (b @ x_trpo)
     elif case is CPOCase.INFEASIBLE_RECOVERABLE:
-        c = u * cut
+        c = -u * (b @ x_trpo) if trpo_recovers else u * cut  # c < cut by Cauchy-Schwarz
     else:
         c = (1.0 + u) * cut
     return H, g, b, float(c), delta
@@ -113,15 +114,22 @@ def test_step_matches_independent_solve_in_every_case(case: CPOCase) -> None:
     "case", [CPOCase.FEASIBLE_BINDING, CPOCase.INFEASIBLE_RECOVERABLE], ids=lambda k: k.name
 )
 def test_dual_solution_satisfies_kkt_and_strong_duality(case: CPOCase) -> None:
+    binding = 0
     for seed in range(SEEDS_PER_CASE):
         H, g, b, c, delta = make_instance(case, seed)
         step, info = ours(H, g, b, c, delta)
         lam, nu = info.lam, info.nu
-        assert lam > 0.0 and nu > 0.0
+        assert lam > 0.0 and nu >= 0.0
         assert step == pytest.approx(np.linalg.solve(H, g - nu * b) / lam, rel=1e-9)  # (51)
-        assert c + b @ step == pytest.approx(0.0, abs=1e-9 * abs(c))  # the constraint binds
+        assert c + b @ step <= 1e-9 * abs(c)
+        if nu > 0.0:  # complementary slackness
+            binding += 1
+            assert c + b @ step == pytest.approx(0.0, abs=1e-9 * abs(c))
         dual = (info.q - 2 * nu * info.r + nu**2 * info.s) / (2 * lam) + lam * delta - nu * c
         assert dual == pytest.approx(info.optim_value, rel=1e-9)
+    # case 2 always binds; case 1 includes instances where the TRPO step itself recovers
+    recovers = case is CPOCase.INFEASIBLE_RECOVERABLE
+    assert binding == sum(not (recovers and seed % 3 == 2) for seed in range(SEEDS_PER_CASE))
 
 
 def test_recovery_step_is_52_and_the_problem_is_really_infeasible() -> None:
@@ -149,7 +157,8 @@ def test_reference_and_step_agree_with_clarabel(case: CPOCase) -> None:
         expected, (step, _) = reference_step(H, g, b, c, delta), ours(H, g, b, c, delta)
         # With only the ball active an interior-point solve pins the point to about sqrt(gap);
         # where the cost constraint binds too, Clarabel is far tighter.
-        tol = 1e-5 if case is CPOCase.FEASIBLE_TRPO else 1e-6
+        binds = abs(c + b @ expected) <= 1e-9 * abs(c)
+        tol = 1e-6 if binds else 1e-5
         assert np.linalg.norm(x - expected) / np.linalg.norm(expected) <= tol
         assert np.linalg.norm(x - step) / np.linalg.norm(step) <= tol
 
@@ -228,6 +237,25 @@ def test_float32_step_is_finite_and_in_the_trust_region() -> None:
     assert step.dtype == torch.float32 and info.case is CPOCase.FEASIBLE_BINDING
     assert 0.5 * float(step @ Ht @ step) == pytest.approx(delta, rel=1e-3)
     assert isinstance(info, CPOInfo)
+
+
+def test_zero_reward_gradient_moves_to_the_nearest_feasible_point() -> None:
+    H, _, b, _, delta = make_instance(CPOCase.INFEASIBLE_RECOVERABLE, 3)
+    c = 0.5 * math.sqrt(2.0 * delta * (b @ np.linalg.solve(H, b)))
+    step, info = ours(H, np.zeros_like(b), b, c, delta)
+    # with g = 0 every feasible x is optimal; the dual's limit is the H-nearest one, -c/s H^-1 b
+    assert info.case is CPOCase.INFEASIBLE_RECOVERABLE
+    assert step == pytest.approx(-c / info.s * np.linalg.solve(H, b), rel=1e-9)
+
+
+def test_non_finite_gradient_or_indefinite_hvp_is_rejected() -> None:
+    g, b = torch.ones(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64)
+    with pytest.raises(ValueError, match="q = g'H\\^-1 g = -3"):
+        solve_cpo_step(g, b, 0.1, 0.01, lambda v: -v)
+    with pytest.raises(ValueError, match="q = g'H\\^-1 g = nan"):
+        solve_cpo_step(g * math.nan, b, 0.1, 0.01, lambda v: v)
+    with pytest.raises(ValueError, match="finite b"):
+        solve_cpo_step(g, b * math.inf, 0.1, 0.01, lambda v: v)
 
 
 def quadratic_evaluate(
