@@ -110,7 +110,7 @@ def conjugate_gradient(
     rr = torch.dot(r, r)
     stop = tol * rr
     for _ in range(iters):
-        if rr <= stop or rr == 0.0:
+        if rr <= stop:
             break
         hp = hvp(p)
         alpha = rr / torch.dot(p, hp)
