@@ -32,7 +32,7 @@ def hour_inputs(grid: Grid, profiles: Profiles, days: np.ndarray, hour: int) -> 
     """Background load = nominal bus load x the day's load shape; RES = capacity x availability."""
     rows = np.asarray(days, dtype=np.int64) * 24 + hour
     shape = profiles.load_shape[rows][:, None]
-    avail = np.stack([getattr(profiles, unit.kind)[rows] for unit in grid.res], axis=1)
+    avail = np.stack([getattr(profiles, kind)[rows] for kind in grid.res_kind], axis=1)
     return HourInputs(
         hour_of_day=hour,
         p_bg_mw=shape * grid.p_load_mw[None, :],
