@@ -111,6 +111,11 @@ def declare_liveliness_subscriber(session: zenoh.Session, key: str) -> zenoh.Sub
 
 
 def live_tokens(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> set[str]:
-    """The keys of the liveliness tokens alive under ``key`` right now (a liveliness query)."""
+    """The keys of the liveliness tokens alive under ``key`` right now (a liveliness query).
+
+    Zenoh 1.10.2 quirk (measured): in a session that also holds a liveliness subscriber, this
+    query intermittently returns no replies; such a process should track liveliness from its
+    subscriber's PUT/DELETE samples instead.
+    """
     replies = session.liveliness().get(key, timeout=timeout_s)
     return {str(r.ok.key_expr) for r in replies if r.ok is not None}

@@ -55,8 +55,9 @@ def _pump(sub: zenoh.Subscriber, key: str) -> None:
         return
 
 
-def serve(session: zenoh.Session) -> None:
-    """Execute commands from stdin until ``exit`` or end of input."""
+def serve(session: zenoh.Session, pumps: list[threading.Thread]) -> None:
+    """Execute commands from stdin until ``exit`` or end of input; subscriber threads are
+    appended to ``pumps`` (they end when the session closes)."""
     entities: list[Any] = []
     publishers: dict[str, zenoh.Publisher] = {}
     for line in sys.stdin:
@@ -71,7 +72,8 @@ def serve(session: zenoh.Session) -> None:
             else:
                 sub = bus.declare_liveliness_subscriber(session, key)
             entities.append(sub)
-            threading.Thread(target=_pump, args=(sub, key), daemon=True).start()
+            pumps.append(threading.Thread(target=_pump, args=(sub, key)))
+            pumps[-1].start()
         elif op == "alive":
             result["alive"] = sorted(bus.live_tokens(session, key))
         elif op == "token":
@@ -89,16 +91,21 @@ def serve(session: zenoh.Session) -> None:
 def run(config: Path) -> int:
     """Serve commands on a session opened from ``config``; 3 if the session cannot open."""
     opened = False
+    pumps: list[threading.Thread] = []
     try:
         with bus.Bus(config) as b:
             opened = True
             emit(event="open")
-            serve(b.session)
+            serve(b.session, pumps)
     except zenoh.ZError as exc:
         if opened:
             raise
         emit(event="open_failed", error=str(exc))
         return 3
+    finally:
+        # Join before exit: a thread printing during interpreter shutdown aborts the process.
+        for t in pumps:
+            t.join()
     return 0
 
 
