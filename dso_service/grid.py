@@ -1,0 +1,321 @@
+"""The distribution network and its assets as arrays: what the OPF (8)-(18) and the carbon flow
+(19)-(26) need, read from pandapower (network) and an asset TOML per network (Section IV,
+Table I, and the values the paper omits, each documented in the TOML).
+
+Per unit: ``base_mva`` from the asset file and each bus's ``vn_kv``. Branch impedances,
+charging and transformer taps are taken from pandapower's own internal (pypower) branch model
+(on its ``sn_mva``, rescaled to ``base_mva``), so the OPF and ``runpp`` on
+:meth:`Grid.to_pandapower` model the same physics.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from dataclasses import dataclass, field
+from functools import cache
+from importlib import resources
+from typing import Literal
+
+import numpy as np
+import pandapower as pp
+import pandapower.networks as pn
+from pandapower.pypower import idx_brch
+from pandapower.toolbox import reindex_buses
+from pydantic import BaseModel, ConfigDict, Field
+
+GridName = Literal["ieee33", "ieee123"]
+
+
+class GenKind(BaseModel):
+    """Cost (8), limits (9) and emission factor (20) shared by one kind of dispatchable unit."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    a: float = Field(ge=0, description="$/MW^2h")
+    b: float = Field(ge=0, description="$/MWh")
+    c: float = Field(ge=0, description="$/h")
+    p_min_mw: float = Field(ge=0)
+    p_max_mw: float = Field(gt=0)
+    q_ratio: float = Field(ge=0, description="|q| <= q_ratio * p_max_mw")
+    ef: float = Field(ge=0, description="t/MWh")
+
+
+class ResKind(BaseModel):
+    """Cost k_re (8) and emission factor of one kind of renewable unit."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    cost: float = Field(ge=0, description="k_re, $/MWh")
+    ef: float = Field(ge=0, description="t/MWh")
+
+
+class Unit(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    bus: str
+    kind: str
+    capacity_mw: float | None = Field(default=None, gt=0, description="renewable units only")
+
+
+class AssetFile(BaseModel):
+    """Schema of ``dso_service/assets/<network>.toml``."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    network: str
+    base_mva: float = Field(gt=0)
+    v_min_pu: float = Field(gt=0)
+    v_max_pu: float = Field(gt=0)
+    p_grid_max_mw: float = Field(gt=0)
+    voll_usd_per_mwh: float = Field(gt=0)
+    line_max_i_ka: float = Field(gt=0)
+    trafo_max_loading_percent: float = Field(gt=0)
+    gen_kind: dict[Literal["diesel", "gas"], GenKind]
+    res_kind: dict[Literal["wind", "pv"], ResKind]
+    gen: list[Unit]
+    res: list[Unit]
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Grid:
+    """A radial network with its assets; bus 0 is the substation (external grid, (11)).
+
+    Branches (lines, then transformers) are oriented away from the substation:
+    ``from_bus[l]`` is the upstream end. A branch is a series impedance ``r + jx`` with an ideal
+    transformer whose squared-ratio factors ``tau_from``/``tau_to`` scale the squared voltage at
+    each end (1 for lines; 1/tap^2 on the tapped side of a transformer at its fixed tap), and
+    total charging susceptance ``b_pu`` split half to each end. All in per unit on ``base_mva``.
+    """
+
+    name: str
+    base_mva: float
+    bus_names: list[str]
+    v_sub_pu: float
+    v_min_pu: float
+    v_max_pu: float
+    from_bus: np.ndarray
+    to_bus: np.ndarray
+    r_pu: np.ndarray
+    x_pu: np.ndarray
+    b_pu: np.ndarray
+    tau_from: np.ndarray
+    tau_to: np.ndarray
+    i_max_pu: np.ndarray
+    p_load_mw: np.ndarray
+    q_load_mvar: np.ndarray
+    q_shunt_mvar: np.ndarray
+    gen_bus: np.ndarray
+    gen_kind: list[str]
+    gen_a: np.ndarray
+    gen_b: np.ndarray
+    gen_c: np.ndarray
+    gen_p_min_mw: np.ndarray
+    gen_p_max_mw: np.ndarray
+    gen_q_min_mvar: np.ndarray
+    gen_q_max_mvar: np.ndarray
+    gen_ef: np.ndarray
+    res_bus: np.ndarray
+    res_kind: list[str]
+    res_capacity_mw: np.ndarray
+    res_cost: np.ndarray
+    res_ef: np.ndarray
+    p_grid_max_mw: float
+    voll: float
+    _net: pp.pandapowerNet = field(repr=False)
+    _index: dict[str, int] = field(repr=False)
+
+    @property
+    def n_bus(self) -> int:
+        return len(self.bus_names)
+
+    @property
+    def n_line(self) -> int:
+        return len(self.from_bus)
+
+    @property
+    def n_gen(self) -> int:
+        return len(self.gen_bus)
+
+    @property
+    def n_res(self) -> int:
+        return len(self.res_bus)
+
+    def bus_index(self, name: str) -> int:
+        """Position of the bus named ``name`` (``str`` of pandapower index for ieee33)."""
+        return self._index[name]
+
+    def to_pandapower(self) -> pp.pandapowerNet:
+        """A fresh pandapower net of the network alone: buses in this order (index = position),
+        the external grid at bus 0 at ``v_sub_pu``, lines (``max_i_ka`` = the OPF's limit) and
+        transformers; no loads, generators or shunts."""
+        return copy.deepcopy(self._net)
+
+
+def _network(name: GridName) -> pp.pandapowerNet:
+    if name == "ieee33":
+        net = pn.case33bw()
+        net.line = net.line[net.line.in_service]
+        net.bus["name"] = [str(i) for i in net.bus.index]
+        return net
+    path = resources.files("dso_service") / "networks" / f"{name}.json"
+    return pp.from_json(str(path))
+
+
+def _assets(name: GridName) -> AssetFile:
+    text = (resources.files("dso_service") / "assets" / f"{name}.toml").read_text()
+    assets = AssetFile.model_validate(tomllib.loads(text))
+    if assets.network != name:
+        raise ValueError(f"asset file for {name} names network {assets.network!r}")
+    return assets
+
+
+def _bare(net: pp.pandapowerNet, line_max_i_ka: float) -> pp.pandapowerNet:
+    """The network alone, buses re-indexed 0..n-1 with the external grid's bus first."""
+    net = copy.deepcopy(net)
+    for table in ("load", "sgen", "gen", "shunt", "storage", "ward", "xward", "poly_cost"):
+        if table in net:
+            net[table] = net[table].iloc[0:0]
+    for table in ("line", "trafo"):
+        net[table] = net[table][net[table].in_service]
+    if len(net.ext_grid) != 1:
+        raise ValueError(f"expected one external grid, got {len(net.ext_grid)}")
+    sub = net.ext_grid.bus.iloc[0]
+    order = [sub, *[b for b in net.bus.index if b != sub]]
+    reindex_buses(net, {old: new for new, old in enumerate(order)})
+    net.bus = net.bus.sort_index()
+    net.line["max_i_ka"] = line_max_i_ka
+    net.line["max_loading_percent"] = 100.0
+    return net
+
+
+def _orient(n_bus: int, ends: np.ndarray) -> np.ndarray:
+    """Breadth-first from bus 0; returns, per branch, True when its stored (from, to) already
+    points away from the substation. Raises unless the network is a connected tree."""
+    if len(ends) != n_bus - 1:
+        raise ValueError(f"not radial: {len(ends)} branches for {n_bus} buses")
+    adj: list[list[int]] = [[] for _ in range(n_bus)]
+    for k, (f, t) in enumerate(ends):
+        adj[f].append(k)
+        adj[t].append(k)
+    forward = np.zeros(len(ends), dtype=bool)
+    seen = np.zeros(n_bus, dtype=bool)
+    seen[0] = True
+    queue = [0]
+    while queue:
+        u = queue.pop(0)
+        for k in adj[u]:
+            f, t = ends[k]
+            w = t if f == u else f
+            if not seen[w]:
+                seen[w] = True
+                forward[k] = f == u
+                queue.append(w)
+    if not seen.all():
+        raise ValueError("network is not connected")
+    return forward
+
+
+@cache
+def load_grid(name: GridName) -> Grid:
+    """The network ``name`` with its assets (cached; a Grid is immutable)."""
+    raw = _network(name)
+    assets = _assets(name)
+    bus_names_raw = [str(x) for x in raw.bus.name]
+    net = _bare(raw, assets.line_max_i_ka)
+    index_of_old = {old: pos for pos, old in enumerate(net.bus.index)}
+    assert list(index_of_old) == list(range(len(net.bus)))
+    # bus names follow the re-indexing done in _bare (names travel with the rows)
+    bus_names = [str(x) for x in net.bus.name]
+    assert sorted(bus_names) == sorted(bus_names_raw)
+    if len(set(bus_names)) != len(bus_names):
+        raise ValueError(f"{name}: bus names are not unique")
+    index = {b: i for i, b in enumerate(bus_names)}
+    n_bus = len(bus_names)
+
+    # pandapower's internal branch model (lines, then trafos), on sn_mva and bus vn_kv
+    probe = copy.deepcopy(net)
+    pp.runpp(probe, numba=False)
+    lookup = probe._pd2ppc_lookups["bus"]
+    if not np.array_equal(lookup[np.arange(n_bus)], np.arange(n_bus)):
+        raise ValueError(f"{name}: pandapower merged or reordered buses")
+    br = probe._ppc["branch"]
+    for col in ("BR_R_ASYM", "BR_X_ASYM", "BR_G_ASYM", "BR_B_ASYM", "BR_G", "SHIFT"):
+        if np.abs(br[:, getattr(idx_brch, col)]).max(initial=0.0) > 1e-12:
+            raise ValueError(f"{name}: branch column {col} is nonzero; not modelled")
+    f = br[:, idx_brch.F_BUS].real.astype(int)
+    t = br[:, idx_brch.T_BUS].real.astype(int)
+    tap = br[:, idx_brch.TAP].real
+    tap = np.where(tap == 0, 1.0, tap)
+    forward = _orient(n_bus, np.stack([f, t], axis=1))
+    tau_f = 1.0 / tap**2  # pypower: ideal transformer on the F_BUS side
+    from_bus = np.where(forward, f, t)
+    to_bus = np.where(forward, t, f)
+    tau_from = np.where(forward, tau_f, 1.0)
+    tau_to = np.where(forward, 1.0, tau_f)
+
+    base = assets.base_mva
+    z_to_base = base / float(net.sn_mva)  # ppc impedances are on sn_mva
+    vn = net.bus.vn_kv.to_numpy()
+    n_l = len(net.line)
+    i_max_pu = np.empty(len(br))
+    i_base_line = base / (np.sqrt(3) * vn[net.line.from_bus.to_numpy()])  # kA
+    i_max_pu[:n_l] = assets.line_max_i_ka * net.line.parallel.to_numpy() / i_base_line
+    if len(net.trafo):
+        i_max_pu[n_l:] = net.trafo.sn_mva.to_numpy() / base * assets.trafo_max_loading_percent / 100
+    if len(br) != n_l + len(net.trafo):
+        raise ValueError(f"{name}: unexpected branch elements {probe._pd2ppc_lookups['branch']}")
+
+    def per_bus(table: str, col: str) -> np.ndarray:
+        out = np.zeros(n_bus)
+        if table in raw and len(raw[table]):
+            df = raw[table][raw[table].in_service]
+            pos = [index[str(raw.bus.name.at[b])] for b in df.bus]
+            np.add.at(out, pos, df[col].to_numpy() * df.get("scaling", 1.0))
+        return out
+
+    gens = [(index[u.bus], u.kind, assets.gen_kind[u.kind]) for u in assets.gen]
+    res = [(index[u.bus], u.kind, assets.res_kind[u.kind], u.capacity_mw) for u in assets.res]
+    if any(c is None for *_, c in res):
+        raise ValueError(f"{name}: every renewable unit needs capacity_mw")
+    arr = np.array
+    return Grid(
+        name=name,
+        base_mva=base,
+        bus_names=bus_names,
+        v_sub_pu=float(net.ext_grid.vm_pu.iloc[0]),
+        v_min_pu=assets.v_min_pu,
+        v_max_pu=assets.v_max_pu,
+        from_bus=_readonly(from_bus),
+        to_bus=_readonly(to_bus),
+        r_pu=_readonly(br[:, idx_brch.BR_R].real * z_to_base),
+        x_pu=_readonly(br[:, idx_brch.BR_X].real * z_to_base),
+        b_pu=_readonly(br[:, idx_brch.BR_B].real / z_to_base),
+        tau_from=_readonly(tau_from),
+        tau_to=_readonly(tau_to),
+        i_max_pu=_readonly(i_max_pu),
+        p_load_mw=_readonly(per_bus("load", "p_mw")),
+        q_load_mvar=_readonly(per_bus("load", "q_mvar")),
+        q_shunt_mvar=_readonly(-per_bus("shunt", "q_mvar")),
+        gen_bus=_readonly(arr([g[0] for g in gens], dtype=int)),
+        gen_kind=[g[1] for g in gens],
+        gen_a=_readonly(arr([g[2].a for g in gens])),
+        gen_b=_readonly(arr([g[2].b for g in gens])),
+        gen_c=_readonly(arr([g[2].c for g in gens])),
+        gen_p_min_mw=_readonly(arr([g[2].p_min_mw for g in gens])),
+        gen_p_max_mw=_readonly(arr([g[2].p_max_mw for g in gens])),
+        gen_q_min_mvar=_readonly(arr([-g[2].q_ratio * g[2].p_max_mw for g in gens])),
+        gen_q_max_mvar=_readonly(arr([g[2].q_ratio * g[2].p_max_mw for g in gens])),
+        gen_ef=_readonly(arr([g[2].ef for g in gens])),
+        res_bus=_readonly(arr([r[0] for r in res], dtype=int)),
+        res_kind=[r[1] for r in res],
+        res_capacity_mw=_readonly(arr([r[3] for r in res], dtype=float)),
+        res_cost=_readonly(arr([r[2].cost for r in res])),
+        res_ef=_readonly(arr([r[2].ef for r in res])),
+        p_grid_max_mw=assets.p_grid_max_mw,
+        voll=assets.voll_usd_per_mwh,
+        _net=net,
+        _index=index,
+    )

@@ -1,0 +1,345 @@
+"""The DSO's market clearing: SOCP-relaxed DistFlow OPF (8)-(18) with the DLMP as the dual of
+the nodal balance (12).
+
+One parametric cvxpy problem (DPP) per batch size E, built once and cached: loads, renewable
+availability and wholesale price are cvxpy Parameters, so each solve only re-applies parameter
+values to the canonicalised problem and calls Clarabel. E hours form one block problem of E
+independent copies, cleared in one solver call.
+
+Model per hour, in per unit on ``grid.base_mva`` (branch l from the upstream bus s to r, flow
+P, Q entering its series impedance at s, squared current I, squared voltages v):
+
+* (12)-(14) balance at bus n: arrivals sum_{l->n}(P_l - r_l I_l) + local supply - load + shed
+  = sum_{n->l} P_l (likewise Q with x, generator/grid reactive power, capacitors as constant
+  Mvar and line charging b/2 * v at both ends).
+* (15) tau_to v_r = tau_from v_s - 2 (r P + x Q) + (r^2 + x^2) I.
+* (16) ||(2P, 2Q, I - tau_from v_s)|| <= I + tau_from v_s, i.e. I tau_from v_s >= P^2 + Q^2.
+* (17) v_min^2 <= v <= v_max^2 (v_0 = v_sub^2), (18) I <= I_max^2, (9)-(11) unit limits.
+* (8) cost: sum a P_DG^2 + b P_DG + c + k_re P_re + price P_grid, plus VOLL * shed.
+
+The relaxation is exact when cost strictly increases with losses, which holds here since every
+source has a positive marginal cost; ``OPFResult.gap`` reports max |I tau v - P^2 - Q^2|.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+
+from dso_service.grid import Grid
+
+# The objective is the cost in units of COST_SCALE $, which keeps Clarabel's data near unit size.
+COST_SCALE = 100.0
+CLARABEL_OPTS: dict[str, float | int] = {
+    "tol_gap_abs": 1e-7,
+    "tol_gap_rel": 1e-7,
+    "tol_feas": 1e-8,
+    "max_iter": 200,
+}
+
+
+@dataclass(frozen=True)
+class OPFResult:
+    """One cleared hour. Powers in MW / Mvar, prices in $/MWh, ``gap`` and ``i_sq`` in the
+    model's per unit. Arrays are NaN when ``status`` is not ``"optimal"``."""
+
+    status: str
+    cost: float
+    dlmp: np.ndarray
+    v_pu: np.ndarray
+    p_from_mw: np.ndarray
+    q_from_mvar: np.ndarray
+    i_sq: np.ndarray
+    loss_mw: np.ndarray
+    gen_p_mw: np.ndarray
+    gen_q_mvar: np.ndarray
+    res_p_mw: np.ndarray
+    p_grid_mw: float
+    q_grid_mvar: float
+    shed_mw: np.ndarray
+    p_inj_mw: np.ndarray
+    q_inj_mvar: np.ndarray
+    p_load_mw: np.ndarray
+    q_load_mvar: np.ndarray
+    price: float
+    grid_ci: float
+    gap: float
+    solve_time_s: float
+
+
+class _Block:
+    """The cvxpy problem for E independent hours (variables hour-major: index e * k + j)."""
+
+    def __init__(self, grid: Grid, E: int) -> None:
+        g = grid
+        n, L, G, R = g.n_bus, g.n_line, g.n_gen, g.n_res
+        base = g.base_mva
+        eye = sp.identity(E, format="csr")
+
+        def block(m: sp.spmatrix) -> sp.csr_matrix:
+            return sp.kron(eye, m, format="csr")
+
+        def incidence(rows: np.ndarray, n_cols: int) -> sp.csr_matrix:
+            k = len(rows)
+            return sp.csr_matrix((np.ones(k), (rows, np.arange(k))), shape=(n, n_cols))
+
+        Cf, Ct = incidence(g.from_bus, L), incidence(g.to_bus, L)
+        Cg, Cr = incidence(g.gen_bus, G), incidence(g.res_bus, R)
+        e0 = incidence(np.zeros(1, dtype=int), 1)
+        r, x, z2 = g.r_pu, g.x_pu, g.r_pu**2 + g.x_pu**2
+        b_half = Cf @ (g.b_pu / 2) + Ct @ (g.b_pu / 2)
+
+        self.p_load = cp.Parameter(E * n, name="p_load")
+        self.q_load = cp.Parameter(E * n, name="q_load")
+        self.shed_max = cp.Parameter(E * n, nonneg=True, name="shed_max")
+        self.res_avail = cp.Parameter(E * R, nonneg=True, name="res_avail")
+        self.price = cp.Parameter(E, name="price")
+
+        self.v = cp.Variable(E * n, name="v")
+        self.P = cp.Variable(E * L, name="P")
+        self.Q = cp.Variable(E * L, name="Q")
+        self.i_sq = cp.Variable(E * L, name="i_sq")
+        self.pg = cp.Variable(E * G, name="pg")
+        self.qg = cp.Variable(E * G, name="qg")
+        # renewable output and shedding as fractions of their parametric bounds, so a zero
+        # availability or load never turns a box into a degenerate one (an IPM loses accuracy)
+        self.res_frac = cp.Variable(E * R, name="res_frac")
+        self.pre = cp.multiply(self.res_avail, self.res_frac)
+        self.p_grid = cp.Variable(E, name="p_grid")
+        self.q_grid = cp.Variable(E, name="q_grid")
+        self.shed_frac = cp.Variable(E * n, name="shed_frac")
+        self.shed = cp.multiply(self.shed_max, self.shed_frac)
+
+        P, Q, i_sq, v = self.P, self.Q, self.i_sq, self.v
+        supply_p = block(Cg) @ self.pg + block(Cr) @ self.pre + block(e0) @ self.p_grid
+        supply_q = block(Cg) @ self.qg + block(e0) @ self.q_grid
+        arrive_p = block(Ct) @ P - block(Ct @ sp.diags(r)) @ i_sq - block(Cf) @ P
+        arrive_q = block(Ct) @ Q - block(Ct @ sp.diags(x)) @ i_sq - block(Cf) @ Q
+        q_fixed = np.tile(g.q_shunt_mvar / base, E)
+        # (12): written as (load - supply) == 0 so that its dual is d(cost)/d(load) directly
+        self.balance_p = self.p_load - self.shed - supply_p - arrive_p == 0
+        balance_q = self.q_load - q_fixed - supply_q - arrive_q - block(sp.diags(b_half)) @ v == 0
+        u_from = block(sp.diags(g.tau_from) @ Cf.T) @ v
+        u_to = block(sp.diags(g.tau_to) @ Ct.T) @ v
+        drop = u_to == u_from - 2 * block(sp.diags(r)) @ P - 2 * block(sp.diags(x)) @ Q + (
+            block(sp.diags(z2)) @ i_sq
+        )
+        # (16) is imposed on (b P, b Q, b^2 i_sq, tau v) with b = base_mva, i.e. with powers in
+        # MW/Mvar instead of per unit: the same set. In per unit i_sq ~ 1e-2 v leaves the cone's
+        # points by its boundary ray and stalls Clarabel's last iterations (ieee33: 312 of 480
+        # test hours short of full accuracy, none with the scaling).
+        soc = cp.SOC(
+            base**2 * i_sq + u_from,
+            cp.vstack([2 * base * P, 2 * base * Q, base**2 * i_sq - u_from]),
+            axis=0,
+        )
+        not_sub = np.tile(np.arange(n) != 0, E)
+        sub = ~not_sub
+        tile = lambda a: np.tile(a, E)  # noqa: E731
+        cons = [
+            self.balance_p,
+            balance_q,
+            drop,
+            soc,
+            v[sub] == g.v_sub_pu**2,
+            v[not_sub] >= g.v_min_pu**2,
+            v[not_sub] <= g.v_max_pu**2,
+            i_sq <= tile(g.i_max_pu**2),
+            self.pg >= tile(g.gen_p_min_mw / base),
+            self.pg <= tile(g.gen_p_max_mw / base),
+            self.qg >= tile(g.gen_q_min_mvar / base),
+            self.qg <= tile(g.gen_q_max_mvar / base),
+            self.res_frac >= 0,
+            self.res_frac <= 1,
+            self.p_grid >= 0,
+            self.p_grid <= g.p_grid_max_mw / base,
+            self.shed_frac >= 0,
+            self.shed_frac <= 1,
+        ]
+        s = base / COST_SCALE
+        cost = (
+            cp.sum_squares(cp.multiply(tile(np.sqrt(g.gen_a * base * s)), self.pg))
+            + tile(g.gen_b * s) @ self.pg
+            + tile(g.res_cost * s) @ self.pre
+            + s * (self.price @ self.p_grid)
+            + g.voll * s * cp.sum(self.shed)
+        )
+        self.problem = cp.Problem(cp.Minimize(cost), cons)
+        assert self.problem.is_dcp(dpp=True)
+        self.grid, self.E = grid, E
+
+
+class OPF:
+    """SOCP DistFlow OPF of one grid; ``solve`` clears one hour, ``solve_batch`` E at once."""
+
+    def __init__(self, grid: Grid) -> None:
+        self.grid = grid
+        self._blocks: dict[int, _Block] = {}
+
+    def _block(self, E: int) -> _Block:
+        if E not in self._blocks:
+            self._blocks[E] = _Block(self.grid, E)
+        return self._blocks[E]
+
+    def solve(
+        self,
+        p_load_mw: np.ndarray,
+        q_load_mvar: np.ndarray,
+        res_avail_mw: np.ndarray,
+        price: float,
+        grid_ci: float,
+    ) -> OPFResult:
+        """Clear one hour: loads per bus, available renewable output per unit, wholesale price
+        ($/MWh) and grid carbon intensity (t/MWh, carried through for the carbon flow)."""
+        return self.solve_batch(
+            np.asarray(p_load_mw, dtype=float)[None],
+            np.asarray(q_load_mvar, dtype=float)[None],
+            np.asarray(res_avail_mw, dtype=float)[None],
+            np.array([price], dtype=float),
+            np.array([grid_ci], dtype=float),
+        )[0]
+
+    def solve_batch(
+        self,
+        p_load_mw: np.ndarray,
+        q_load_mvar: np.ndarray,
+        res_avail_mw: np.ndarray,
+        price: np.ndarray,
+        grid_ci: np.ndarray,
+    ) -> list[OPFResult]:
+        """Clear E independent hours in one Clarabel call; arrays are [E, n_bus], [E, n_res]
+        and [E]. Never raises on a solver failure: the results carry the status."""
+        g = self.grid
+        p_load = np.asarray(p_load_mw, dtype=float)
+        q_load = np.asarray(q_load_mvar, dtype=float)
+        avail = np.asarray(res_avail_mw, dtype=float)
+        price = np.asarray(price, dtype=float).reshape(-1)
+        grid_ci = np.asarray(grid_ci, dtype=float).reshape(-1)
+        E = len(price)
+        if (
+            p_load.shape != (E, g.n_bus)
+            or q_load.shape != (E, g.n_bus)
+            or avail.shape != (E, g.n_res)
+            or grid_ci.shape != (E,)
+        ):
+            raise ValueError(
+                f"shapes p{p_load.shape} q{q_load.shape} res{avail.shape} price{price.shape} "
+                f"ci{grid_ci.shape} do not fit E={E}, n_bus={g.n_bus}, n_res={g.n_res}"
+            )
+        blk = self._block(E)
+        base = g.base_mva
+        blk.p_load.value = p_load.reshape(-1) / base
+        blk.q_load.value = q_load.reshape(-1) / base
+        blk.shed_max.value = np.maximum(p_load, 0).reshape(-1) / base
+        blk.res_avail.value = np.clip(avail, 0, None).reshape(-1) / base
+        blk.price.value = price
+        try:
+            blk.problem.solve(solver=cp.CLARABEL, **CLARABEL_OPTS)
+            status = str(blk.problem.status)
+        except (cp.SolverError, ValueError, ArithmeticError) as exc:
+            status = f"solver_error: {type(exc).__name__}: {exc}"
+        if status not in ("optimal", "optimal_inaccurate") or blk.P.value is None:
+            if not status.startswith("solver_error"):
+                status = f"solver_error: {status}"
+            return [
+                self._failed(status, p_load[e], q_load[e], price[e], grid_ci[e]) for e in range(E)
+            ]
+        stats = blk.problem.solver_stats
+        solve_time = float(stats.solve_time or 0.0) / E
+        return self._unpack(blk, status, p_load, q_load, price, grid_ci, solve_time)
+
+    def _unpack(
+        self,
+        blk: _Block,
+        status: str,
+        p_load: np.ndarray,
+        q_load: np.ndarray,
+        price: np.ndarray,
+        grid_ci: np.ndarray,
+        solve_time: float,
+    ) -> list[OPFResult]:
+        g, E, base = self.grid, blk.E, self.grid.base_mva
+
+        def val(var: cp.Expression) -> np.ndarray:
+            return np.asarray(var.value).reshape(E, -1)
+
+        v, P, Q, i_sq = val(blk.v), val(blk.P), val(blk.Q), val(blk.i_sq)
+        pg, qg, pre, shed = val(blk.pg), val(blk.qg), val(blk.pre), val(blk.shed)
+        p_grid, q_grid = val(blk.p_grid)[:, 0], val(blk.q_grid)[:, 0]
+        dlmp = np.asarray(blk.balance_p.dual_value).reshape(E, -1) * COST_SCALE / base
+        u_from = v[:, g.from_bus] * g.tau_from
+        gap = np.abs(i_sq * u_from - P**2 - Q**2).max(axis=1)
+        q_from = Q - v[:, g.from_bus] * g.b_pu / 2
+        p_inj = np.zeros((E, g.n_bus))
+        q_inj = np.tile(g.q_shunt_mvar, (E, 1)) - q_load
+        p_inj -= p_load - shed * base
+        np.add.at(p_inj, (slice(None), g.gen_bus), pg * base)
+        np.add.at(p_inj, (slice(None), g.res_bus), pre * base)
+        np.add.at(q_inj, (slice(None), g.gen_bus), qg * base)
+        pg_mw = pg * base
+        cost = (
+            (g.gen_a * pg_mw**2 + g.gen_b * pg_mw + g.gen_c).sum(axis=1)
+            + (g.res_cost * pre * base).sum(axis=1)
+            + price * p_grid * base
+            + g.voll * shed.sum(axis=1) * base
+        )
+        return [
+            OPFResult(
+                status=status,
+                cost=float(cost[e]),
+                dlmp=dlmp[e],
+                v_pu=np.sqrt(np.clip(v[e], 0, None)),
+                p_from_mw=P[e] * base,
+                q_from_mvar=q_from[e] * base,
+                i_sq=i_sq[e],
+                loss_mw=g.r_pu * i_sq[e] * base,
+                gen_p_mw=pg_mw[e],
+                gen_q_mvar=qg[e] * base,
+                res_p_mw=pre[e] * base,
+                p_grid_mw=float(p_grid[e] * base),
+                q_grid_mvar=float(q_grid[e] * base),
+                shed_mw=shed[e] * base,
+                p_inj_mw=p_inj[e],
+                q_inj_mvar=q_inj[e],
+                p_load_mw=p_load[e].copy(),
+                q_load_mvar=q_load[e].copy(),
+                price=float(price[e]),
+                grid_ci=float(grid_ci[e]),
+                gap=float(gap[e]),
+                solve_time_s=solve_time,
+            )
+            for e in range(E)
+        ]
+
+    def _failed(
+        self, status: str, p_load: np.ndarray, q_load: np.ndarray, price: float, grid_ci: float
+    ) -> OPFResult:
+        g = self.grid
+        nan = np.full
+        return OPFResult(
+            status=status,
+            cost=float("nan"),
+            dlmp=nan(g.n_bus, np.nan),
+            v_pu=nan(g.n_bus, np.nan),
+            p_from_mw=nan(g.n_line, np.nan),
+            q_from_mvar=nan(g.n_line, np.nan),
+            i_sq=nan(g.n_line, np.nan),
+            loss_mw=nan(g.n_line, np.nan),
+            gen_p_mw=nan(g.n_gen, np.nan),
+            gen_q_mvar=nan(g.n_gen, np.nan),
+            res_p_mw=nan(g.n_res, np.nan),
+            p_grid_mw=float("nan"),
+            q_grid_mvar=float("nan"),
+            shed_mw=nan(g.n_bus, np.nan),
+            p_inj_mw=nan(g.n_bus, np.nan),
+            q_inj_mvar=nan(g.n_bus, np.nan),
+            p_load_mw=p_load.copy(),
+            q_load_mvar=q_load.copy(),
+            price=float(price),
+            grid_ci=float(grid_ci),
+            gap=float("nan"),
+            solve_time_s=float("nan"),
+        )

@@ -1,0 +1,56 @@
+"""Deterministic synthetic operating hours for the grid tests (independent of the profile data
+set): a 0.5..1.1 daily load shape with seeded per-bus noise, renewable availability in
+[0, 1] x capacity, wholesale prices in 20..200 $/MWh and grid intensities in 0.3..0.7 t/MWh."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dso_service.grid import Grid
+
+
+@dataclass(frozen=True)
+class Hours:
+    """E operating hours: loads [E, n_bus], availability [E, n_res], price and intensity [E]."""
+
+    p_load_mw: np.ndarray
+    q_load_mvar: np.ndarray
+    res_avail_mw: np.ndarray
+    price: np.ndarray
+    grid_ci: np.ndarray
+
+    def args(self) -> tuple[np.ndarray, ...]:
+        return self.p_load_mw, self.q_load_mvar, self.res_avail_mw, self.price, self.grid_ci
+
+    def hour(self, e: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+        return (
+            self.p_load_mw[e],
+            self.q_load_mvar[e],
+            self.res_avail_mw[e],
+            float(self.price[e]),
+            float(self.grid_ci[e]),
+        )
+
+
+def sample_day(grid: Grid, seed: int) -> Hours:
+    """24 hours of one synthetic day."""
+    rng = np.random.default_rng(seed)
+    h = np.arange(24)
+    shape = 0.5 + 0.6 * (0.5 - 0.5 * np.cos(2 * np.pi * (h - 4) / 24))  # 0.5 at 4h, 1.1 at 16h
+    noise = np.clip(1 + 0.05 * rng.standard_normal((24, grid.n_bus)), 0.85, 1.15)
+    scale = shape[:, None] * noise
+    sun = np.clip(np.sin(np.pi * (h - 6) / 12), 0, None)
+    avail = np.empty((24, grid.n_res))
+    for k, kind in enumerate(grid.res_kind):
+        level = rng.uniform(0, 1, 24) if kind == "wind" else sun * rng.uniform(0.5, 1.0, 24)
+        avail[:, k] = np.clip(level, 0, 1) * grid.res_capacity_mw[k]
+    price = np.clip(20 + 180 * (shape - 0.5) / 0.6 + rng.normal(0, 15, 24), 20, 200)
+    grid_ci = rng.uniform(0.3, 0.7, 24)
+    return Hours(grid.p_load_mw * scale, grid.q_load_mvar * scale, avail, price, grid_ci)
+
+
+def stack(hours: list[Hours]) -> Hours:
+    """Concatenate hour sets along E."""
+    return Hours(*(np.concatenate([getattr(x, f) for x in hours]) for f in Hours.__annotations__))
