@@ -118,8 +118,9 @@ def write_router_files(
 ) -> RouterFiles:
     """Generate fresh credentials, the router config and one client config per process.
 
-    The router listens on ``tcp/<host>:<port>`` (a free port if ``port`` is None); clients
-    connect there, or to ``connect`` (e.g. ``tcp/HOST:PORT`` of a router on another machine).
+    The router listens on ``tcp/<host>:<port>`` (a free port if ``port`` is None; ``host``
+    ``0.0.0.0`` to serve other machines); clients connect there, or to ``connect`` (e.g.
+    ``tcp/HOST:PORT`` as seen from the clients' machine).
     Processes: ``dso``, ``recorder`` and every key of ``speakers`` (see ``deploy.acl``).
     """
     policy = acl.access_control(speakers, edges, run)
@@ -170,10 +171,12 @@ def run_router(
     speakers: Mapping[str, Sequence[str]] | None = None,
     run: str = keys.ANY_RUN,
     connect: str | None = None,
+    host: str = LOCALHOST,
 ) -> None:
-    """``lcdm router``: write the client configs under ``run_dir/zenoh`` and serve until killed."""
+    """``lcdm router``: write the client configs under ``run_dir/zenoh`` and serve until
+    SIGTERM/SIGINT. See ``write_router_files`` for ``port``, ``connect`` and ``host``."""
     files = write_router_files(
-        run_dir, speakers or acl.default_speakers(agent_ids), edges, run, port, connect
+        run_dir, speakers or acl.default_speakers(agent_ids), edges, run, port, connect, host
     )
     print(
         f"router listening on {files.listen}; client configs in {files.router_config.parent}",
@@ -194,7 +197,8 @@ def _wait_for_port(proc: subprocess.Popen, listen: str, timeout_s: float) -> Non
                 return
         except OSError:
             if time.monotonic() > deadline:
-                proc.terminate()
+                proc.kill()
+                proc.wait()
                 raise TimeoutError(
                     f"router not listening on {listen} after {timeout_s} s"
                 ) from None
@@ -209,6 +213,7 @@ def start_router_process(
     speakers: Mapping[str, Sequence[str]] | None = None,
     run: str = keys.ANY_RUN,
     connect: str | None = None,
+    host: str = LOCALHOST,
     timeout_s: float = 20.0,
 ) -> tuple[subprocess.Popen, str]:
     """Write the router files, spawn the router as its own OS process, wait until it listens.
@@ -217,7 +222,7 @@ def start_router_process(
     (SIGTERM: the router closes its session and exits 0).
     """
     files = write_router_files(
-        run_dir, speakers or acl.default_speakers(agent_ids), edges, run, port, connect
+        run_dir, speakers or acl.default_speakers(agent_ids), edges, run, port, connect, host
     )
     proc = subprocess.Popen(
         [sys.executable, "-m", "deploy.router", "--config", str(files.router_config)]

@@ -7,17 +7,20 @@ Run as ``python tests/bus_procs.py CONFIG``: opens a session with ``bus_schema.s
 - ``{"op": "watch", "key": K}``: liveliness subscriber, report tokens appearing/disappearing;
 - ``{"op": "token", "key": K}``: declare a liveliness token;
 - ``{"op": "alive", "key": K}``: query the liveliness tokens alive under K;
-- ``{"op": "pub", "key": K, "payload": S, "wait": T}``: wait up to T s for a matching
-  subscriber, then put S (reports whether a subscriber matched);
+- ``{"op": "pub", "key": K, "payload": S, "wait": T, "repeat": R, "count": N}``: wait up to
+  T s for a matching subscriber (reports whether one matched), then put S repeated R times
+  (default 1), N times (default 1; with N > 1 each put gets the suffix ``#<i>``);
 - ``{"op": "exit"}``: close the session and exit 0.
 
 Every command is acknowledged with ``{"event": "ack", ...}``; samples are reported as
-``{"event": "sample", "sub": K, "key": ..., "kind": ..., "payload": ...}``.
+``{"event": "sample", "sub": K, "key": ..., "kind": ..., "payload": ...}``; a payload
+longer than 256 bytes is reported as ``digest(payload)``.
 ``Client`` is the test side: it spawns one such process and collects its events.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -39,18 +42,19 @@ def emit(**event: Any) -> None:
         print(json.dumps(event), flush=True)
 
 
+def digest(payload: bytes) -> str:
+    """How a large payload is reported: its length and SHA-256."""
+    return f"{len(payload)}:sha256:{hashlib.sha256(payload).hexdigest()}"
+
+
 def _pump(sub: zenoh.Subscriber, key: str) -> None:
     """Report every sample of ``sub`` until its session closes."""
     try:
         while True:
             s = sub.recv()
-            emit(
-                event="sample",
-                sub=key,
-                key=str(s.key_expr),
-                kind=str(s.kind),
-                payload=s.payload.to_bytes().decode(errors="replace"),
-            )
+            data = s.payload.to_bytes()
+            text = data.decode(errors="replace") if len(data) <= 256 else digest(data)
+            emit(event="sample", sub=key, key=str(s.key_expr), kind=str(s.kind), payload=text)
     except Exception:  # the channel is closed when the session closes
         return
 
@@ -82,7 +86,9 @@ def serve(session: zenoh.Session, pumps: list[threading.Thread]) -> None:
             if key not in publishers:
                 publishers[key] = bus.declare_publisher(session, key)
             result["matched"] = bus.wait_for_subscriber(publishers[key], cmd.get("wait", 0.0))
-            publishers[key].put(cmd["payload"].encode())
+            data, count = cmd["payload"].encode() * cmd.get("repeat", 1), cmd.get("count", 1)
+            for i in range(count):
+                publishers[key].put(data + f"#{i}".encode() if count > 1 else data)
         else:
             raise ValueError(f"unknown op {op!r}")
         emit(event="ack", op=op, key=key, **result)
