@@ -5,17 +5,23 @@ Zenoh rules these helpers encode (measured on eclipse-zenoh 1.10):
 - open the session from the client config written by ``lcdm router`` (client mode, scouting
   off, the process's own credentials); never fork after a session is open (spawn instead);
 - close every session, or the interpreter hangs at exit: use ``Bus`` as a context manager, it
-  also turns SIGTERM into a clean close;
-- publish reliably with congestion control BLOCK (the default drops large messages);
-- a put right after a remote subscriber appears can be lost: ``wait_for_subscriber`` first.
+  also turns SIGTERM into a clean close (a main thread blocked in ``Subscriber.recv()`` is
+  interrupted); join any thread reading a subscriber after the close, since a daemon thread
+  still printing at interpreter shutdown aborts the process;
+- publish reliably with congestion control BLOCK (DROP, the default, lost a third of a burst
+  of 1 MiB messages on loopback);
+- a put right after a remote subscriber appears can be lost: ``wait_for_subscriber`` first;
+- if the router restarts, clients reconnect and re-declare on their own (about 2 s).
 """
 
 from __future__ import annotations
 
 import signal
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType, TracebackType
+from typing import Any
 
 import zenoh
 
@@ -36,7 +42,7 @@ class Bus:
     def __init__(self, config_path: Path) -> None:
         self.config_path = Path(config_path)
         self._session: zenoh.Session | None = None
-        self._previous: signal.Handlers | None | object = None
+        self._previous: Callable[[int, FrameType | None], Any] | int | None = None
 
     @property
     def session(self) -> zenoh.Session:
@@ -55,7 +61,7 @@ class Bus:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        signal.signal(signal.SIGTERM, self._previous)  # type: ignore[arg-type]
+        signal.signal(signal.SIGTERM, self._previous)
         session, self._session = self._session, None
         if session is not None:
             session.close()
@@ -77,8 +83,10 @@ def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
 def wait_for_subscriber(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     """Wait until some subscriber matches ``publisher``; False if none did within ``timeout_s``.
 
-    Matching is reported only for subscribers the router lets this process know about, so a
-    publisher on a key the process may not publish never matches.
+    Only subscribers the router tells this process about count (``deploy.acl`` tells it of the
+    subscriptions that may receive its own keys); a local subscriber counts too. True means
+    some subscriber is known, not that a given one is: one declared a moment ago can still
+    miss the next put.
     """
     deadline = time.monotonic() + timeout_s
     while not publisher.matching_status.matching:

@@ -110,7 +110,7 @@ def roles(
         ),
     }
     for proc, ids in speakers.items():
-        heard = sorted(set().union(*(adj[a] for a in ids)) - set(ids)) if ids else []
+        heard = sorted(set().union(*(adj[a] for a in ids)) - set(ids))
         out[proc] = Role(
             publishes=[
                 k(run, a) for a in ids for k in (keys.bid_key, keys.ready_key, keys.critic_key)
@@ -149,7 +149,8 @@ def _role_rules(name: str, role: Role, others: list[Role]) -> list[dict[str, Any
             for s in other.subscribes
             if any(_intersects(s, p) for p in role.publishes)
         ]
-        rules.append(_rule(f"{name}/matching", ["declare_subscriber"], "egress", matching))
+        if matching:
+            rules.append(_rule(f"{name}/matching", ["declare_subscriber"], "egress", matching))
     if role.tokens:
         rules.append(_rule(f"{name}/token", ["liveliness_token"], "ingress", role.tokens))
     if role.subscribes:
