@@ -44,7 +44,9 @@ CLARABEL_OPTS: dict[str, float | int] = {
 @dataclass(frozen=True)
 class OPFResult:
     """One cleared hour. Powers in MW / Mvar, prices in $/MWh, ``gap`` and ``i_sq`` in the
-    model's per unit. Arrays are NaN when ``status`` is not ``"optimal"``."""
+    model's per unit, ``solve_time_s`` Clarabel's own time for the call divided by the hours
+    it cleared. ``status`` is ``"optimal"``, ``"optimal_inaccurate"`` (Clarabel met only its
+    reduced tolerances; values are filled) or ``"solver_error: <why>"`` (values are NaN)."""
 
     status: str
     cost: float
@@ -229,6 +231,13 @@ class OPF:
                 f"shapes p{p_load.shape} q{q_load.shape} res{avail.shape} price{price.shape} "
                 f"ci{grid_ci.shape} do not fit E={E}, n_bus={g.n_bus}, n_res={g.n_res}"
             )
+        inputs = {"p_load_mw": p_load, "q_load_mvar": q_load, "res_avail_mw": avail}
+        bad = [k for k, a in {**inputs, "price": price}.items() if not np.isfinite(a).all()]
+        if bad:
+            status = f"solver_error: non-finite input {', '.join(bad)}"
+            return [
+                self._failed(status, p_load[e], q_load[e], price[e], grid_ci[e]) for e in range(E)
+            ]
         blk = self._block(E)
         base = g.base_mva
         blk.p_load.value = p_load.reshape(-1) / base
@@ -241,7 +250,7 @@ class OPF:
             status = str(blk.problem.status)
         except (cp.SolverError, ValueError, ArithmeticError) as exc:
             status = f"solver_error: {type(exc).__name__}: {exc}"
-        if status not in ("optimal", "optimal_inaccurate") or blk.P.value is None:
+        if status not in ("optimal", "optimal_inaccurate"):
             if not status.startswith("solver_error"):
                 status = f"solver_error: {status}"
             return [

@@ -5,10 +5,12 @@ set): a 0.5..1.1 daily load shape with seeded per-bus noise, renewable availabil
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 
-from dso_service.grid import Grid
+from dso_service.grid import Grid, GridName, load_grid
+from dso_service.opf import OPF
 
 
 @dataclass(frozen=True)
@@ -54,3 +56,9 @@ def sample_day(grid: Grid, seed: int) -> Hours:
 def stack(hours: list[Hours]) -> Hours:
     """Concatenate hour sets along E."""
     return Hours(*(np.concatenate([getattr(x, f) for x in hours]) for f in Hours.__annotations__))
+
+
+@cache
+def opf_for(name: GridName) -> OPF:
+    """One OPF per network for the whole test session (its problems are cached per E)."""
+    return OPF(load_grid(name))
