@@ -1,0 +1,94 @@
+"""OPF benchmark: wall time per cleared hour beside Clarabel's own solve time, same run.
+
+``python -m dso_service.bench [--repeats N] [--sizes 1 16] [--networks ieee33 ieee123]``
+
+Each repeat clears E fresh hours (nominal loads scaled 0.5..1.1 per bus, renewable availability
+0..1 of capacity, price 20..200 $/MWh; seeded) through ``OPF.solve_batch``. "whole" is the wall
+time of that call (parameter update, Clarabel, unpacking the results) divided by E; "clarabel"
+is the solver's own reported solve time for the same call divided by E. The first call per E
+builds and canonicalises the problem and is reported separately as "build".
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from dso_service.grid import GridName, load_grid
+from dso_service.opf import OPF
+
+
+@dataclass(frozen=True)
+class BenchRow:
+    network: str
+    E: int
+    build_s: float
+    whole_ms: float
+    clarabel_ms: float
+    n_optimal: int
+    n_solved: int
+
+    @property
+    def ratio(self) -> float:
+        return self.whole_ms / self.clarabel_ms
+
+
+def _hours(opf: OPF, E: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    g = opf.grid
+    scale = rng.uniform(0.5, 1.1, (E, g.n_bus))
+    avail = rng.uniform(0.0, 1.0, (E, g.n_res)) * g.res_capacity_mw
+    price = rng.uniform(20.0, 200.0, E)
+    ci = rng.uniform(0.3, 0.7, E)
+    return g.p_load_mw * scale, g.q_load_mvar * scale, avail, price, ci
+
+
+def bench(network: GridName, E: int, repeats: int, seed: int = 0) -> BenchRow:
+    """Median whole and Clarabel milliseconds per instance over ``repeats`` batches of E."""
+    rng = np.random.default_rng(seed)
+    opf = OPF(load_grid(network))
+    t0 = time.perf_counter()
+    opf.solve_batch(*_hours(opf, E, rng))
+    build = time.perf_counter() - t0
+    whole, own, n_opt = [], [], 0
+    for _ in range(repeats):
+        args = _hours(opf, E, rng)
+        t0 = time.perf_counter()
+        res = opf.solve_batch(*args)
+        whole.append((time.perf_counter() - t0) / E)
+        own.append(res[0].solve_time_s)  # Clarabel's time for the call, already divided by E
+        n_opt += sum(r.status == "optimal" for r in res)
+    return BenchRow(
+        network,
+        E,
+        build,
+        1e3 * float(np.median(whole)),
+        1e3 * float(np.median(own)),
+        n_opt,
+        repeats * E,
+    )
+
+
+def main(argv: list[str] | None = None) -> list[BenchRow]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--networks", nargs="+", default=["ieee33", "ieee123"])
+    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 16])
+    ap.add_argument("--repeats", type=int, default=20)
+    args = ap.parse_args(argv)
+    rows = [bench(n, E, args.repeats) for n in args.networks for E in args.sizes]
+    print(
+        f"{'network':<8} {'E':>3} {'build s':>8} {'whole ms/inst':>14} "
+        f"{'clarabel ms/inst':>17} {'ratio':>6} {'optimal':>9}"
+    )
+    for r in rows:
+        print(
+            f"{r.network:<8} {r.E:>3} {r.build_s:>8.3f} {r.whole_ms:>14.3f} "
+            f"{r.clarabel_ms:>17.3f} {r.ratio:>6.2f} {r.n_optimal:>4}/{r.n_solved:<4}"
+        )
+    return rows
+
+
+if __name__ == "__main__":
+    main()
