@@ -1,0 +1,522 @@
+"""CMACPO and its baselines behind one ``Learner`` (one code path, strategy by ``algo``).
+
+A learner holds n loads (n = 1 for the networked algorithms, all loads for the centralised
+ones) and runs the episode protocol of DESIGN section 4 through ``begin_episode`` / ``act`` /
+``settle`` / ``update``. What differs by algorithm:
+
+| algo         | loads | actor reward r_t             | critic input | cost constraint     | step |
+|--------------|-------|------------------------------|--------------|---------------------|------|
+| cmacpo       | own   | own r_i, consensus V (43)    | public       | own allowance (7)   | CPO  |
+| macpo        | own   | own r_i, local V             | public       | own allowance       | CPO  |
+| case2        | own   | own r_i, consensus V         | public       | none                | TRPO |
+| cpo          | all   | team reward (sum)            | public+all   | total allowance     | CPO  |
+| ppo-penalty  | all   | team reward - penalty        | public+all   | penalty in reward   | PPO  |
+| ppo-lag      | all   | team reward                  | public+all   | Lagrange multiplier | PPO  |
+| case1        | own   | -                            | -            | -                   | none |
+
+The reward critic V(s_pub) of a networked learner sees public inputs only and is TD(lambda)-
+trained on the learner's own reward; ``critic_vector`` is what consensus (53) averages, so every
+V_i tracks the value of the team-average reward (Zhang et al. 2018). With
+``actor_reward="team_estimate"`` a reward head r_hat(s_pub+) on the post-decision public
+observation of hour t (its forecast with its cleared results at every agent bus) is regressed on
+the own reward, shared with V, and the actor's TD error becomes r_hat + gamma V(s') - V(s)
+(their Algorithm 2). That is not the default: the public cleared demand cannot tell the
+adjustable from the transferable part of a bid, so r_hat misattributes the utility and, on the
+test harness, the actor does not improve within 100 episodes, while the own reward
+r_i with the consensus V (the paper's (43)) learns in tens.
+The cost critic is local (public + private input). The constraint value is
+c = mean episode emission - (1 - cost_margin) x allowance, undiscounted over the day, and cost
+advantages (cost_gamma = 1 by default, matching c) are centred but not scaled.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor, nn
+
+from load_agent import cpo
+from load_agent.critics import ValueNet, from_vector, to_vector
+from load_agent.gae import gae
+from load_agent.loads import LoadParams, LoadState, settle
+from load_agent.observation import (
+    PRIVATE_DIM,
+    Cleared,
+    ObsScales,
+    PublicInputs,
+    private_obs,
+    public_dim,
+    public_obs,
+)
+from load_agent.policy import HybridAction, HybridDist, HybridPolicy
+
+Algo = Literal["cmacpo", "macpo", "cpo", "ppo-penalty", "ppo-lag", "case1", "case2"]
+CENTRALISED: frozenset[str] = frozenset({"cpo", "ppo-penalty", "ppo-lag"})
+SHARES_CRITIC: frozenset[str] = frozenset({"cmacpo", "case2"})
+TRUST_REGION: frozenset[str] = frozenset({"cmacpo", "macpo", "case2", "cpo"})
+
+
+class LearnerConfig(BaseModel):
+    """Hyper-parameters of a learner (defaults from Table II where it gives them)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    algo: Algo
+    gamma: float = Field(0.95, gt=0, le=1, description="reward discount (Table II)")
+    gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda (Table II)")
+    cost_gamma: float = Field(1.0, gt=0, le=1, description="cost discount (1: undiscounted c)")
+    hidden: tuple[int, ...] = Field((128, 32), description="actor and critic hidden layers")
+    critic_lr: float = Field(5e-4, gt=0, description="Adam step of all critics (Table II)")
+    critic_epochs: int = Field(10, ge=1, description="full-batch critic steps per update")
+    huber_delta: float = Field(10.0, gt=0, description="Huber threshold on normalised targets")
+    value_norm_beta: float = Field(0.99, gt=0, lt=1, description="EMA factor of ValueNorm")
+    kl_delta: float = Field(0.02, gt=0, description="trust region (Table II says 0.2)")
+    cg_iters: int = Field(10, ge=1)
+    damping: float = Field(0.1, ge=0, description="added to the KL Hessian-vector product")
+    max_backtracks: int = Field(10, ge=0)
+    backtrack_ratio: float = Field(0.8, gt=0, lt=1)
+    ppo_clip: float = Field(0.2, gt=0)
+    ppo_epochs: int = Field(10, ge=1, description="full-batch PPO steps per update")
+    ppo_lr: float = Field(3e-4, gt=0)
+    ppo_target_kl: float = Field(0.02, gt=0, description="PPO stops once KL > 1.5 x this")
+    entropy_coef: float = Field(0.0, ge=0, description="PPO entropy bonus")
+    penalty_coef: float = Field(200.0, ge=0, description="ppo-penalty: $ per t over allowance")
+    lagrangian_lr: float = Field(0.05, gt=0, description="ppo-lag: multiplier step per t")
+    lagrangian_init: float = Field(0.0, ge=0)
+    actor_reward: Literal["local", "team_estimate"] = Field(
+        "local",
+        description="networked algos: the actor's TD error uses the own reward r_i (43) or the "
+        "consensus reward head r_hat(s_pub+) (Zhang et al. 2018, Algorithm 2)",
+    )
+    cost_margin: float = Field(
+        0.05, ge=0, lt=1, description="aim at (1 - margin) x allowance: room for cost noise"
+    )
+    obs_scales: ObsScales = ObsScales()
+    seed: int = 0
+
+
+@dataclass
+class _Hour:
+    """What one acted hour leaves in the episode buffer ([E, ...] arrays)."""
+
+    inp: PublicInputs
+    pub: np.ndarray
+    obs: np.ndarray
+    alpha: np.ndarray
+    o: np.ndarray
+    free: np.ndarray
+    p_a_mw: np.ndarray
+    demand_mw: np.ndarray
+    reward: np.ndarray | None = None
+    cost: np.ndarray | None = None
+    valid: np.ndarray | None = None
+    post: np.ndarray | None = None
+
+
+def _wmean(x: Tensor, w: Tensor) -> Tensor:
+    return (x * w).sum() / w.sum().clamp(min=1.0)
+
+
+def _flat(tensors: Sequence[Tensor]) -> Tensor:
+    return torch.cat([t.reshape(-1) for t in tensors])
+
+
+class Learner:
+    """One learner over ``loads``; see the module docstring for what ``cfg.algo`` changes."""
+
+    def __init__(
+        self,
+        cfg: LearnerConfig,
+        loads: Sequence[LoadParams],
+        n_agents_public: int,
+        n_res: int,
+        horizon: int = 24,
+    ) -> None:
+        self.cfg = cfg
+        self.loads = list(loads)
+        self.horizon = horizon
+        self.centralised = cfg.algo in CENTRALISED
+        if not self.centralised and len(self.loads) != 1:
+            raise ValueError(f"{cfg.algo} is a networked algorithm: one load per learner")
+        self.shares_critic = cfg.algo in SHARES_CRITIC
+        self.learns = cfg.algo != "case1"
+        self.uses_reward_head = (
+            self.learns and not self.centralised and cfg.actor_reward == "team_estimate"
+        )
+        self.constrained = cfg.algo != "case2"
+        self.allowance_t = float(sum(p.allowance_t for p in self.loads))
+        self.n_loads = len(self.loads)
+        self.d_pub = public_dim(n_agents_public, n_res)
+        d_obs = self.d_pub + self.n_loads * PRIVATE_DIM
+
+        ids = ",".join(p.agent_id for p in self.loads)
+        torch_seed, np_seed = np.random.SeedSequence(
+            [cfg.seed, zlib.crc32(ids.encode())]
+        ).generate_state(2)
+        gen = torch.Generator().manual_seed(int(torch_seed))
+        self.rng = np.random.default_rng(int(np_seed))
+        self.actor = HybridPolicy(d_obs, self.n_loads, cfg.hidden, gen)
+        critic_in = d_obs if self.centralised else self.d_pub
+        self.value = ValueNet(critic_in, cfg.hidden, cfg.value_norm_beta, gen)
+        self.reward_head = (
+            ValueNet(self.d_pub, cfg.hidden, cfg.value_norm_beta, gen)
+            if self.uses_reward_head
+            else None
+        )
+        self.cost_value = ValueNet(d_obs, cfg.hidden, cfg.value_norm_beta, gen)
+        critic_params = [p for m in self._critics() for p in m.parameters()]
+        self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.critic_lr)
+        self.actor_opt = (
+            torch.optim.Adam(self.actor.parameters(), lr=cfg.ppo_lr)
+            if cfg.algo in ("ppo-penalty", "ppo-lag")
+            else None
+        )
+        self.multiplier = cfg.lagrangian_init
+        self.episode = 0
+        self._state: LoadState | None = None
+        self._uc: np.ndarray | None = None
+        self._hours: list[_Hour] = []
+        self._train = False
+
+    # ----------------------------------------------------------------- episode protocol
+
+    def begin_episode(self, uc_mw: np.ndarray, train: bool) -> None:
+        """Start an episode of E days with own meter data ``uc_mw`` [E, T, n_loads] (MW)."""
+        uc = np.asarray(uc_mw, dtype=float)
+        if uc.ndim != 3 or uc.shape[1:] != (self.horizon, self.n_loads):
+            raise ValueError(f"uc_mw must be [E, {self.horizon}, {self.n_loads}], got {uc.shape}")
+        self._uc = uc
+        self._state = LoadState(self.loads, uc.shape[0], self.horizon)
+        self._hours = []
+        self._train = train
+
+    def act(self, inp: PublicInputs, deterministic: bool) -> np.ndarray:
+        """Demand (MW) of every load for the current hour, [E, n_loads]; the decision is stored."""
+        state = self._require_state()
+        if self._hours and self._hours[-1].reward is None:
+            raise RuntimeError("act() called again before the last hour was settled")
+        if state.t >= self.horizon:
+            raise RuntimeError("the episode's horizon is over: call update()")
+        if self.reward_head is not None and self._hours and self._hours[-1].post is None:
+            last = Cleared(inp.last_dlmp, inp.last_ci, inp.last_demand_mw)
+            self._hours[-1].post = self._post(self._hours[-1].inp, last)
+        pub = public_obs(inp, self.cfg.obs_scales)
+        obs = np.concatenate([pub, private_obs(state, self._uc[:, state.t])], axis=1)
+        forced_on, free = state.mask()
+        if self.learns:
+            with torch.no_grad():
+                dist = self.actor(torch.from_numpy(obs), torch.from_numpy(free))
+            alpha, o = dist.mode(forced_on) if deterministic else dist.sample(self.rng, forced_on)
+        else:
+            alpha, o = np.ones(free.shape), state.default_schedule()
+        uc_now = self._uc[:, state.t]
+        state.step(o)
+        p_a = alpha * np.array([p.p_a_max_mw for p in self.loads])
+        demand = uc_now + p_a + o * np.array([p.p_tr_mw for p in self.loads])
+        self._hours.append(_Hour(inp, pub, obs, alpha, o, free, p_a, demand))
+        return demand
+
+    def settle(
+        self,
+        dlmp: np.ndarray,
+        ci: np.ndarray,
+        valid: np.ndarray,
+        cleared: Cleared | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Settle the hour last acted: (reward $, cost t), each [E, n_loads].
+
+        ``dlmp``/``ci`` are at the own buses; ``valid`` is False where the DSO imputed the bid
+        (such samples stay out of the learning batch). ``cleared`` (the Signal's results of this
+        hour at every agent bus) feeds the reward head of ``actor_reward="team_estimate"``; there
+        it may be omitted except for the last hour of a training episode (no later ``act``
+        brings it); other learners ignore it."""
+        self._require_state()
+        if not self._hours or self._hours[-1].reward is not None:
+            raise RuntimeError("settle() without an unsettled act()")
+        hour = self._hours[-1]
+        reward, cost = settle(hour.demand_mw, hour.p_a_mw, dlmp, ci, self.loads)
+        hour.reward, hour.cost = reward, cost
+        hour.valid = np.broadcast_to(np.asarray(valid, dtype=bool), reward.shape).copy()
+        if cleared is not None and self.reward_head is not None:
+            hour.post = self._post(hour.inp, cleared)
+        self._state.add_emission(cost)
+        return reward, cost
+
+    def update(self) -> dict[str, float]:
+        """End of episode: train the critics and the actor (training episodes only) and return
+        diagnostics. NaN marks what this algorithm or episode does not compute."""
+        self._require_state()
+        if len(self._hours) != self.horizon or self._hours[-1].reward is None:
+            raise RuntimeError(f"update() before all {self.horizon} hours were acted and settled")
+        reward = np.stack([h.reward.sum(-1) for h in self._hours], axis=1)  # [E, T]
+        cost = np.stack([h.cost.sum(-1) for h in self._hours], axis=1)
+        diag = {
+            "episode_return": float(reward.sum(1).mean()),
+            "episode_cost": float(cost.sum(1).mean()),
+            "allowance": self.allowance_t,
+            "valid_fraction": float(np.mean([h.valid.all(-1).mean() for h in self._hours])),
+        }
+        for key in ("loss_v", "loss_r", "loss_c", "kl", "entropy", "cpo_case", "lam", "nu"):
+            diag[key] = math.nan
+        diag.update(accepted_fraction=math.nan, c=math.nan, multiplier=math.nan)
+        self.episode += 1
+        if self._train and self.learns:
+            diag.update(self._train_on_episode(reward, cost))
+        self._hours = []
+        self._state = None
+        return diag
+
+    # ----------------------------------------------------------------- consensus
+
+    def critic_vector(self) -> np.ndarray:
+        """The shared critic: V and r_hat with their normalisers, flat float32 (53)."""
+        return to_vector(self._shared())
+
+    def load_critic_vector(self, v: np.ndarray) -> None:
+        """Replace the shared critic by a (mixed) vector of ``critic_vector``'s layout."""
+        from_vector(self._shared(), v)
+
+    # ----------------------------------------------------------------- persistence
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume exactly at an episode boundary (all randomness is
+        ``self.rng``; torch's global generator is never used after construction)."""
+        state = {
+            "algo": self.cfg.algo,
+            "episode": self.episode,
+            "multiplier": self.multiplier,
+            "rng": self.rng.bit_generator.state,
+            "actor": self.actor.state_dict(),
+            "critics": [m.state_dict() for m in self._critics()],
+            "critic_opt": self.critic_opt.state_dict(),
+            "actor_opt": None if self.actor_opt is None else self.actor_opt.state_dict(),
+        }
+        return copy.deepcopy(state)
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        if d["algo"] != self.cfg.algo:
+            raise ValueError(f"state of a {d['algo']} learner, this one is {self.cfg.algo}")
+        d = copy.deepcopy(d)
+        self.episode = int(d["episode"])
+        self.multiplier = float(d["multiplier"])
+        self.rng.bit_generator.state = d["rng"]
+        self.actor.load_state_dict(d["actor"])
+        for module, sd in zip(self._critics(), d["critics"], strict=True):
+            module.load_state_dict(sd)
+        self.critic_opt.load_state_dict(d["critic_opt"])
+        if self.actor_opt is not None:
+            self.actor_opt.load_state_dict(d["actor_opt"])
+
+    # ----------------------------------------------------------------- internals
+
+    def _critics(self) -> list[nn.Module]:
+        heads = [] if self.reward_head is None else [self.reward_head]
+        return [self.value, *heads, self.cost_value]
+
+    def _shared(self) -> list[nn.Module]:
+        if not self.shares_critic:
+            raise RuntimeError(f"{self.cfg.algo} does not share its critic")
+        return [self.value] if self.reward_head is None else [self.value, self.reward_head]
+
+    def _require_state(self) -> LoadState:
+        if self._state is None:
+            raise RuntimeError("no episode in progress: call begin_episode()")
+        return self._state
+
+    def _post(self, inp: PublicInputs, cleared: Cleared) -> np.ndarray:
+        return public_obs(inp.with_cleared(cleared), self.cfg.obs_scales)
+
+    def _train_on_episode(self, reward: np.ndarray, cost: np.ndarray) -> dict[str, float]:
+        cfg = self.cfg
+        hours = self._hours
+        stack = lambda name: torch.from_numpy(  # noqa: E731
+            np.stack([getattr(h, name) for h in hours], axis=1)
+        )
+        obs, pub = stack("obs"), stack("pub")
+        action = HybridAction(stack("alpha").float(), stack("o"))
+        free = stack("free")
+        w = stack("valid").all(-1).float()  # [E, T]
+        n_days = obs.shape[0]
+        reward_t = torch.from_numpy(reward).float()
+        cost_t = torch.from_numpy(cost).float()
+        day_cost = cost_t.sum(1)
+        if cfg.algo == "ppo-penalty":
+            reward_t[:, -1] -= cfg.penalty_coef * (day_cost - self.allowance_t).clamp(min=0.0)
+        critic_in = obs if self.centralised else pub
+        post = None
+        if self.reward_head is not None:
+            if any(h.post is None for h in hours):
+                raise RuntimeError(
+                    f"{cfg.algo}: settle() of the last hour needs cleared= (the results at "
+                    "every agent bus) for the reward head"
+                )
+            post = stack("post")
+        values, cost_values, actor_reward = self._estimates(critic_in, obs, post, reward_t)
+        adv, ret = gae(actor_reward, values, cfg.gamma, cfg.gae_lambda)
+        if post is not None:
+            _, ret = gae(reward_t, values, cfg.gamma, cfg.gae_lambda)
+        adv_c, ret_c = gae(cost_t, cost_values, cfg.cost_gamma, cfg.gae_lambda)
+        adv = (adv - _wmean(adv, w)) / _wmean((adv - _wmean(adv, w)) ** 2, w).sqrt().clamp(1e-8)
+        adv_c = adv_c - _wmean(adv_c, w)
+        c = float(day_cost.mean()) - (1.0 - cfg.cost_margin) * self.allowance_t
+
+        with torch.no_grad():
+            old = self.actor(obs, free).detach()
+            old_logp = old.log_prob(action)
+        batch = _Batch(obs, free, action, old, old_logp, adv, adv_c, w, n_days)
+        step = self._cpo_step if cfg.algo in TRUST_REGION else self._ppo_steps
+        diag = step(batch, c)
+        diag["c"] = c
+        targets = [(self.value, critic_in, ret), (self.cost_value, obs, ret_c)]
+        if post is not None:
+            targets.append((self.reward_head, post, reward_t))
+        diag.update(self._fit_critics(targets, w))
+        return diag
+
+    @torch.no_grad()
+    def _estimates(
+        self, critic_in: Tensor, obs: Tensor, post: Tensor | None, reward: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """[E, T+1] values and cost values (0 after the last hour), and the actor's [E, T]
+        reward: r_hat(s_pub+) with a reward head, else the learner's own (team) reward."""
+        zeros = torch.zeros(obs.shape[0], 1)
+        values = torch.cat([self.value(critic_in), zeros], dim=1)
+        cost_values = torch.cat([self.cost_value(obs), zeros], dim=1)
+        actor_reward = reward if post is None else self.reward_head(post)
+        return values, cost_values, actor_reward
+
+    def _fit_critics(
+        self, targets: list[tuple[ValueNet, Tensor, Tensor]], w: Tensor
+    ) -> dict[str, float]:
+        """Normaliser updates, then full-batch Huber steps on every critic (one Adam)."""
+        cfg = self.cfg
+        for net, _, target in targets:
+            net.norm.update(target[w > 0])
+        for _ in range(cfg.critic_epochs):
+            losses = [net.loss(x, y, w, cfg.huber_delta) for net, x, y in targets]
+            self.critic_opt.zero_grad()
+            sum(losses).backward()
+            self.critic_opt.step()
+        names = ["loss_v", "loss_c", "loss_r"]
+        return {name: float(loss.detach()) for name, loss in zip(names, losses, strict=False)}
+
+    def _cpo_step(self, batch: _Batch, c: float) -> dict[str, float]:
+        """CPO (50)-(52) with the line search; unconstrained (case2) is the zero-cost-surrogate
+        special case, i.e. TRPO."""
+        cfg = self.cfg
+        params = list(self.actor.parameters())
+        cost_weight = 1.0 if self.constrained else 0.0
+        c_step = c if self.constrained else 0.0
+
+        def surrogates(dist: HybridDist) -> tuple[Tensor, Tensor, Tensor]:
+            ratio = torch.exp(dist.log_prob(batch.action) - batch.old_logp)
+            reward_sur = _wmean(ratio * batch.adv, batch.w)
+            cost_sur = (ratio * batch.adv_c * batch.w).sum() / batch.n_days * cost_weight
+            return reward_sur, cost_sur, _wmean(batch.old.kl(dist), batch.w)
+
+        dist = self.actor(batch.obs, batch.free)
+        reward0, cost0, kl0 = surrogates(dist)
+        g = _flat(torch.autograd.grad(reward0, params, retain_graph=True))
+        b = (
+            _flat(torch.autograd.grad(cost0, params, retain_graph=True))
+            if self.constrained
+            else torch.zeros_like(g)
+        )
+        kl_grad = _flat(torch.autograd.grad(kl0, params, create_graph=True))
+
+        def hvp(v: Tensor) -> Tensor:
+            hv = torch.autograd.grad(kl_grad @ v, params, retain_graph=True)
+            return _flat(hv).detach() + cfg.damping * v
+
+        step, info = cpo.solve_cpo_step(g, b, c_step, cfg.kl_delta, hvp, cfg.cg_iters)
+        theta0 = _flat([p.detach() for p in params]).clone()
+
+        @torch.no_grad()
+        def evaluate(candidate: Tensor) -> tuple[float, float, float]:
+            nn.utils.vector_to_parameters(theta0 + candidate, params)
+            r, cs, kl = surrogates(self.actor(batch.obs, batch.free))
+            return float(kl), float(r - reward0), float(cs - cost0)
+
+        result = cpo.line_search(
+            step,
+            evaluate,
+            info.optim_value,
+            c_step,
+            cfg.kl_delta,
+            info.case,
+            cfg.max_backtracks,
+            cfg.backtrack_ratio,
+        )
+        with torch.no_grad():
+            nn.utils.vector_to_parameters(theta0 + result.fraction * step, params)
+            entropy = _wmean(self.actor(batch.obs, batch.free).entropy(), batch.w)
+        return {
+            "kl": result.kl,
+            "entropy": float(entropy),
+            "cpo_case": float(int(info.case)),
+            "lam": info.lam,
+            "nu": info.nu,
+            "accepted_fraction": result.fraction,
+        }
+
+    def _ppo_steps(self, batch: _Batch, c: float) -> dict[str, float]:
+        """PPO-clip epochs; ppo-penalty carries the violation in its reward, ppo-lag mixes the
+        (standardised) cost advantage in with its projected multiplier."""
+        cfg = self.cfg
+        adv = batch.adv
+        if cfg.algo == "ppo-lag":
+            self.multiplier = max(0.0, self.multiplier + cfg.lagrangian_lr * c)
+            adv_c = batch.adv_c / _wmean(batch.adv_c**2, batch.w).sqrt().clamp(1e-8)
+            adv = (adv - self.multiplier * adv_c) / (1.0 + self.multiplier)
+        kl = torch.zeros(())
+        for _ in range(cfg.ppo_epochs):
+            dist = self.actor(batch.obs, batch.free)
+            ratio = torch.exp(dist.log_prob(batch.action) - batch.old_logp)
+            clipped = ratio.clamp(1.0 - cfg.ppo_clip, 1.0 + cfg.ppo_clip)
+            surrogate = _wmean(torch.minimum(ratio * adv, clipped * adv), batch.w)
+            entropy = _wmean(dist.entropy(), batch.w)
+            self.actor_opt.zero_grad()
+            (-surrogate - cfg.entropy_coef * entropy).backward()
+            self.actor_opt.step()
+            with torch.no_grad():
+                kl = _wmean(batch.old.kl(self.actor(batch.obs, batch.free)), batch.w)
+            if kl > 1.5 * cfg.ppo_target_kl:
+                break
+        diag = {"kl": float(kl), "entropy": float(entropy)}
+        if cfg.algo == "ppo-lag":
+            diag["multiplier"] = self.multiplier
+        return diag
+
+
+@dataclass(frozen=True)
+class _Batch:
+    """One episode's actor batch, flattened over [E, T] where it matters."""
+
+    obs: Tensor
+    free: Tensor
+    action: HybridAction
+    old: HybridDist
+    old_logp: Tensor
+    adv: Tensor
+    adv_c: Tensor
+    w: Tensor
+    n_days: int
+
+
+def make_learner(
+    cfg: LearnerConfig,
+    loads: Sequence[LoadParams],
+    n_agents_public: int,
+    n_res: int,
+    horizon: int = 24,
+) -> Learner:
+    """The learner of ``cfg.algo`` over ``loads`` (one load, or all for centralised algos)."""
+    return Learner(cfg, loads, n_agents_public, n_res, horizon)

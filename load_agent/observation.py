@@ -1,0 +1,113 @@
+"""Observations of a load agent: the public part (what the DSO publishes) and the private part.
+
+Public part s_pub for E parallel days (DESIGN section 5), fixed normalisation by ``ObsScales``::
+
+    [sin(2 pi h/24), cos(2 pi h/24), h/24,
+     price / price_scale, grid_ci / ci_scale, res_avail [R] / res_scale,
+     last_dlmp [A] / price_scale, last_ci [A] / ci_scale, last_demand [A] / demand_scale]
+
+Private part of one load (``PRIVATE_DIM`` features)::
+
+    [P_uc now / p_uc_mw, running, done, hours done / Delta, hours left / 24,
+     cumulative emission / allowance, remaining allowance / allowance]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from load_agent.loads import LoadState
+
+HOURS_PER_DAY = 24
+PRIVATE_DIM = 7
+
+
+class ObsScales(BaseModel):
+    """Fixed scales of the public observation (the same for every agent)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    price_usd_per_mwh: float = Field(100.0, gt=0)
+    ci_t_per_mwh: float = Field(1.0, gt=0)
+    res_mw: float = Field(1.0, gt=0)
+    demand_mw: float = Field(1.0, gt=0)
+
+
+@dataclass(frozen=True)
+class Cleared:
+    """Cleared results of one hour at all A agent buses, [E, A] each (what a Signal carries)."""
+
+    dlmp_usd_per_mwh: np.ndarray
+    ci_t_per_mwh: np.ndarray
+    demand_mw: np.ndarray
+
+
+@dataclass(frozen=True)
+class PublicInputs:
+    """Public inputs of one hour for E days: the forecast of this hour and the last cleared hour.
+
+    ``last_*`` are [E, A] (A = all agents of the Signal, zeros at t = 0)."""
+
+    hour_of_day: int
+    price_usd_per_mwh: np.ndarray
+    grid_ci_t_per_mwh: np.ndarray
+    res_avail_mw: np.ndarray
+    last_dlmp: np.ndarray
+    last_ci: np.ndarray
+    last_demand_mw: np.ndarray
+
+    def with_cleared(self, cleared: Cleared) -> PublicInputs:
+        """This hour's forecast with this hour's own cleared results: the post-decision inputs."""
+        return replace(
+            self,
+            last_dlmp=cleared.dlmp_usd_per_mwh,
+            last_ci=cleared.ci_t_per_mwh,
+            last_demand_mw=cleared.demand_mw,
+        )
+
+
+def public_dim(n_agents_public: int, n_res: int) -> int:
+    """Length of the public observation for A agent buses and R renewable units."""
+    return 3 + 2 + n_res + 3 * n_agents_public
+
+
+def public_obs(inp: PublicInputs, scales: ObsScales) -> np.ndarray:
+    """[E, d_pub] float32 public observation (layout in the module docstring)."""
+    price = np.asarray(inp.price_usd_per_mwh, dtype=float)
+    n_envs = price.shape[0]
+    phase = 2.0 * np.pi * inp.hour_of_day / HOURS_PER_DAY
+    clock = np.array([np.sin(phase), np.cos(phase), inp.hour_of_day / HOURS_PER_DAY])
+    parts = [
+        np.broadcast_to(clock, (n_envs, 3)),
+        price[:, None] / scales.price_usd_per_mwh,
+        np.asarray(inp.grid_ci_t_per_mwh, dtype=float)[:, None] / scales.ci_t_per_mwh,
+        np.asarray(inp.res_avail_mw, dtype=float).reshape(n_envs, -1) / scales.res_mw,
+        np.asarray(inp.last_dlmp, dtype=float) / scales.price_usd_per_mwh,
+        np.asarray(inp.last_ci, dtype=float) / scales.ci_t_per_mwh,
+        np.asarray(inp.last_demand_mw, dtype=float) / scales.demand_mw,
+    ]
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def private_obs(state: LoadState, uc_now_mw: np.ndarray) -> np.ndarray:
+    """[E, n_loads * PRIVATE_DIM] float32 private observation of the loads of ``state``."""
+    p_uc = np.array([p.p_uc_mw for p in state.params])
+    allowance = np.array([p.allowance_t for p in state.params])
+    used = state.cum_emission_t / allowance
+    running = state.running
+    feats = np.stack(
+        [
+            np.asarray(uc_now_mw, dtype=float) / p_uc,
+            running.astype(float),
+            (state.started & ~running).astype(float),
+            state.hours_done / state.delta,
+            np.full(used.shape, state.hours_left / HOURS_PER_DAY),
+            used,
+            1.0 - used,
+        ],
+        axis=-1,
+    )
+    return feats.reshape(feats.shape[0], -1).astype(np.float32)

@@ -1,0 +1,118 @@
+"""The hybrid actor: alpha ~ Beta (bounded, (1)) and a masked Bernoulli o ((2)-(4)) per load.
+
+MLP [128, 32], ReLU, orthogonal initialisation (Table II). For each of the n loads it controls the
+network outputs two Beta concentrations (softplus + 1, so the density is unimodal and finite on
+[0, 1]) and one Bernoulli logit. The feasibility mask of ``LoadState`` decides which o are free:
+a forced (on or off) o has probability 1, so it contributes zero log-probability, entropy and KL.
+The joint log-probability / entropy / KL of an action is the sum over its continuous parts and
+its free discrete parts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.distributions import Bernoulli, Beta, kl_divergence
+
+ALPHA_EPS = 1e-6
+"""alpha is clipped to [eps, 1 - eps] before the Beta log-density (a sample can round to 0 or 1)."""
+
+
+def mlp(
+    in_dim: int,
+    hidden: Sequence[int],
+    out_dim: int,
+    out_gain: float,
+    generator: torch.Generator,
+) -> nn.Sequential:
+    """ReLU MLP with orthogonal weights (gain sqrt 2 inside, ``out_gain`` last) and zero biases."""
+    layers: list[nn.Module] = []
+    sizes = [in_dim, *hidden, out_dim]
+    for k in range(len(sizes) - 1):
+        linear = nn.Linear(sizes[k], sizes[k + 1])
+        last = k == len(sizes) - 2
+        nn.init.orthogonal_(
+            linear.weight, gain=out_gain if last else np.sqrt(2.0), generator=generator
+        )
+        nn.init.zeros_(linear.bias)
+        layers.append(linear)
+        if not last:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+@dataclass(frozen=True)
+class HybridAction:
+    """Actions of n loads over N samples: alpha [N, n] in [0, 1], o [N, n] in {0, 1}."""
+
+    alpha: Tensor
+    o: Tensor
+
+
+class HybridDist:
+    """The joint action distribution of n loads for N samples under the mask ``free`` [N, n]."""
+
+    def __init__(self, conc1: Tensor, conc0: Tensor, logit: Tensor, free: Tensor) -> None:
+        self.beta = Beta(conc1, conc0)
+        self.bernoulli = Bernoulli(logits=logit)
+        self.free = free.to(conc1.dtype)
+
+    def log_prob(self, action: HybridAction) -> Tensor:
+        """[N] joint log-probability: Beta log-densities plus the free Bernoulli log-probs."""
+        alpha = action.alpha.clamp(ALPHA_EPS, 1.0 - ALPHA_EPS)
+        discrete = self.bernoulli.log_prob(action.o.to(alpha.dtype)) * self.free
+        return (self.beta.log_prob(alpha) + discrete).sum(-1)
+
+    def entropy(self) -> Tensor:
+        """[N] joint entropy (differential for alpha, Shannon for the free o)."""
+        return (self.beta.entropy() + self.bernoulli.entropy() * self.free).sum(-1)
+
+    def kl(self, other: HybridDist) -> Tensor:
+        """[N] KL(self || other) of the joint action (forced o contribute 0)."""
+        discrete = kl_divergence(self.bernoulli, other.bernoulli) * self.free
+        return (kl_divergence(self.beta, other.beta) + discrete).sum(-1)
+
+    def detach(self) -> HybridDist:
+        """A copy with no graph (the old policy of a trust-region or PPO update)."""
+        return HybridDist(
+            self.beta.concentration1.detach(),
+            self.beta.concentration0.detach(),
+            self.bernoulli.logits.detach(),
+            self.free,
+        )
+
+    def sample(self, rng: np.random.Generator, forced_on: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(alpha, o) numpy samples drawn with ``rng`` (so the learner owns all randomness)."""
+        c1 = self.beta.concentration1.detach().double().numpy()
+        c0 = self.beta.concentration0.detach().double().numpy()
+        alpha = rng.beta(c1, c0)
+        p_on = self.bernoulli.probs.detach().double().numpy()
+        o = np.where(self.free.numpy() > 0, rng.random(p_on.shape) < p_on, forced_on)
+        return alpha, o.astype(np.int64)
+
+    def mode(self, forced_on: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Deterministic (alpha, o): the Beta mean and the likelier free o."""
+        alpha = self.beta.mean.detach().double().numpy()
+        p_on = self.bernoulli.probs.detach().double().numpy()
+        o = np.where(self.free.numpy() > 0, p_on > 0.5, forced_on)
+        return alpha, o.astype(np.int64)
+
+
+class HybridPolicy(nn.Module):
+    """Actor pi(alpha, o | s) for n loads from one observation vector."""
+
+    def __init__(
+        self, obs_dim: int, n_loads: int, hidden: Sequence[int], generator: torch.Generator
+    ) -> None:
+        super().__init__()
+        self.n_loads = n_loads
+        self.net = mlp(obs_dim, hidden, 3 * n_loads, out_gain=0.01, generator=generator)
+
+    def forward(self, obs: Tensor, free: Tensor) -> HybridDist:
+        out = self.net(obs).view(*obs.shape[:-1], self.n_loads, 3)
+        conc = nn.functional.softplus(out[..., :2]) + 1.0
+        return HybridDist(conc[..., 0], conc[..., 1], out[..., 2], free)

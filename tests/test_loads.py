@@ -1,0 +1,131 @@
+"""Load models (1)-(7): settlement, the feasibility mask of (3)-(4), private observation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from harness import harness_loads
+from pydantic import ValidationError
+
+from load_agent.learners import LearnerConfig, make_learner
+from load_agent.loads import LoadParams, LoadState, settle, utility
+from load_agent.observation import PublicInputs, private_obs
+
+T = 24
+
+
+def _assert_one_contiguous_run(o: np.ndarray, delta: np.ndarray) -> None:
+    """o [E, T, n]: every (day, load) is on exactly delta hours, in one contiguous block."""
+    assert np.all(o.sum(axis=1) == delta)
+    starts = np.diff(np.concatenate([np.zeros_like(o[:, :1]), o], axis=1), axis=1) == 1
+    assert np.all(starts.sum(axis=1) == 1)
+
+
+def test_random_rollouts_run_exactly_delta_contiguous_hours() -> None:
+    loads = harness_loads()
+    delta = np.array([p.delta_h for p in loads])
+    rng = np.random.default_rng(0)
+    n_days = 1000
+    state = LoadState(loads, n_days, T)
+    p_on = rng.uniform(0.0, 1.0, (n_days, len(loads))) ** 3  # many days wait until forced
+    history = []
+    for _ in range(T):
+        forced_on, free = state.mask()
+        o = np.where(free, rng.random(free.shape) < p_on, forced_on).astype(int)
+        state.step(o)
+        history.append(o)
+    o = np.stack(history, axis=1)
+    _assert_one_contiguous_run(o, delta)
+    late = o[:, T - delta[0] :, 0].all(axis=1)
+    assert 0 < late.sum() < n_days  # the forced last-chance start really happens, not always
+
+
+def test_policy_rollouts_through_the_learner_respect_the_mask() -> None:
+    loads = harness_loads()
+    n_days = 1000
+    rng = np.random.default_rng(1)
+    for k, params in enumerate(loads):
+        learner = make_learner(LearnerConfig(algo="cmacpo", seed=k), [params], 5, 2)
+        learner.begin_episode(rng.uniform(0.1, 0.3, (n_days, T, 1)), train=False)
+        on = []
+        for t in range(T):
+            inp = PublicInputs(
+                t,
+                rng.uniform(30, 90, n_days),
+                rng.uniform(0.05, 0.2, n_days),
+                rng.uniform(0, 1, (n_days, 2)),
+                *(rng.uniform(0, 1, (n_days, 5)) for _ in range(3)),
+            )
+            learner.act(inp, deterministic=False)
+            on.append(learner._hours[-1].o)  # the decision the learner stored for this hour
+            learner.settle(np.full((n_days, 1), 50.0), np.full((n_days, 1), 0.1), np.ones(1, bool))
+        _assert_one_contiguous_run(np.stack(on, axis=1), np.array([params.delta_h]))
+
+
+def test_mask_rejects_an_infeasible_decision() -> None:
+    params = harness_loads()[0]
+    state = LoadState([params], 1, T)
+    state.step(np.array([[1]]))
+    with pytest.raises(ValueError, match="mask"):
+        state.step(np.array([[0]]))  # a started run must continue
+    state = LoadState([params], 1, T)
+    for _ in range(T - params.delta_h):
+        state.step(np.array([[0]]))
+    assert state.mask()[0].all()  # hours left == Delta: forced on
+    with pytest.raises(ValueError, match="mask"):
+        state.step(np.array([[0]]))
+
+
+def test_default_schedule_is_case_one_and_feasible() -> None:
+    loads = harness_loads()
+    state = LoadState(loads, 2, T)
+    history = []
+    for _ in range(T):
+        o = state.default_schedule()
+        state.step(o)
+        history.append(o)
+    o = np.stack(history, axis=1)
+    for k, p in enumerate(loads):
+        expected = np.zeros(T, int)
+        expected[p.default_start_h : p.default_start_h + p.delta_h] = 1
+        assert np.array_equal(o[0, :, k], expected)
+
+
+def test_settlement_by_hand() -> None:
+    p = LoadParams(
+        agent_id="12",
+        p_uc_mw=0.2,
+        p_a_max_mw=0.25,
+        util_a=-300.0,
+        util_b=200.0,
+        p_tr_mw=0.1,
+        delta_h=4,
+        default_start_h=18,
+        allowance_t=0.8,
+    )
+    p_a = 0.5 * 0.25
+    p_load = 0.2 + p_a + 0.1
+    assert utility(np.array(p_a), p) == pytest.approx(-300 * p_a**2 + 200 * p_a)
+    reward, cost = settle(np.array(p_load), np.array(p_a), np.array(60.0), np.array(0.12), p)
+    assert reward == pytest.approx(-300 * 0.015625 + 25.0 - 60.0 * 0.425)
+    assert cost == pytest.approx(0.12 * 0.425)
+
+
+def test_params_are_validated() -> None:
+    good = harness_loads()[0].model_dump()
+    with pytest.raises(ValidationError):
+        LoadParams(**{**good, "util_a": 10.0})  # utility must be concave
+    with pytest.raises(ValidationError):
+        LoadParams(**{**good, "unknown": 1})
+    with pytest.raises(ValidationError):
+        LoadParams(**{**good, "default_start_h": 22, "delta_h": 4})
+
+
+def test_private_observation() -> None:
+    p = harness_loads()[0]
+    state = LoadState([p], 1, T)
+    state.step(np.array([[1]]))
+    state.add_emission(np.array([[0.25 * p.allowance_t]]))
+    obs = private_obs(state, np.array([[2.0 * p.p_uc_mw]]))
+    expected = [2.0, 1.0, 0.0, 1 / p.delta_h, (T - 1) / T, 0.25, 0.75]
+    np.testing.assert_allclose(obs[0], expected, rtol=1e-6)
