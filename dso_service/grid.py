@@ -221,15 +221,14 @@ def _orient(n_bus: int, ends: np.ndarray) -> np.ndarray:
 @cache
 def load_grid(name: GridName) -> Grid:
     """The network ``name`` with its assets (cached; a Grid is immutable)."""
-    raw = _network(name)
-    assets = _assets(name)
-    bus_names_raw = [str(x) for x in raw.bus.name]
+    return build_grid(name, _network(name), _assets(name))
+
+
+def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
+    """A Grid from a radial pandapower net (buses named in ``bus.name``, one external grid,
+    loads and shunts summed per bus) and its assets."""
     net = _bare(raw, assets.line_max_i_ka)
-    index_of_old = {old: pos for pos, old in enumerate(net.bus.index)}
-    assert list(index_of_old) == list(range(len(net.bus)))
-    # bus names follow the re-indexing done in _bare (names travel with the rows)
-    bus_names = [str(x) for x in net.bus.name]
-    assert sorted(bus_names) == sorted(bus_names_raw)
+    bus_names = [str(x) for x in net.bus.name]  # names travel with the re-indexed rows
     if len(set(bus_names)) != len(bus_names):
         raise ValueError(f"{name}: bus names are not unique")
     index = {b: i for i, b in enumerate(bus_names)}

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import tomllib
+from importlib.resources import files
+
 import numpy as np
 import pandapower as pp
 import pandapower.networks as pn
 import pytest
 
-from dso_service.grid import load_grid
+from dso_service.grid import AssetFile, build_grid, load_grid
+from dso_service.opf import OPF
 
 AGENTS = {
     "ieee33": ["12", "17", "19", "22", "25"],
@@ -89,3 +93,53 @@ def test_to_pandapower_is_the_network_alone(name: str) -> None:
     assert g.to_pandapower() is not net  # a fresh copy each time
     pp.runpp(net, numba=False)
     np.testing.assert_allclose(net.res_bus.vm_pu, 1.0, atol=1e-9)  # unloaded, no charging
+
+
+def _tapped_feeder() -> pp.pandapowerNet:
+    """20 kV substation, a 20/10 kV transformer at tap +2 (2.5 % steps, hv side), a 10 kV
+    feeder of three lines with loads and a capacitor."""
+    net = pp.create_empty_network(sn_mva=10.0)
+    buses = [pp.create_bus(net, vn_kv=20.0, name="sub")]
+    buses += [pp.create_bus(net, vn_kv=10.0, name=f"n{k}") for k in range(1, 5)]
+    pp.create_ext_grid(net, buses[0], vm_pu=1.0)
+    pp.create_transformer_from_parameters(
+        net, buses[0], buses[1], sn_mva=10.0, vn_hv_kv=20.0, vn_lv_kv=10.0, vkr_percent=0.5,
+        vk_percent=6.0, pfe_kw=0.0, i0_percent=0.0, tap_side="hv", tap_neutral=0, tap_min=-5,
+        tap_max=5, tap_step_percent=2.5, tap_pos=2, tap_changer_type="Ratio",
+    )  # fmt: skip
+    for a, b in zip(buses[1:-1], buses[2:], strict=True):
+        pp.create_line_from_parameters(
+            net, a, b, length_km=2.0, r_ohm_per_km=0.3, x_ohm_per_km=0.35, c_nf_per_km=0.0,
+            max_i_ka=0.4,
+        )  # fmt: skip
+    for b, p in zip(buses[2:], [1.0, 0.8, 1.2], strict=True):
+        pp.create_load(net, b, p_mw=p, q_mvar=0.4 * p)
+    pp.create_shunt(net, buses[3], q_mvar=-0.3)
+    return net
+
+
+def test_fixed_tap_transformer_matches_ac_power_flow() -> None:
+    """A tapped transformer enters the OPF as a series branch with the squared voltage of its
+    tapped side scaled by 1/tap^2; the OPF's voltages then match runpp's."""
+    assets = AssetFile.model_validate(
+        {
+            **tomllib.loads((files("dso_service") / "assets" / "ieee33.toml").read_text()),
+            "network": "tapped",
+            "gen": [{"bus": "n4", "kind": "gas"}],
+            "res": [],
+        }
+    )
+    g = build_grid("tapped", _tapped_feeder(), assets)
+    (k,) = np.flatnonzero(g.from_bus == 0)  # the transformer (branches: lines, then trafos)
+    assert g.n_line == 4 and k == 3 and g.tau_from[k] == pytest.approx(1 / 1.05**2)
+    assert np.all(g.tau_to == 1) and np.all(g.tau_from[:3] == 1)
+    assert g.q_shunt_mvar[3] == pytest.approx(0.3)
+    r = OPF(g).solve(g.p_load_mw, g.q_load_mvar, np.zeros(0), 150.0, 0.5)
+    assert r.status == "optimal" and r.gap < 1e-6 and r.gen_p_mw[0] > 0.1
+    net = g.to_pandapower()
+    assert len(net.trafo) == 1 and net.trafo.tap_pos.iloc[0] == 2
+    for b in range(g.n_bus):
+        pp.create_sgen(net, b, p_mw=r.p_inj_mw[b], q_mvar=r.q_inj_mvar[b])
+    pp.runpp(net, numba=False, tolerance_mva=1e-10)
+    np.testing.assert_allclose(net.res_bus.vm_pu.to_numpy(), r.v_pu, atol=1e-5)
+    assert net.res_ext_grid.p_mw.iloc[0] == pytest.approx(r.p_grid_mw, abs=1e-5)
