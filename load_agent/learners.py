@@ -268,7 +268,7 @@ class Learner:
             diag[key] = math.nan
         diag.update(accepted_fraction=math.nan, c=math.nan, multiplier=math.nan)
         self.episode += 1
-        if self._train and self.learns:
+        if self._train and self.learns and diag["valid_fraction"] > 0:
             diag.update(self._train_on_episode(reward, cost))
         self._hours = []
         self._state = None
@@ -490,7 +490,7 @@ class Learner:
                 kl = _wmean(batch.old.kl(self.actor(batch.obs, batch.free)), batch.w)
             if kl > 1.5 * cfg.ppo_target_kl:
                 break
-        diag = {"kl": float(kl), "entropy": float(entropy)}
+        diag = {"kl": float(kl), "entropy": float(entropy.detach())}
         if cfg.algo == "ppo-lag":
             diag["multiplier"] = self.multiplier
         return diag

@@ -22,10 +22,12 @@ so the allowance binds.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
+import torch
 
 from load_agent.consensus import consensus_distance, mix, weights_row
 from load_agent.learners import Learner
@@ -40,6 +42,16 @@ K_CI = 0.0085
 AGENT_IDS = ("12", "17", "19", "22", "25")
 RING = tuple((AGENT_IDS[k], AGENT_IDS[(k + 1) % 5]) for k in range(5))
 TOTAL_ALLOWANCE_T = 4.25
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    """Autouse in the modules that import it: on this shared machine one intra-op thread is
+    several times faster than two contended ones."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def harness_loads() -> list[LoadParams]:

@@ -4,26 +4,23 @@ learning works (cmacpo improves within its allowance; without the constraint it 
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
 import torch
-from harness import N_RES, EpisodeLog, SyntheticGrid, harness_loads, run
+from harness import (  # noqa: F401 (one_thread: autouse fixture)
+    N_RES,
+    EpisodeLog,
+    SyntheticGrid,
+    harness_loads,
+    one_thread,
+    run,
+)
 
 from load_agent.learners import CENTRALISED, Learner, LearnerConfig, make_learner
 
 N_DAYS = 16
 ALLOWANCE = np.array([p.allowance_t for p in harness_loads()])
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    """The machine is shared: one intra-op thread is much faster than two contended ones."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def _groups(algo: str, seed: int = 0, **kw: object) -> list[tuple[Learner, list[int]]]:
@@ -103,7 +100,7 @@ def test_cmacpo_learns_within_the_allowance_and_the_unconstrained_case_exceeds_i
     t0 = time.perf_counter()
     grid = SyntheticGrid(harness_loads())
     cm = run(_groups("cmacpo"), grid, episodes=40, n_days=N_DAYS, seed=0)
-    free = run(_groups("case2"), grid, episodes=25, n_days=N_DAYS, seed=0)
+    free = run(_groups("case2"), grid, episodes=40, n_days=N_DAYS, seed=0)
     elapsed = time.perf_counter() - t0
 
     start, end = _team_return(cm[:3]), _team_return(cm[-10:])
@@ -119,3 +116,49 @@ def test_cmacpo_learns_within_the_allowance_and_the_unconstrained_case_exceeds_i
     assert np.all(cost_end <= ALLOWANCE)
     assert free_cost_end.sum() > 1.05 * ALLOWANCE.sum()
     assert elapsed < 60.0
+
+
+def test_team_estimate_reward_head_is_trained_and_shared() -> None:
+    local = _groups("cmacpo")
+    head = _groups("cmacpo", actor_reward="team_estimate")
+    assert head[0][0].critic_vector().size > local[0][0].critic_vector().size  # V + r_hat
+    logs = run(head, SyntheticGrid(harness_loads()), episodes=2, n_days=4, seed=0)
+    assert all(np.isfinite(d["loss_r"]) for d in logs[-1].diagnostics)
+    assert all(
+        np.isnan(d["loss_r"])
+        for d in run(local, SyntheticGrid(harness_loads()), 1, 4, 0)[0].diagnostics
+    )
+
+
+def _one_episode(learner: Learner, valid: bool, cleared_last: bool = True) -> dict[str, float]:
+    grid = SyntheticGrid(harness_loads())
+    days = grid.sample_days(np.random.default_rng(0), 3)
+    learner.begin_episode(days.uc_mw[:, :, :1], train=True)
+    last = None
+    for t in range(24):
+        inp = grid.inputs(days, t, last)
+        demand = np.zeros((3, 5))
+        demand[:, :1] = learner.act(inp, deterministic=False)
+        last = grid.clear(days, t, demand)
+        cleared = last if (cleared_last or t < 23) else None
+        learner.settle(
+            last.dlmp_usd_per_mwh[:, :1], last.ci_t_per_mwh[:, :1], np.full((3, 1), valid), cleared
+        )
+    return learner.update()
+
+
+def test_imputed_hours_stay_out_of_learning() -> None:
+    (learner, _), *_ = _groups("cmacpo")
+    before = learner.state_dict()
+    diag = _one_episode(learner, valid=False)
+    assert diag["valid_fraction"] == 0.0 and np.isnan(diag["loss_v"])
+    after = learner.state_dict()
+    for name in ("actor",):
+        assert all(torch.equal(after[name][k], before[name][k]) for k in after[name])
+    assert np.isfinite(_one_episode(learner, valid=True)["loss_v"])
+
+
+def test_reward_head_needs_the_last_cleared_hour() -> None:
+    (learner, _), *_ = _groups("cmacpo", actor_reward="team_estimate")
+    with pytest.raises(RuntimeError, match="cleared"):
+        _one_episode(learner, valid=True, cleared_last=False)

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from harness import harness_loads
+from harness import harness_loads, one_thread  # noqa: F401 (autouse fixture)
 from pydantic import ValidationError
 
 from load_agent.learners import LearnerConfig, make_learner
 from load_agent.loads import LoadParams, LoadState, settle, utility
-from load_agent.observation import PublicInputs, private_obs
+from load_agent.observation import ObsScales, PublicInputs, private_obs, public_dim, public_obs
 
 T = 24
 
@@ -129,3 +129,22 @@ def test_private_observation() -> None:
     obs = private_obs(state, np.array([[2.0 * p.p_uc_mw]]))
     expected = [2.0, 1.0, 0.0, 1 / p.delta_h, (T - 1) / T, 0.25, 0.75]
     np.testing.assert_allclose(obs[0], expected, rtol=1e-6)
+
+
+def test_public_observation_layout() -> None:
+    n_days, n_agents, n_res = 2, 5, 2
+    inp = PublicInputs(
+        hour_of_day=6,
+        price_usd_per_mwh=np.array([50.0, 100.0]),
+        grid_ci_t_per_mwh=np.array([0.5, 0.25]),
+        res_avail_mw=np.ones((n_days, n_res)),
+        last_dlmp=np.full((n_days, n_agents), 200.0),
+        last_ci=np.full((n_days, n_agents), 0.1),
+        last_demand_mw=np.full((n_days, n_agents), 0.3),
+    )
+    obs = public_obs(inp, ObsScales())
+    assert obs.shape == (n_days, public_dim(n_agents, n_res)) and obs.dtype == np.float32
+    np.testing.assert_allclose(obs[0, :3], [1.0, 0.0, 0.25], atol=1e-6)  # 06:00 on the clock
+    np.testing.assert_allclose(obs[:, 3], [0.5, 1.0])
+    np.testing.assert_allclose(obs[:, 4], [0.5, 0.25])
+    np.testing.assert_allclose(obs[0, 7:], [2.0] * 5 + [0.1] * 5 + [0.3] * 5, rtol=1e-6)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from harness import one_thread  # noqa: F401 (autouse fixture)
 from torch.distributions import Bernoulli, Beta, kl_divergence
 
 from load_agent.policy import HybridAction, HybridPolicy
