@@ -10,6 +10,7 @@ Everything private (rewards, costs, parameters) stays in this process and its ru
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import logging
@@ -43,6 +44,7 @@ from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_s
 from load_agent.config import AgentConfig
 from load_agent.consensus import consensus_distance, mix
 from load_agent.learners import make_learner
+from load_agent.observation import Cleared as ClearedHour
 from load_agent.observation import PublicInputs
 
 METRIC_FIELDS = [
@@ -64,6 +66,32 @@ METRIC_FIELDS = [
 ]
 
 CHECKPOINT = "checkpoint.pt"
+
+
+def state_digest(obj: object) -> str:
+    """SHA-256 over every tensor, array and scalar of a (nested) state dict, in key order.
+
+    Logged at save and after load, so a resumed process shows it holds exactly the saved state.
+    """
+    h = hashlib.sha256()
+
+    def walk(x: object) -> None:
+        if isinstance(x, dict):
+            for k in sorted(x, key=str):
+                h.update(str(k).encode())
+                walk(x[k])
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                walk(v)
+        elif isinstance(x, torch.Tensor):
+            h.update(x.detach().cpu().contiguous().numpy().tobytes())
+        elif isinstance(x, np.ndarray):
+            h.update(np.ascontiguousarray(x).tobytes())
+        else:
+            h.update(repr(x).encode())
+
+    walk(obj)
+    return h.hexdigest()
 
 
 def save_checkpoint(path: Path, learner_state: dict, episodes_done: int) -> None:
@@ -93,6 +121,12 @@ class AgentProcess:
         if (ckpt := load_checkpoint(self.checkpoint_path)) is not None:
             self.learner.load_state_dict(ckpt["learner"])
             self.episodes_done = int(ckpt["episodes_done"])
+            log_event(
+                self.logger,
+                "checkpoint loaded",
+                episodes_done=self.episodes_done,
+                digest=state_digest(self.learner.state_dict()),
+            )
         self.episode: EpisodeStart | None = None
         self.next_t = 0
         self.last_inputs: PublicInputs | None = None
@@ -100,7 +134,7 @@ class AgentProcess:
         self.costs: list[np.ndarray] = []
         self.imputed_hours = 0
         self.dso_gone_since: float | None = None
-        self.neighbours_live: set[str] = set()
+        self.pending: dict[tuple[int, int], Signal] = {}
 
     # --- episode steps ------------------------------------------------------------------
     def _begin(self, start: EpisodeStart) -> None:
@@ -121,7 +155,10 @@ class AgentProcess:
         assert cleared is not None
         valid = ~cleared.imputed[:, self.cols]
         reward, cost = self.learner.settle(
-            cleared.dlmp_usd_per_mwh[:, self.cols], cleared.ci_t_per_mwh[:, self.cols], valid
+            cleared.dlmp_usd_per_mwh[:, self.cols],
+            cleared.ci_t_per_mwh[:, self.cols],
+            valid,
+            ClearedHour(cleared.dlmp_usd_per_mwh, cleared.ci_t_per_mwh, cleared.demand_mw),
         )
         self.rewards.append(reward)
         self.costs.append(cost)
@@ -171,14 +208,18 @@ class AgentProcess:
             diag = self.learner.update()
             distance, heard = self._consensus(start.episode, session_pubs, critics)
             self.episodes_done = start.episode + 1
-            save_checkpoint(self.checkpoint_path, self.learner.state_dict(), self.episodes_done)
+            state = self.learner.state_dict()
+            save_checkpoint(self.checkpoint_path, state, self.episodes_done)
+            log_event(
+                self.logger,
+                "checkpoint saved",
+                episodes_done=self.episodes_done,
+                digest=state_digest(state),
+            )
             self._write_metrics(start.episode, ret, cost, diag, distance, heard)
         else:
             self._write_eval(start, ret, cost)
-        for agent_id in self.own:
-            session_pubs[agent_id]["ready"].put(
-                encode(Ready(run=self.cfg.run, episode=start.episode))
-            )
+        self._say_ready(start.episode, session_pubs)
         log_event(
             self.logger,
             "episode done",
@@ -279,7 +320,6 @@ class AgentProcess:
     # --- the loop ------------------------------------------------------------------------
     def run(self) -> int:
         cfg = self.cfg
-        prefix_alive_agents = alive_agent_key(cfg.run, "*")
         log_event(
             self.logger,
             "agent starting",
@@ -294,7 +334,6 @@ class AgentProcess:
             inbox.subscribe(episode_key(cfg.run))
             inbox.subscribe(signal_key(cfg.run))
             inbox.watch_liveliness(alive_dso_key(cfg.run))
-            inbox.watch_liveliness(prefix_alive_agents)
             critics = Inbox(session, self.logger)
             for neighbour in cfg.neighbours:
                 critics.subscribe(critic_key(cfg.run, neighbour))
@@ -334,26 +373,55 @@ class AgentProcess:
             if isinstance(msg, EpisodeStart):
                 self._begin(msg)
             elif isinstance(msg, Signal):
-                self._on_signal(msg, pubs, critics)
+                self.pending[(msg.episode, msg.t)] = msg
+            self._drain(pubs, critics)
 
-    def _on_signal(self, signal: Signal, pubs: dict[str, dict], critics: Inbox) -> None:
-        start = self.episode
-        if start is None or signal.episode != start.episode:
-            if signal.t == signal.horizon:  # an episode this process joined late: say Ready
-                for agent_id in self.own:
-                    pubs[agent_id]["ready"].put(
-                        encode(Ready(run=self.cfg.run, episode=signal.episode))
-                    )
-            return
-        if signal.t != self.next_t or signal.n_envs != start.n_envs:
+    def _drain(self, pubs: dict[str, dict], critics: Inbox) -> None:
+        """Step through buffered signals in hour order.
+
+        Signals and EpisodeStart come from different publishers, so a Signal may arrive
+        before its EpisodeStart; it waits here. An episode this process cannot follow (it
+        joined late, or an hour's signal was lost) is abandoned when its last signal arrives,
+        with a Ready so the DSO does not wait for it.
+        """
+        while (
+            self.episode is not None
+            and (key := (self.episode.episode, self.next_t)) in self.pending
+        ):
+            self._step(self.pending.pop(key), pubs, critics)
+        current = self.episode.episode if self.episode is not None else None
+        for (episode, t), signal in sorted(self.pending.items()):
+            if t != signal.horizon:
+                continue
+            if episode == current:
+                log_event(
+                    self.logger,
+                    "episode abandoned: a signal was lost",
+                    logging.WARNING,
+                    episode=episode,
+                    expected_t=self.next_t,
+                )
+                self.episode = None
+            self._say_ready(episode, pubs)
+            self.pending = {k: v for k, v in self.pending.items() if k[0] > episode}
+        if current is not None:
+            self.pending = {k: v for k, v in self.pending.items() if k[0] >= current}
+
+    def _say_ready(self, episode: int, pubs: dict[str, dict]) -> None:
+        for agent_id in self.own:
+            pubs[agent_id]["ready"].put(encode(Ready(run=self.cfg.run, episode=episode)))
+
+    def _step(self, signal: Signal, pubs: dict[str, dict], critics: Inbox) -> None:
+        assert self.episode is not None
+        if signal.n_envs != self.episode.n_envs:
             log_event(
                 self.logger,
-                "unexpected signal ignored",
+                "episode abandoned: signal E differs from EpisodeStart",
                 logging.WARNING,
                 episode=signal.episode,
                 t=signal.t,
-                expected_t=self.next_t,
             )
+            self.episode = None
             return
         self.next_t += 1
         if signal.cleared is not None:

@@ -1,0 +1,198 @@
+"""The whole deployment over a real router: real OS processes, real OPF, real training.
+
+One module-scoped training run (ieee33, cmacpo, 5 agent processes, E = 2, 3 episodes, with
+the recorder) followed by an evaluation serves the end-to-end and the privacy checks; the
+resume test runs its own short deployment and kills an agent between episodes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bus_schema import SchemaError, decode
+from bus_schema.jsonlog import read_log
+from deploy.recording import read_recording
+from deploy.scenario import load_scenario
+from dso_service.config import DSOConfig
+from load_agent.config import AgentConfig
+from load_agent.loads import LoadParams
+
+SCENARIO = load_scenario("ieee33")
+AGENTS = [f"agent-{a}" for a in SCENARIO.agent_ids]
+EPISODES, ENVS = 3, 2
+
+
+def _lcdm(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run_dir = tmp_path_factory.mktemp("e2e") / "run"
+    up = _lcdm(
+        "up", "--episodes", str(EPISODES), "--envs", str(ENVS), "--seed", "3",
+        "--run-dir", str(run_dir), "--record", str(run_dir / "bus.lcdmrec"), "--no-eval",
+    )  # fmt: skip
+    assert up.returncode == 0, up.stderr[-4000:]
+    ev = _lcdm("eval", "--run-dir", str(run_dir), "--split", "test")
+    assert ev.returncode == 0, ev.stderr[-4000:]
+    assert "total" in ev.stdout
+    return run_dir
+
+
+def test_every_process_exits_zero(trained: Path) -> None:
+    result = json.loads((trained / "train_result.json").read_text())
+    assert set(result["exit_codes"]) == {"dso", "recorder", *AGENTS}
+    for name, codes in result["exit_codes"].items():
+        assert codes == [0], f"{name} exited with {codes}"
+    assert all(n == 0 for n in result["restarts"].values())
+
+
+def test_deployment_json_names_every_process(trained: Path) -> None:
+    info = json.loads((trained / "deployment.json").read_text())
+    assert info["router"]["endpoint"].startswith("tcp/127.0.0.1:")
+    assert {p["name"] for p in info["processes"]} == {"dso", "recorder", *AGENTS}
+    assert all(isinstance(p["pid"], int) for p in info["processes"])
+    assert sorted(map(sorted, info["comm_edges"])) == sorted(map(sorted, SCENARIO.edges))
+    for process in ("dso", "recorder", *AGENTS):
+        path = trained / "zenoh" / f"{process}.json5"
+        assert path.stat().st_mode & 0o777 == 0o600
+
+
+def test_metrics_are_complete(trained: Path) -> None:
+    for process, agent_id in zip(AGENTS, SCENARIO.agent_ids, strict=True):
+        with (trained / "metrics" / f"{process}.csv").open() as f:
+            rows = list(csv.DictReader(f))
+        assert [int(r["episode"]) for r in rows] == list(range(EPISODES))
+        for r in rows:
+            assert r["agent"] == agent_id
+            for col in ("return", "cost", "allowance", "kl", "lam", "nu", "consensus_distance"):
+                assert r[col] != "" and r[col] != "nan" or col in ("lam", "nu"), (col, r)
+            assert float(r["cost"]) > 0
+            assert int(r["neighbours_heard"]) == 2  # the ring: every agent has two neighbours
+    assert (trained / "logs" / "dso.jsonl").exists()
+    for process in AGENTS:
+        assert (trained / "logs" / f"{process}.jsonl").exists()
+
+
+def test_eval_is_consistent_with_what_agents_settled(trained: Path) -> None:
+    summary = json.loads((trained / "eval.json").read_text())
+    assert len(summary["days"]) == 52
+    agents = summary["agents"]
+    assert set(agents) == set(SCENARIO.agent_ids)
+    total = sum(a["profit_usd_per_day"] for a in agents.values())
+    assert summary["total"]["profit_usd_per_day"] == pytest.approx(total, rel=1e-12)
+    # the agents' own logs (an independent channel) report the settled rewards per episode
+    for process, agent_id in zip(AGENTS, SCENARIO.agent_ids, strict=True):
+        done = [
+            e
+            for e in read_log(trained / "eval" / "logs" / f"{process}.jsonl")
+            if e["event"] == "episode done" and e["split"] == "eval"
+        ]
+        assert len(done) == 1
+        assert agents[agent_id]["profit_usd_per_day"] == pytest.approx(done[0]["mean_return"])
+        assert agents[agent_id]["emission_t_per_day"] == pytest.approx(done[0]["mean_cost_t"])
+        assert agents[agent_id]["violation_rate"] >= 0
+    net = summary["network"]
+    assert 0.9 < net["v_pu_min"] <= net["v_pu_max"] < 1.1
+    assert net["shed_mwh"] >= 0
+
+
+def test_dso_and_agents_get_only_their_own_private_files(trained: Path) -> None:
+    private = trained / "private"
+    dso = json.loads((private / "dso.json").read_text())
+    DSOConfig.model_validate(dso)
+    load_fields = set(LoadParams.model_fields) - {"agent_id"}
+    text = json.dumps(dso)
+    for field in (*load_fields, "uc_mw", "learner"):
+        assert f'"{field}"' not in text, f"the DSO's file holds agent field {field}"
+    for process, agent_id in zip(AGENTS, SCENARIO.agent_ids, strict=True):
+        cfg = AgentConfig.model_validate_json((private / f"{process}.json").read_text())
+        assert [p.agent_id for p in cfg.loads] == [agent_id]
+        raw = json.loads((private / f"{process}.json").read_text())
+        assert "network" not in raw and "gen" not in json.dumps(raw).lower().replace("agent", "")
+        assert (private / f"{process}.json").stat().st_mode & 0o777 == 0o600
+    # each process was started with its own file and nothing else
+    for entry in read_log(trained / "logs" / "dso.jsonl"):
+        assert "util_a" not in json.dumps(entry)
+
+
+def test_recording_holds_only_schema_messages(trained: Path) -> None:
+    rec = read_recording(trained / "bus.lcdmrec")
+    assert rec.bad_crc == 0
+    seen: dict[str, int] = {}
+    for record in rec.records:
+        if "/alive/" in record.key:
+            assert record.payload == b""
+            continue
+        try:
+            msg = decode(record.key, record.payload)
+        except SchemaError as err:  # pragma: no cover - the assertion message is the point
+            pytest.fail(f"recorded payload outside the schema: {err}")
+        seen[type(msg).__name__] = seen.get(type(msg).__name__, 0) + 1
+    assert set(seen) == {"EpisodeStart", "Signal", "Bid", "Ready", "Critic"}
+    assert seen["EpisodeStart"] == EPISODES
+    assert seen["Signal"] == EPISODES * 25
+    assert seen["Bid"] == EPISODES * 24 * len(AGENTS)
+    assert seen["Critic"] == EPISODES * len(AGENTS)
+
+
+def test_agent_killed_between_episodes_resumes_from_its_checkpoint(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    episodes = 4
+    up = subprocess.Popen(
+        [
+            sys.executable, "-m", "deploy.cli", "up", "--episodes", str(episodes),
+            "--envs", "1", "--run-dir", str(run_dir), "--no-eval",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    victim = "agent-17"
+    log = run_dir / "logs" / f"{victim}.jsonl"
+    try:
+        deadline = time.monotonic() + 300
+        saved = []
+        while time.monotonic() < deadline:
+            if log.exists():
+                saved = [e for e in read_log(log) if e["event"] == "checkpoint saved"]
+            if saved:
+                break
+            time.sleep(0.05)
+        assert saved, "the agent never saved a checkpoint"
+        info = json.loads((run_dir / "deployment.json").read_text())
+        pid = next(p["pid"] for p in info["processes"] if p["name"] == victim)
+        os.kill(pid, signal.SIGKILL)
+        _, err = up.communicate(timeout=600)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 0, err[-4000:]
+    entries = read_log(log)
+    loaded = [e for e in entries if e["event"] == "checkpoint loaded"]
+    assert loaded, "the restarted agent did not load its checkpoint"
+    saves_before = [
+        e for e in entries if e["event"] == "checkpoint saved" and e["time"] < loaded[0]["time"]
+    ]
+    assert loaded[0]["digest"] == saves_before[-1]["digest"]
+    assert loaded[0]["episodes_done"] == saves_before[-1]["episodes_done"]
+    result = json.loads((run_dir / "train_result.json").read_text())
+    assert result["restarts"][victim] == 1
+    with (run_dir / "metrics" / f"{victim}.csv").open() as f:
+        done = sorted({int(r["episode"]) for r in csv.DictReader(f)})
+    assert done[-1] == episodes - 1  # it went on learning after the restart
