@@ -32,7 +32,7 @@ def open_session(config_path: Path) -> zenoh.Session:
 
 
 class Bus:
-    """One process's bus session as a context manager; SIGTERM closes it and exits (code 143).
+    """One process's bus session as a context manager; SIGTERM closes it and exits 0.
 
     ``with Bus(path) as bus: ...`` opens ``bus.session``; leaving the block, an exception, or
     SIGTERM (raised as ``SystemExit`` in the main thread, so ``finally`` blocks still run)
@@ -67,8 +67,11 @@ class Bus:
             session.close()
 
 
-def _exit_on_sigterm(signum: int, _frame: FrameType | None) -> None:
-    raise SystemExit(128 + signum)
+def _exit_on_sigterm(_signum: int, _frame: FrameType | None) -> None:
+    # SIGTERM is how the launcher (or an operator) asks a process to stop: an orderly stop,
+    # so exit 0 once the session is closed. State is never lost to it: every process writes
+    # its checkpoints atomically at episode boundaries.
+    raise SystemExit(0)
 
 
 def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

@@ -7,7 +7,8 @@ recording is evidence, decoding is the reader's business) and watches the liveli
 under ``lcdm/<run>/alive/**`` (recorded as put/delete with an empty payload). Each sample is
 written as one record and flushed to the OS at once. A restarted recorder appends to its file
 (after cutting a torn tail). SIGTERM closes the session, writes what was received, fsyncs and
-exits with code 143 (the ``bus_schema.session.Bus`` convention); SIGINT likewise.
+exits 0 (the ``bus_schema.session.Bus`` convention: SIGTERM is an orderly stop); SIGINT
+likewise.
 The recorder declares no publisher: its role may not publish anything.
 """
 

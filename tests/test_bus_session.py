@@ -59,7 +59,7 @@ def test_large_critic_and_a_burst_of_large_bids_arrive_complete_and_in_order(zdi
 
 
 @pytest.mark.parametrize("ring", [None, 4], ids=["fifo", "ring"])
-def test_sigterm_while_blocked_in_recv_runs_finally_and_exits_143(
+def test_sigterm_while_blocked_in_recv_runs_finally_and_exits_0(
     zdir: Path, ring: int | None
 ) -> None:
     code = textwrap.dedent(f"""
@@ -78,7 +78,7 @@ def test_sigterm_while_blocked_in_recv_runs_finally_and_exits_143(
         time.sleep(0.2)
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
-        assert p.wait(10) == 128 + signal.SIGTERM
+        assert p.wait(10) == 0
         assert time.monotonic() - t0 < 5.0
         assert p.stdout.read().strip() == "finally"
     finally:

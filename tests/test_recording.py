@@ -255,7 +255,7 @@ def test_recorder_process_records_everything_and_closes_on_sigterm(tmp_path: Pat
         token.undeclare()
         _wait_for(lambda: has(4))
         recorder.send_signal(signal.SIGTERM)
-        assert recorder.wait(timeout=15) == 128 + signal.SIGTERM
+        assert recorder.wait(timeout=15) == 0
     finally:
         for s in sessions:
             s.close()

@@ -256,7 +256,7 @@ def test_sigterm_closes_the_session_and_exits(bus: Bus) -> None:
         pytest.fail("the new subscriber never received the DSO's signal")
     t0 = time.monotonic()
     c.proc.send_signal(signal.SIGTERM)
-    assert c.proc.wait(10) == 128 + signal.SIGTERM
+    assert c.proc.wait(10) == 0
     assert time.monotonic() - t0 < 5.0
 
 
