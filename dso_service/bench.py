@@ -58,7 +58,7 @@ def bench(network: GridName, E: int, repeats: int, seed: int = 0) -> BenchRow:
         t0 = time.perf_counter()
         res = opf.solve_batch(*args)
         whole.append((time.perf_counter() - t0) / E)
-        own.append(res[0].solve_time_s)  # Clarabel's time for the call, already divided by E
+        own.append(sum(r.solve_time_s for r in res) / E)  # each holds its share of the call
         n_opt += sum(r.status == "optimal" for r in res)
     return BenchRow(
         network,

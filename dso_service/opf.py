@@ -23,7 +23,7 @@ source has a positive marginal cost; ``OPFResult.gap`` reports max |I tau v - P^
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cvxpy as cp
 import numpy as np
@@ -256,8 +256,14 @@ class OPF:
             return [
                 self._failed(status, p_load[e], q_load[e], price[e], grid_ci[e]) for e in range(E)
             ]
-        stats = blk.problem.solver_stats
-        solve_time = float(stats.solve_time or 0.0) / E
+        solve_time = float(blk.problem.solver_stats.solve_time or 0.0) / E
+        if status == "optimal_inaccurate" and E > 1:
+            # One near-degenerate hour (e.g. a price equal to k_re) can stall the whole block
+            # just short of full accuracy; re-clear hour by hour, charging the block's time too.
+            singles = [
+                self.solve(p_load[e], q_load[e], avail[e], price[e], grid_ci[e]) for e in range(E)
+            ]
+            return [replace(r, solve_time_s=r.solve_time_s + solve_time) for r in singles]
         return self._unpack(blk, status, p_load, q_load, price, grid_ci, solve_time)
 
     def _unpack(
