@@ -3,12 +3,14 @@
 Run as ``python tests/bus_procs.py CONFIG``: opens a session with ``bus_schema.session.Bus``
 (exit code 3 and an ``open_failed`` event if it cannot connect), then executes commands:
 
-- ``{"op": "sub", "key": K, "ring": N|null}``: subscribe, report every sample received;
+- ``{"op": "sub", "key": K, "ring": N|null, "raw": bool}``: subscribe, report every sample
+  received (``raw``: the whole payload as hex);
 - ``{"op": "watch", "key": K}``: liveliness subscriber, report tokens appearing/disappearing;
 - ``{"op": "token", "key": K}``: declare a liveliness token;
 - ``{"op": "alive", "key": K}``: query the liveliness tokens alive under K;
 - ``{"op": "pub", "key": K, "payload": S, "wait": T, "repeat": R, "count": N}``: wait up to
-  T s for a matching subscriber (reports whether one matched), then put S repeated R times
+  T s for a matching subscriber (reports whether one matched), then put S (or the bytes of
+  ``"hex": H`` instead of ``"payload"``) repeated R times
   (default 1), N times (default 1; with N > 1 each put gets the suffix ``#<i>``);
 - ``{"op": "exit"}``: close the session and exit 0.
 
@@ -47,13 +49,16 @@ def digest(payload: bytes) -> str:
     return f"{len(payload)}:sha256:{hashlib.sha256(payload).hexdigest()}"
 
 
-def _pump(sub: zenoh.Subscriber, key: str) -> None:
-    """Report every sample of ``sub`` until its session closes."""
+def _pump(sub: zenoh.Subscriber, key: str, raw: bool = False) -> None:
+    """Report every sample of ``sub`` until its session closes (``raw``: as hex, in full)."""
     try:
         while True:
             s = sub.recv()
             data = s.payload.to_bytes()
-            text = data.decode(errors="replace") if len(data) <= 256 else digest(data)
+            if raw:
+                text = data.hex()
+            else:
+                text = data.decode(errors="replace") if len(data) <= 256 else digest(data)
             emit(event="sample", sub=key, key=str(s.key_expr), kind=str(s.kind), payload=text)
     except Exception:  # the channel is closed when the session closes
         return
@@ -76,7 +81,7 @@ def serve(session: zenoh.Session, pumps: list[threading.Thread]) -> None:
             else:
                 sub = bus.declare_liveliness_subscriber(session, key)
             entities.append(sub)
-            pumps.append(threading.Thread(target=_pump, args=(sub, key)))
+            pumps.append(threading.Thread(target=_pump, args=(sub, key, cmd.get("raw", False))))
             pumps[-1].start()
         elif op == "alive":
             result["alive"] = sorted(bus.live_tokens(session, key))
@@ -86,7 +91,8 @@ def serve(session: zenoh.Session, pumps: list[threading.Thread]) -> None:
             if key not in publishers:
                 publishers[key] = bus.declare_publisher(session, key)
             result["matched"] = bus.wait_for_subscriber(publishers[key], cmd.get("wait", 0.0))
-            data, count = cmd["payload"].encode() * cmd.get("repeat", 1), cmd.get("count", 1)
+            body = bytes.fromhex(cmd["hex"]) if "hex" in cmd else cmd["payload"].encode()
+            data, count = body * cmd.get("repeat", 1), cmd.get("count", 1)
             for i in range(count):
                 publishers[key].put(data + f"#{i}".encode() if count > 1 else data)
         else:
