@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from bus_procs import Client
 
 from bus_schema import Bid, Ready, Signal, decode, encode, keys
 from bus_schema.jsonlog import read_log
@@ -23,7 +24,6 @@ from deploy.acl import default_speakers
 from deploy.router import start_router_process
 from deploy.scenario import load_scenario
 from dso_service.config import DSOConfig
-from bus_procs import Client
 
 RUN = "tdso"
 SCN = load_scenario("ieee33")
