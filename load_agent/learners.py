@@ -184,6 +184,7 @@ class Learner:
         self._state: LoadState | None = None
         self._uc: np.ndarray | None = None
         self._hours: list[_Hour] = []
+        self._not_started = np.ones((0, self.n_loads))
         self._train = False
 
     # ----------------------------------------------------------------- episode protocol
@@ -195,6 +196,7 @@ class Learner:
             raise ValueError(f"uc_mw must be [E, {self.horizon}, {self.n_loads}], got {uc.shape}")
         self._uc = uc
         self._state = LoadState(self.loads, uc.shape[0], self.horizon)
+        self._not_started = np.ones((uc.shape[0], self.n_loads))
         self._hours = []
         self._train = train
 
@@ -214,7 +216,10 @@ class Learner:
         if self.learns:
             with torch.no_grad():
                 dist = self.actor(torch.from_numpy(obs), torch.from_numpy(free))
-            alpha, o = dist.mode(forced_on) if deterministic else dist.sample(self.rng, forced_on)
+            if deterministic:
+                alpha, o, self._not_started = dist.mode(forced_on, self._not_started)
+            else:
+                alpha, o = dist.sample(self.rng, forced_on)
         else:
             alpha, o = np.ones(free.shape), state.default_schedule()
         uc_now = self._uc[:, state.t]

@@ -94,12 +94,21 @@ class HybridDist:
         o = np.where(self.free.numpy() > 0, rng.random(p_on.shape) < p_on, forced_on)
         return alpha, o.astype(np.int64)
 
-    def mode(self, forced_on: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Deterministic (alpha, o): the Beta mean and the likelier free o."""
+    def mode(
+        self, forced_on: np.ndarray, not_started: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Deterministic (alpha, o, not_started'): the Beta mean, and the median start hour.
+
+        The free o of a day is a start-time hazard, so "the likelier o each hour" would wait
+        until the forced last-chance start even when the policy starts early on most days.
+        Instead the run starts in the hour where the probability of not having started yet,
+        ``not_started`` (1 at the day's start, carried by the caller), falls below 1/2."""
         alpha = self.beta.mean.detach().double().numpy()
         p_on = self.bernoulli.probs.detach().double().numpy()
-        o = np.where(self.free.numpy() > 0, p_on > 0.5, forced_on)
-        return alpha, o.astype(np.int64)
+        free = self.free.numpy() > 0
+        remaining = np.where(free, not_started * (1.0 - p_on), not_started)
+        o = np.where(free, remaining < 0.5, forced_on)
+        return alpha, o.astype(np.int64), remaining
 
 
 class HybridPolicy(nn.Module):

@@ -7,7 +7,7 @@ import torch
 from harness import one_thread  # noqa: F401 (autouse fixture)
 from torch.distributions import Bernoulli, Beta, kl_divergence
 
-from load_agent.policy import HybridAction, HybridPolicy
+from load_agent.policy import HybridAction, HybridDist, HybridPolicy
 
 
 def _policy(n_loads: int = 3, seed: int = 0) -> HybridPolicy:
@@ -77,9 +77,21 @@ def test_samples_follow_the_distribution_and_the_mask() -> None:
     assert np.all(o[:, 1] == 1)
     np.testing.assert_allclose(alpha.mean(0), dist.beta.mean[0].numpy(), atol=0.01)
     assert abs(o[:, 0].mean() - float(dist.bernoulli.probs[0, 0])) < 0.015
-    mode_alpha, mode_o = dist.mode(forced_on)
+    mode_alpha, mode_o, _ = dist.mode(forced_on, np.ones((20000, 2)))
     np.testing.assert_allclose(mode_alpha[0], dist.beta.mean[0].numpy(), rtol=1e-6)
     assert mode_o[0, 1] == 1
+
+
+def test_deterministic_start_is_the_median_start_hour() -> None:
+    """With a constant hazard p = 0.2 the start time's median is the 4th free hour
+    (0.8^3 = 0.51 > 1/2 > 0.8^4), not the forced last chance that "o = p > 1/2" would give."""
+    logit = torch.full((1, 1), float(np.log(0.2 / 0.8)))
+    dist = HybridDist(torch.ones(1, 1), torch.ones(1, 1), logit, torch.ones(1, 1, dtype=torch.bool))
+    not_started, starts = np.ones((1, 1)), []
+    for _ in range(6):
+        _, o, not_started = dist.mode(np.zeros((1, 1), bool), not_started)
+        starts.append(int(o[0, 0]))
+    assert starts[:4] == [0, 0, 0, 1]
 
 
 def test_orthogonal_initialisation() -> None:
