@@ -54,9 +54,10 @@ def test_ac_power_flow_reproduces_opf_voltages(name: GridName) -> None:
             if r.p_inj_mw[b] or r.q_inj_mvar[b]:
                 pp.create_sgen(net, b, p_mw=r.p_inj_mw[b], q_mvar=r.q_inj_mvar[b])
         pp.runpp(net, numba=False, tolerance_mva=1e-10)
-        np.testing.assert_allclose(net.res_bus.vm_pu.to_numpy(), r.v_pu, rtol=0, atol=1e-3)
-        assert net.res_ext_grid.p_mw.iloc[0] == pytest.approx(r.p_grid_mw, abs=1e-3)
-        assert net.res_ext_grid.q_mvar.iloc[0] == pytest.approx(r.q_grid_mvar, abs=1e-3)
+        # required 1e-3 pu; an exact relaxation of DistFlow is the AC solution (measured ~1e-9)
+        np.testing.assert_allclose(net.res_bus.vm_pu.to_numpy(), r.v_pu, rtol=0, atol=1e-6)
+        assert net.res_ext_grid.p_mw.iloc[0] == pytest.approx(r.p_grid_mw, abs=1e-5)
+        assert net.res_ext_grid.q_mvar.iloc[0] == pytest.approx(r.q_grid_mvar, abs=1e-5)
         assert net.res_line.pl_mw.sum() == pytest.approx(r.loss_mw.sum(), abs=1e-4)
 
 
