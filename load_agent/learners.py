@@ -21,9 +21,9 @@ V_i tracks the value of the team-average reward (Zhang et al. 2018). With
 observation of hour t (its forecast with its cleared results at every agent bus) is regressed on
 the own reward, shared with V, and the actor's TD error becomes r_hat + gamma V(s') - V(s)
 (their Algorithm 2). That is not the default: the public cleared demand cannot tell the
-adjustable from the transferable part of a bid, so r_hat misattributes the utility and, on the
-test harness, the actor does not improve within 100 episodes, while the own reward
-r_i with the consensus V (the paper's (43)) learns in tens.
+adjustable from the transferable part of a bid, so r_hat misattributes the utility: on the test
+harness the team return fell over 60 episodes with it (about 650 -> 550 $/day), while with the
+own reward r_i and the consensus V (the paper's (43)) it rises by half within 10.
 The cost critic is local (public + private input). The constraint value is
 c = mean episode emission - (1 - cost_margin) x allowance, undiscounted over the day, and cost
 advantages (cost_gamma = 1 by default, matching c) are centred but not scaled.

@@ -14,10 +14,10 @@ The harness calls the learners through exactly the API the agent process uses
 Loads (``harness_loads``): the ieee33 agents at buses 12, 17, 19, 22, 25 with Table I's
 Delta = [4, 3, 5, 3, 4] h and the paper's total allowance of 4.25 t/day split in proportion to
 size. p_uc 0.16-0.24 MW, p_a_max 0.18-0.26 MW, p_tr 0.10-0.18 MW, util_a -220..-340 $/MW^2h,
-util_b 170..230 $/MWh. With these, each agent's emission is about 0.60 of its allowance at
-alpha = 0, 0.95-1.0 under the initial random policy and 1.25-1.3 at alpha = 1, which is roughly
-where an unconstrained agent goes (the marginal utility stays above the price for most hours),
-so the allowance binds.
+util_b 170..230 $/MWh. With these (default starts, mean over 200 days) each agent's emission
+is 0.43-0.52 of its allowance at alpha = 0, 0.77-0.86 at alpha = 0.5 (about the initial random
+policy) and 1.14-1.22 at alpha = 1, which is roughly where an unconstrained agent goes (the
+marginal utility stays above the price for most hours), so the allowance binds.
 """
 
 from __future__ import annotations

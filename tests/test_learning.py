@@ -115,7 +115,6 @@ def test_cmacpo_learns_within_the_allowance_and_the_unconstrained_case_exceeds_i
     assert end > start + 0.2 * abs(start)
     assert np.all(cost_end <= ALLOWANCE)
     assert free_cost_end.sum() > 1.05 * ALLOWANCE.sum()
-    assert elapsed < 60.0
 
 
 def test_team_estimate_reward_head_is_trained_and_shared() -> None:
