@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 import torch
 from harness import (  # noqa: F401 (one_thread: autouse fixture)
+    AGENT_IDS,
     N_RES,
+    RING,
     EpisodeLog,
     SyntheticGrid,
     harness_loads,
@@ -17,6 +19,7 @@ from harness import (  # noqa: F401 (one_thread: autouse fixture)
     run,
 )
 
+from load_agent.consensus import consensus_distance, mix, weights_row
 from load_agent.learners import CENTRALISED, Learner, LearnerConfig, make_learner
 
 N_DAYS = 16
@@ -161,3 +164,30 @@ def test_reward_head_needs_the_last_cleared_hour() -> None:
     (learner, _), *_ = _groups("cmacpo", actor_reward="team_estimate")
     with pytest.raises(RuntimeError, match="cleared"):
         _one_episode(learner, valid=True, cleared_last=False)
+
+
+def test_critic_vector_round_trip_and_mixing_through_the_learner() -> None:
+    groups = _groups("cmacpo")
+    logs = run(groups, SyntheticGrid(harness_loads()), episodes=1, n_days=4, seed=0)
+    assert logs[0].consensus_distance > 0  # one round of (53) after local training
+    learner = groups[0][0]
+    v = learner.critic_vector()
+    assert v.dtype == np.float32
+    learner.load_critic_vector(v)
+    assert np.array_equal(learner.critic_vector(), v)
+    with pytest.raises(ValueError, match="shape"):
+        learner.load_critic_vector(v[:-1])
+    with pytest.raises(ValueError, match="finite"):
+        learner.load_critic_vector(np.full_like(v, np.nan))
+    with pytest.raises(RuntimeError, match="share"):
+        _groups("macpo")[0][0].critic_vector()
+    # repeated rounds of (53) through the learners' own vectors drive the spread to 0
+    learners = {aid: lr for (lr, _), aid in zip(groups, AGENT_IDS, strict=True)}
+    d0 = consensus_distance([lr.critic_vector() for lr in learners.values()])
+    for _ in range(40):
+        current = {aid: lr.critic_vector() for aid, lr in learners.items()}
+        for aid, lr in learners.items():
+            row = weights_row(aid, list(AGENT_IDS), RING)
+            received = {j: current[j] for j in row if j != aid}
+            lr.load_critic_vector(mix(aid, current[aid], received, row))
+    assert consensus_distance([lr.critic_vector() for lr in learners.values()]) < 1e-3 * d0
