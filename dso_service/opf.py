@@ -18,7 +18,9 @@ P, Q entering its series impedance at s, squared current I, squared voltages v):
 * (8) cost: sum a P_DG^2 + b P_DG + c + k_re P_re + price P_grid, plus VOLL * shed.
 
 The relaxation is exact when cost strictly increases with losses, which holds here since every
-source has a positive marginal cost; ``OPFResult.gap`` reports max |I tau v - P^2 - Q^2|.
+source has a positive marginal cost (so the wholesale price must be > 0: at a price <= 0 the
+relaxation may burn power in fictitious losses); ``OPFResult.gap`` reports
+max |I tau v - P^2 - Q^2| so that any inexact hour is visible.
 """
 
 from __future__ import annotations
@@ -107,7 +109,8 @@ class _Block:
         self.pg = cp.Variable(E * G, name="pg")
         self.qg = cp.Variable(E * G, name="qg")
         # renewable output and shedding as fractions of their parametric bounds, so a zero
-        # availability or load never turns a box into a degenerate one (an IPM loses accuracy)
+        # availability or load never makes a box degenerate (0 <= x <= 0), where an IPM loses
+        # accuracy (ieee123, real profiles: 4 of 72 batches short of full accuracy, 25 without)
         self.res_frac = cp.Variable(E * R, name="res_frac")
         self.pre = cp.multiply(self.res_avail, self.res_frac)
         self.p_grid = cp.Variable(E, name="p_grid")
