@@ -23,7 +23,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from deploy.metrics import progress_line
     from deploy.scenario import load_scenario
 
-    load_scenario(args.scenario)  # fail early, naming the field
+    n_agents = len(load_scenario(args.scenario).agents)  # fail early, naming the field
     run_dir = _run_dir(args)
     run_dir.mkdir(parents=True, exist_ok=True)
     spec_path = run_dir / "run.json"
@@ -54,7 +54,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         spec.episodes,
         spec.n_envs,
         record=args.record,
-        progress=lambda: progress_line(phase.metrics, spec.episodes),
+        progress=lambda: progress_line(phase.metrics, spec.episodes, n_agents),
     )
     atomic_write_text(run_dir / "train_result.json", result.model_dump_json(indent=1))
     if not result.ok:

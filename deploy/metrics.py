@@ -24,11 +24,13 @@ def read_metrics(metrics_dir: Path) -> dict[str, list[dict[str, str]]]:
     return dict(rows)
 
 
-def episode_totals(metrics_dir: Path) -> list[dict[str, float]]:
-    """Per episode completed by every agent: team return, emission, allowance, violation."""
+def episode_totals(metrics_dir: Path, n_agents: int | None = None) -> list[dict[str, float]]:
+    """Per episode completed by every agent (all ``n_agents``, or every agent with a metrics
+    file when not given): team return, emission, allowance, violation."""
     rows = read_metrics(metrics_dir)
     if not rows:
         return []
+    n_agents = n_agents or len(rows)
     by_episode: dict[int, list[dict[str, str]]] = defaultdict(list)
     for agent_rows in rows.values():
         for row in agent_rows:
@@ -36,7 +38,7 @@ def episode_totals(metrics_dir: Path) -> list[dict[str, float]]:
     totals = []
     for episode in sorted(by_episode):
         ep_rows = by_episode[episode]
-        if len({r["agent"] for r in ep_rows}) < len(rows):
+        if len({r["agent"] for r in ep_rows}) < n_agents:
             continue
         latest = {r["agent"]: r for r in ep_rows}.values()  # a restarted agent may repeat one
         ret = sum(float(r["return"]) for r in latest)
@@ -54,8 +56,9 @@ def episode_totals(metrics_dir: Path) -> list[dict[str, float]]:
     return totals
 
 
-def progress_line(metrics_dir: Path, episodes: int) -> str | None:
-    totals = episode_totals(metrics_dir)
+def progress_line(metrics_dir: Path, episodes: int, n_agents: int) -> str | None:
+    """The live line: the last episode every agent has finished."""
+    totals = episode_totals(metrics_dir, n_agents)
     if not totals:
         return None
     t = totals[-1]

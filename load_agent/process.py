@@ -16,10 +16,12 @@ import json
 import logging
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+import zenoh
 
 from bus_schema import (
     Bid,
@@ -66,6 +68,27 @@ METRIC_FIELDS = [
 ]
 
 CHECKPOINT = "checkpoint.pt"
+CRITIC_REPEAT_S = 1.0
+
+
+@dataclass
+class OutgoingCritic:
+    """This episode's critic, re-published every CRITIC_REPEAT_S until the consensus deadline.
+
+    A neighbour that missed one put (a lost sample, a late subscription) still hears it while
+    this process waits for the next episode; receivers keep one vector per sender and episode.
+    """
+
+    publisher: zenoh.Publisher
+    payload: bytes
+    until: float
+    last_put: float = -math.inf
+
+    def put_due(self) -> None:
+        now = time.monotonic()
+        if now < self.until and now - self.last_put >= CRITIC_REPEAT_S:
+            self.publisher.put(self.payload)
+            self.last_put = now
 
 
 def state_digest(obj: object) -> str:
@@ -135,12 +158,14 @@ class AgentProcess:
         self.imputed_hours = 0
         self.dso_gone_since: float | None = None
         self.pending: dict[tuple[int, int], Signal] = {}
+        self.outgoing_critic: OutgoingCritic | None = None
 
     # --- episode steps ------------------------------------------------------------------
     def _begin(self, start: EpisodeStart) -> None:
         uc = self.uc_mw[:, start.days, : start.horizon]  # [n_loads, E, T]
         self.learner.begin_episode(np.transpose(uc, (1, 2, 0)), train=start.split == "train")
         self.episode, self.next_t = start, 0
+        self.outgoing_critic = None  # a new episode: the last one's critic is of no use now
         self.rewards, self.costs, self.imputed_hours = [], [], 0
         log_event(
             self.logger,
@@ -238,11 +263,14 @@ class AgentProcess:
         own = self.learner.critic_vector()
         pub = pubs[own_id]["critic"]
         wait_for_subscriber(pub, self.cfg.consensus_deadline_s)
-        pub.put(encode(Critic(run=self.cfg.run, episode=episode, round=0, params=own)))
-        received: dict[str, np.ndarray] = {}
         deadline = time.monotonic() + self.cfg.consensus_deadline_s
+        self.outgoing_critic = OutgoingCritic(
+            pub, encode(Critic(run=self.cfg.run, episode=episode, round=0, params=own)), deadline
+        )
+        received: dict[str, np.ndarray] = {}
         while set(self.cfg.neighbours) - set(received) and time.monotonic() < deadline:
-            item = critics.next(max(0.0, deadline - time.monotonic()))
+            self.outgoing_critic.put_due()
+            item = critics.next(min(CRITIC_REPEAT_S, max(0.0, deadline - time.monotonic())))
             if isinstance(item, Received) and isinstance(item.message, Critic):
                 sender = agent_of(item.key)
                 if (
@@ -358,7 +386,9 @@ class AgentProcess:
     def _loop(self, inbox: Inbox, critics: Inbox, pubs: dict[str, dict]) -> int:
         dso_key = alive_dso_key(self.cfg.run)
         while True:
-            item = inbox.next(1.0)
+            if self.outgoing_critic is not None:
+                self.outgoing_critic.put_due()
+            item = inbox.next(CRITIC_REPEAT_S / 2)
             if isinstance(item, Liveliness):
                 if item.key == dso_key:
                     self.dso_gone_since = None if item.alive else time.monotonic()

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from bus_schema import SchemaError, decode
+from bus_schema import Critic, SchemaError, critic_key, decode
 from bus_schema.jsonlog import read_log
 from deploy.recording import read_recording
 from deploy.scenario import load_scenario
@@ -135,6 +135,7 @@ def test_recording_holds_only_schema_messages(trained: Path) -> None:
     rec = read_recording(trained / "bus.lcdmrec")
     assert rec.bad_crc == 0
     seen: dict[str, int] = {}
+    critics: set[tuple[str, int]] = set()
     for record in rec.records:
         if "/alive/" in record.key:
             assert record.payload == b""
@@ -144,11 +145,16 @@ def test_recording_holds_only_schema_messages(trained: Path) -> None:
         except SchemaError as err:  # pragma: no cover - the assertion message is the point
             pytest.fail(f"recorded payload outside the schema: {err}")
         seen[type(msg).__name__] = seen.get(type(msg).__name__, 0) + 1
+        if isinstance(msg, Critic):
+            critics.add((record.key, msg.episode))
     assert set(seen) == {"EpisodeStart", "Signal", "Bid", "Ready", "Critic"}
     assert seen["EpisodeStart"] == EPISODES
     assert seen["Signal"] == EPISODES * 25
     assert seen["Bid"] == EPISODES * 24 * len(AGENTS)
-    assert seen["Critic"] == EPISODES * len(AGENTS)
+    # every agent's critic of every episode (re-sent while neighbours may still wait)
+    assert critics == {
+        (critic_key(rec.header.run, a), e) for a in SCENARIO.agent_ids for e in range(EPISODES)
+    }
 
 
 def test_agent_killed_between_episodes_resumes_from_its_checkpoint(tmp_path: Path) -> None:
@@ -196,3 +202,39 @@ def test_agent_killed_between_episodes_resumes_from_its_checkpoint(tmp_path: Pat
     with (run_dir / "metrics" / f"{victim}.csv").open() as f:
         done = sorted({int(r["episode"]) for r in csv.DictReader(f)})
     assert done[-1] == episodes - 1  # it went on learning after the restart
+
+
+def test_sigterm_to_lcdm_up_stops_every_process_it_started(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    up = subprocess.Popen(
+        [
+            sys.executable, "-m", "deploy.cli", "up", "--episodes", "1000", "--envs", "1",
+            "--run-dir", str(run_dir), "--no-eval",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while not (run_dir / "deployment.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        info = json.loads((run_dir / "deployment.json").read_text())
+        pids = [info["router"]["pid"], *(p["pid"] for p in info["processes"])]
+        up.send_signal(signal.SIGTERM)
+        up.wait(60)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 1  # stopped before its episodes were done
+    for pid in pids:
+        assert not Path(f"/proc/{pid}").exists() or _is_zombie(pid), f"pid {pid} still runs"
+    result = json.loads((run_dir / "train_result.json").read_text())
+    assert all(codes[-1] == 0 for codes in result["exit_codes"].values()), result
+
+
+def _is_zombie(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except OSError:
+        return True

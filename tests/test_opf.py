@@ -227,3 +227,11 @@ def test_failure_is_a_status_not_an_exception() -> None:
     assert ok.status == "optimal"  # the OPF is still usable afterwards
     with pytest.raises(ValueError, match="shapes"):
         opf_for("ieee33").solve(g.p_load_mw[:-1], g.q_load_mvar, g.res_capacity_mw, 50.0, 0.4)
+
+
+def test_gap_exposes_an_inexact_relaxation_at_a_free_grid() -> None:
+    """At a wholesale price of 0 losses cost nothing, the relaxation may dissipate power in
+    fictitious losses, and the reported gap shows it (the exactness above is not vacuous)."""
+    g = load_grid("ieee33")
+    r = opf_for("ieee33").solve(*uniform_hour(g, 0.5, 0.0, 0.0).hour(0))
+    assert r.status == "optimal" and r.gap > 1e-3
