@@ -28,12 +28,9 @@ class BenchRow:
     build_s: float
     whole_ms: float
     clarabel_ms: float
+    ratio: float  # median over repeats of whole / clarabel (paired, robust to load drift)
     n_optimal: int
     n_solved: int
-
-    @property
-    def ratio(self) -> float:
-        return self.whole_ms / self.clarabel_ms
 
 
 def _hours(opf: OPF, E: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
@@ -66,6 +63,7 @@ def bench(network: GridName, E: int, repeats: int, seed: int = 0) -> BenchRow:
         build,
         1e3 * float(np.median(whole)),
         1e3 * float(np.median(own)),
+        float(np.median(np.array(whole) / np.array(own))),
         n_opt,
         repeats * E,
     )
