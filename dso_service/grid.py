@@ -156,8 +156,7 @@ class Grid:
 
 def _network(name: GridName) -> pp.pandapowerNet:
     if name == "ieee33":
-        net = pn.case33bw()
-        net.line = net.line[net.line.in_service]
+        net = pn.case33bw()  # its five tie lines are out of service; _bare drops them
         net.bus["name"] = [str(i) for i in net.bus.index]
         return net
     path = resources.files("dso_service") / "networks" / f"{name}.json"
@@ -267,14 +266,20 @@ def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
     if len(br) != n_l + len(net.trafo):
         raise ValueError(f"{name}: unexpected branch elements {probe._pd2ppc_lookups['branch']}")
 
-    def per_bus(table: str, col: str) -> np.ndarray:
+    def per_bus(table: str, col: str, factor: str) -> np.ndarray:
+        """Sum of ``col`` x ``factor`` (load scaling, shunt step) per bus, in-service rows."""
         out = np.zeros(n_bus)
         if table in raw and len(raw[table]):
             df = raw[table][raw[table].in_service]
             pos = [index[str(raw.bus.name.at[b])] for b in df.bus]
-            np.add.at(out, pos, df[col].to_numpy() * df.get("scaling", 1.0))
+            np.add.at(out, pos, df[col].to_numpy() * df[factor].to_numpy())
         return out
 
+    if "shunt" in raw and np.any(raw.shunt.p_mw[raw.shunt.in_service] != 0):
+        raise ValueError(f"{name}: shunt conductance (p_mw) is not modelled")
+    unknown = {u.bus for u in (*assets.gen, *assets.res)} - set(index)
+    if unknown:
+        raise ValueError(f"{name}: asset buses {sorted(unknown)} are not in the network")
     gens = [(index[u.bus], u.kind, assets.gen_kind[u.kind]) for u in assets.gen]
     res = [(index[u.bus], u.kind, assets.res_kind[u.kind], u.capacity_mw) for u in assets.res]
     if any(c is None for *_, c in res):
@@ -295,9 +300,9 @@ def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
         tau_from=_readonly(tau_from),
         tau_to=_readonly(tau_to),
         i_max_pu=_readonly(i_max_pu),
-        p_load_mw=_readonly(per_bus("load", "p_mw")),
-        q_load_mvar=_readonly(per_bus("load", "q_mvar")),
-        q_shunt_mvar=_readonly(-per_bus("shunt", "q_mvar")),
+        p_load_mw=_readonly(per_bus("load", "p_mw", "scaling")),
+        q_load_mvar=_readonly(per_bus("load", "q_mvar", "scaling")),
+        q_shunt_mvar=_readonly(-per_bus("shunt", "q_mvar", "step")),
         gen_bus=_readonly(arr([g[0] for g in gens], dtype=int)),
         gen_kind=[g[1] for g in gens],
         gen_a=_readonly(arr([g[2].a for g in gens])),

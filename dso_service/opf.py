@@ -336,24 +336,27 @@ class OPF:
         self, status: str, p_load: np.ndarray, q_load: np.ndarray, price: float, grid_ci: float
     ) -> OPFResult:
         g = self.grid
-        nan = np.full
+
+        def nan(k: int) -> np.ndarray:
+            return np.full(k, np.nan)
+
         return OPFResult(
             status=status,
             cost=float("nan"),
-            dlmp=nan(g.n_bus, np.nan),
-            v_pu=nan(g.n_bus, np.nan),
-            p_from_mw=nan(g.n_line, np.nan),
-            q_from_mvar=nan(g.n_line, np.nan),
-            i_sq=nan(g.n_line, np.nan),
-            loss_mw=nan(g.n_line, np.nan),
-            gen_p_mw=nan(g.n_gen, np.nan),
-            gen_q_mvar=nan(g.n_gen, np.nan),
-            res_p_mw=nan(g.n_res, np.nan),
+            dlmp=nan(g.n_bus),
+            v_pu=nan(g.n_bus),
+            p_from_mw=nan(g.n_line),
+            q_from_mvar=nan(g.n_line),
+            i_sq=nan(g.n_line),
+            loss_mw=nan(g.n_line),
+            gen_p_mw=nan(g.n_gen),
+            gen_q_mvar=nan(g.n_gen),
+            res_p_mw=nan(g.n_res),
             p_grid_mw=float("nan"),
             q_grid_mvar=float("nan"),
-            shed_mw=nan(g.n_bus, np.nan),
-            p_inj_mw=nan(g.n_bus, np.nan),
-            q_inj_mvar=nan(g.n_bus, np.nan),
+            shed_mw=nan(g.n_bus),
+            p_inj_mw=nan(g.n_bus),
+            q_inj_mvar=nan(g.n_bus),
             p_load_mw=p_load.copy(),
             q_load_mvar=q_load.copy(),
             price=float(price),
