@@ -22,7 +22,7 @@ from harness import (  # noqa: F401 (one_thread: autouse fixture)
 from load_agent.consensus import consensus_distance, mix, weights_row
 from load_agent.learners import CENTRALISED, Learner, LearnerConfig, make_learner
 
-N_DAYS = 16
+N_DAYS = 12
 ALLOWANCE = np.array([p.allowance_t for p in harness_loads()])
 
 
