@@ -313,10 +313,11 @@ def run_phase(
         if stop_requested:
             log(f"stopping on signal {stop_requested[0]}")
     finally:
+        # the clock first, so no episode runs on without its agents; the router last
+        sup["dso"].stop()
         for name, s in sup.items():
             if name != "dso":
                 s.stop()
-        sup["dso"].stop()
         router.send_signal(signal.SIGTERM)
         try:
             router.wait(20.0)

@@ -29,6 +29,9 @@ class DSOConfig(BaseModel):
         gt=0.0, le=1.0, default=0.95, description="power factor of agent demand (Q = P tan phi)"
     )
     start_deadline_s: float = Field(gt=0, default=120.0, description="wait for agents at start")
+    rejoin_deadline_s: float = Field(
+        gt=0, default=15.0, description="wait for a missing agent at each episode start"
+    )
     bid_deadline_s: float = Field(gt=0, default=10.0, description="wait for bids of one hour")
     ready_deadline_s: float = Field(
         gt=0, default=300.0, description="wait for Ready after an episode"

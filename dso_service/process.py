@@ -93,6 +93,7 @@ class DSOService:
         if self.state.bid_book is not None:
             self.book.load_state(self.state.bid_book)
         self.live: set[str] = set()
+        self.announced = False
         self.prefix = run_prefix(cfg.run)
 
     # --- bus plumbing -------------------------------------------------------------------
@@ -106,8 +107,13 @@ class DSOService:
             return None
         return item
 
-    def _wait_for_agents(self, inbox: Inbox) -> None:
-        deadline = time.monotonic() + self.cfg.start_deadline_s
+    def _wait_for_agents(self, inbox: Inbox, timeout_s: float) -> None:
+        """Wait until every agent is live (its token is up), at most ``timeout_s``; say who is
+        live the first time and whenever someone was missing."""
+        if self.announced and set(self.cfg.agent_ids) <= self.live:
+            return
+        self.announced = True
+        deadline = time.monotonic() + timeout_s
         while set(self.cfg.agent_ids) - self.live and time.monotonic() < deadline:
             self._handle(inbox.next(min(0.5, max(0.0, deadline - time.monotonic()))))
         missing = sorted(set(self.cfg.agent_ids) - self.live)
@@ -147,9 +153,15 @@ class DSOService:
                 self.book.offer(agent_id, bid.demand_mw)
 
     def _wait_ready(self, inbox: Inbox, episode: int) -> set[str]:
+        """Ready from every agent live when the episode's last signal went out.
+
+        An agent that (re)joins after that never saw the episode end and is not waited for;
+        one whose token disappears is dropped at once.
+        """
+        expected = set(self.live)
         ready: set[str] = set()
         deadline = time.monotonic() + self.cfg.ready_deadline_s
-        while self.live - ready:
+        while (expected & self.live) - ready:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 log_event(
@@ -157,7 +169,7 @@ class DSOService:
                     "ready deadline passed",
                     logging.WARNING,
                     episode=episode,
-                    missing=sorted(self.live - ready),
+                    missing=sorted((expected & self.live) - ready),
                 )
                 break
             item = self._handle(inbox.next(remaining))
@@ -193,11 +205,13 @@ class DSOService:
             pub_signal = declare_publisher(session, signal_key(cfg.run))
             token = declare_token(session, alive_dso_key(cfg.run))
             try:
-                self._wait_for_agents(inbox)
+                self._wait_for_agents(inbox, cfg.start_deadline_s)
                 for pub in (pub_episode, pub_signal):
                     wait_for_subscriber(pub, cfg.start_deadline_s)
                 with cfg.results_file.open("a", encoding="utf-8") as results:
                     while self.state.episode < cfg.episodes:
+                        # a crashed agent being restarted joins at the next episode start
+                        self._wait_for_agents(inbox, cfg.rejoin_deadline_s)
                         self._run_episode(inbox, pub_episode, pub_signal, results)
                         self.state.episode += 1
                         self.state.rng = self.rng.bit_generator.state
