@@ -14,8 +14,10 @@ import logging
 import math
 import time
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
+import zenoh
 from pydantic import BaseModel
 
 from bus_schema import (
@@ -228,7 +230,13 @@ class DSOService:
         )
         return 0
 
-    def _run_episode(self, inbox: Inbox, pub_episode, pub_signal, results) -> None:  # noqa: ANN001
+    def _run_episode(
+        self,
+        inbox: Inbox,
+        pub_episode: zenoh.Publisher,
+        pub_signal: zenoh.Publisher,
+        results: TextIO,
+    ) -> None:
         cfg = self.cfg
         episode = self.state.episode
         days = episode_days(cfg, episode, self.rng)

@@ -1,4 +1,5 @@
-"""``run_router`` (what ``lcdm router`` calls) as its own OS process: files, port, clean stop."""
+"""``lcdm router`` as its own OS process: client configs for every process, the given port,
+a client that connects, a clean stop on SIGTERM."""
 
 from __future__ import annotations
 
@@ -14,7 +15,6 @@ from bus_procs import Client
 from deploy import router
 
 AGENTS = ["12", "17", "19", "22", "25"]
-EDGES = [("12", "17"), ("17", "19"), ("19", "22"), ("22", "25"), ("25", "12")]
 
 
 def _wait_listening(port: int, p: subprocess.Popen, timeout_s: float = 20.0) -> float:
@@ -29,15 +29,14 @@ def _wait_listening(port: int, p: subprocess.Popen, timeout_s: float = 20.0) -> 
     raise TimeoutError(f"nothing listening on {port}")
 
 
-def test_run_router_writes_configs_serves_the_given_port_and_stops_on_sigterm(
+def test_lcdm_router_writes_configs_serves_the_given_port_and_stops_on_sigterm(
     tmp_path: Path,
 ) -> None:
     port = router.free_port()
-    code = (
-        "from pathlib import Path; from deploy.router import run_router; "
-        f"run_router({AGENTS!r}, {EDGES!r}, {port}, Path({str(tmp_path)!r}), run='r1')"
+    argv = ["router", "--scenario", "ieee33", "--port", str(port), "--run-dir", str(tmp_path)]
+    p = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", *argv], stderr=subprocess.PIPE, text=True
     )
-    p = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
     try:
         _wait_listening(port, p)
         zdir = tmp_path / "zenoh"

@@ -12,6 +12,7 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +46,7 @@ def _signal(client: Client, t: int, timeout_s: float = 60.0) -> tuple[Signal, fl
 
 
 @pytest.fixture
-def router(tmp_path: Path):  # noqa: ANN201
+def router(tmp_path: Path) -> Iterator[Path]:
     proc, _ = start_router_process(
         SCN.agent_ids, SCN.edges, tmp_path, speakers=default_speakers(SCN.agent_ids), run=RUN
     )
