@@ -2,30 +2,27 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
-from pathlib import Path
 
+from bus_schema.process_main import process_main
 from dso_service.config import DSOConfig
-from dso_service.process import DSOService
+
+
+def _run(cfg: DSOConfig) -> int:
+    from dso_service.process import DSOService
+
+    return DSOService(cfg).run()
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    return process_main(
+        argv,
         prog="python -m dso_service",
         description="The DSO process: clears every hour with the OPF and publishes DLMP and "
         "carbon intensity to the agents over the Zenoh bus.",
+        config_type=DSOConfig,
+        run=_run,
     )
-    parser.add_argument(
-        "--config", type=Path, required=True, help="the DSO's private config (JSON)"
-    )
-    args = parser.parse_args(argv)
-    try:
-        cfg = DSOConfig.model_validate_json(args.config.read_text())
-    except (OSError, ValueError) as err:
-        print(f"error: --config {args.config}: {err}", file=sys.stderr)
-        return 2
-    return DSOService(cfg).run()
 
 
 if __name__ == "__main__":

@@ -2,31 +2,27 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
-from pathlib import Path
 
+from bus_schema.process_main import process_main
 from load_agent.config import AgentConfig
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m load_agent",
-        description="A flexible-load agent: bids its demand each hour, settles privately, "
-        "learns (CMACPO or a baseline) and averages critics with its graph neighbours.",
-    )
-    parser.add_argument(
-        "--config", type=Path, required=True, help="the agent's private config (JSON)"
-    )
-    args = parser.parse_args(argv)
-    try:
-        cfg = AgentConfig.model_validate_json(args.config.read_text())
-    except (OSError, ValueError) as err:
-        print(f"error: --config {args.config}: {err}", file=sys.stderr)
-        return 2
+def _run(cfg: AgentConfig) -> int:
     from load_agent.process import AgentProcess
 
     return AgentProcess(cfg).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    return process_main(
+        argv,
+        prog="python -m load_agent",
+        description="A flexible-load agent: bids its demand each hour, settles privately, "
+        "learns (CMACPO or a baseline) and averages critics with its graph neighbours.",
+        config_type=AgentConfig,
+        run=_run,
+    )
 
 
 if __name__ == "__main__":
