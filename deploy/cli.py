@@ -79,7 +79,7 @@ def _evaluate(run_dir: Path, n_envs: int) -> int:
     n_envs = n_envs or n_test
     episodes = -(-n_test // n_envs)
     phase = Phase(run_dir, "eval")
-    for stale in (phase.dso_results, *phase.eval_file("x").parent.glob("*.json")):
+    for stale in (phase.dso_results, *phase.agent_eval.glob("*.json")):
         stale.unlink(missing_ok=True)
     for state in (phase.dir / "dso").glob("*.json"):
         state.unlink()
@@ -88,7 +88,7 @@ def _evaluate(run_dir: Path, n_envs: int) -> int:
     if not result.ok:
         print(f"evaluation did not finish: {result.exit_codes}", file=sys.stderr)
         return 1
-    summary = summarize_eval(phase.eval_file("x").parent, phase.dso_results)
+    summary = summarize_eval(phase.agent_eval, phase.dso_results)
     summary["algo"], summary["scenario"] = spec.algo, spec.scenario
     atomic_write_text(run_dir / "eval.json", json.dumps(summary, indent=1))
     print(eval_table(summary))

@@ -26,6 +26,7 @@ from bus_schema.jsonlog import read_log
 from deploy.router import start_router_process
 from deploy.scenario import Scenario, load_scenario
 from dso_service.config import DSOConfig
+from dso_service.grid import load_grid
 from dso_service.profiles import load_profiles
 from load_agent.config import AgentConfig
 from load_agent.consensus import weights_row
@@ -87,8 +88,13 @@ class Phase:
     def dso_results(self) -> Path:
         return self.dir / "dso_results.jsonl"
 
+    @property
+    def agent_eval(self) -> Path:
+        """Where each agent writes its own per-day evaluation results."""
+        return self.dir / "agent_eval"
+
     def eval_file(self, process: str) -> Path:
-        return self.dir / "agent_eval" / f"{process}.json"
+        return self.agent_eval / f"{process}.json"
 
 
 def _write_private(path: Path, model: BaseModel) -> Path:
@@ -100,8 +106,6 @@ def write_private_files(
     spec: RunSpec, scn: Scenario, phase: Phase, episodes: int, n_envs: int, run: str
 ) -> dict[str, Path]:
     """Split the scenario: one private config per process, each with only what it may know."""
-    from dso_service.grid import load_grid
-
     for d in (phase.private, phase.logs, phase.metrics):
         d.mkdir(parents=True, exist_ok=True)
     os.chmod(phase.private, 0o700)

@@ -7,9 +7,8 @@ Neither the OPF nor the bus: each hour the "grid" clears all agents' demands wit
 
 where D_t is the total agent demand (MW). The daily shapes (in ``SyntheticGrid``) have cheap,
 clean midday hours (solar) and an expensive, dirty evening peak; days differ by seeded noise.
-The harness calls the learners through exactly the API the agent process uses
-(begin_episode / act / settle(cleared=...) / update) and runs consensus (53) with
-``consensus.mix`` over ``critic_vector`` for learners that share their critic.
+``SyntheticGrid`` is a ``driver.Market``: ``run`` drives learners through it with the episode
+loop of tests/driver.py (the agent process's API, consensus (53) after training episodes).
 
 Loads (``harness_loads``): the ieee33 agents at buses 12, 17, 19, 22, 25 with Table I's
 Delta = [4, 3, 5, 3, 4] h and the paper's total allowance of 4.25 t/day split in proportion to
@@ -25,11 +24,12 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
+import driver
 import numpy as np
 import pytest
 import torch
+from driver import EpisodeLog, public_inputs
 
-from load_agent.consensus import consensus_distance, mix, weights_row
 from load_agent.learners import Learner
 from load_agent.loads import LoadParams
 from load_agent.observation import Cleared, PublicInputs
@@ -96,6 +96,8 @@ class SyntheticGrid:
 
     def __init__(self, loads: Sequence[LoadParams], ci_scale: float = 1.0) -> None:
         self.loads = list(loads)
+        self.agent_ids = [p.agent_id for p in self.loads]
+        self.horizon = HORIZON
         h = np.arange(HORIZON, dtype=float)
         solar = np.clip(np.sin(np.pi * (h - 6.0) / 12.0), 0.0, None)
         evening = np.exp(-(((h - 19.0) / 2.5) ** 2))
@@ -121,16 +123,9 @@ class SyntheticGrid:
         return Days(price, ci, np.stack([pv, wind], axis=-1), uc)
 
     def inputs(self, days: Days, t: int, last: Cleared | None) -> PublicInputs:
-        n_days, n_agents = days.uc_mw.shape[0], days.uc_mw.shape[2]
-        zeros = np.zeros((n_days, n_agents))
-        return PublicInputs(
-            hour_of_day=t,
-            price_usd_per_mwh=days.price[:, t],
-            grid_ci_t_per_mwh=days.grid_ci[:, t],
-            res_avail_mw=days.res[:, t],
-            last_dlmp=zeros if last is None else last.dlmp_usd_per_mwh,
-            last_ci=zeros if last is None else last.ci_t_per_mwh,
-            last_demand_mw=zeros if last is None else last.demand_mw,
+        n_agents = len(self.agent_ids)
+        return public_inputs(
+            t, days.price[:, t], days.grid_ci[:, t], days.res[:, t], last, n_agents
         )
 
     def clear(self, days: Days, t: int, demand_mw: np.ndarray) -> Cleared:
@@ -139,16 +134,6 @@ class SyntheticGrid:
         dlmp = days.price[:, t : t + 1] * bus + K_DLMP * (total - D_REF)
         ci = np.broadcast_to(days.grid_ci[:, t : t + 1] + K_CI * total, demand_mw.shape)
         return Cleared(dlmp, ci.copy(), demand_mw.copy())
-
-
-@dataclass(frozen=True)
-class EpisodeLog:
-    """Mean over the E days: team return ($), emission per agent (t), consensus distance."""
-
-    team_return: float
-    agent_cost: np.ndarray
-    consensus_distance: float
-    diagnostics: list[dict[str, float]]
 
 
 def run(
@@ -161,42 +146,5 @@ def run(
     train: bool = True,
     deterministic: bool = False,
 ) -> list[EpisodeLog]:
-    """Drive ``groups`` (a learner and the agent columns it controls) for ``episodes``."""
-    rng = np.random.default_rng(seed)
-    n_agents = len(grid.loads)
-    ids = [p.agent_id for p in grid.loads]
-    logs = []
-    for _ in range(episodes):
-        days = grid.sample_days(rng, n_days)
-        for learner, cols in groups:
-            learner.begin_episode(days.uc_mw[:, :, list(cols)], train=train)
-        last: Cleared | None = None
-        rewards = np.zeros((n_days, n_agents))
-        costs = np.zeros((n_days, n_agents))
-        for t in range(HORIZON):
-            inp = grid.inputs(days, t, last)
-            demand = np.zeros((n_days, n_agents))
-            for learner, cols in groups:
-                demand[:, list(cols)] = learner.act(inp, deterministic)
-            last = grid.clear(days, t, demand)
-            valid = np.ones((n_days, 1), dtype=bool)
-            for learner, cols in groups:
-                c = list(cols)
-                r, k = learner.settle(
-                    last.dlmp_usd_per_mwh[:, c], last.ci_t_per_mwh[:, c], valid, last
-                )
-                rewards[:, c] += r
-                costs[:, c] += k
-        diags = [learner.update() for learner, _ in groups]
-        sharing = [(learner, ids[cols[0]]) for learner, cols in groups if learner.shares_critic]
-        distance = 0.0
-        if sharing:
-            vectors = {aid: learner.critic_vector() for learner, aid in sharing}
-            sharing_ids = list(vectors)
-            for learner, aid in sharing:
-                row = weights_row(aid, sharing_ids, edges)
-                received = {j: vectors[j] for j in row if j != aid}
-                learner.load_critic_vector(mix(aid, vectors[aid], received, row))
-            distance = consensus_distance([learner.critic_vector() for learner, _ in sharing])
-        logs.append(EpisodeLog(float(rewards.sum(1).mean()), costs.mean(0), distance, diags))
-    return logs
+    """``driver.run`` on the synthetic grid, over the ring by default."""
+    return driver.run(groups, grid, episodes, n_days, seed, edges, train, deterministic)

@@ -238,3 +238,19 @@ def _is_zombie(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
     except OSError:
         return True
+
+
+def test_a_centralised_learner_runs_as_one_process_holding_every_load(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    up = _lcdm("up", "--algo", "cpo", "--episodes", "1", "--envs", "1", "--run-dir", str(run_dir))
+    assert up.returncode == 0, up.stderr[-4000:]
+    result = json.loads((run_dir / "train_result.json").read_text())
+    assert set(result["exit_codes"]) == {"dso", "agent-central"}
+    with (run_dir / "metrics" / "agent-central.csv").open() as f:
+        assert sorted(r["agent"] for r in csv.DictReader(f)) == sorted(SCENARIO.agent_ids)
+    private = AgentConfig.model_validate_json(
+        (run_dir / "private" / "agent-central.json").read_text()
+    )
+    assert private.neighbours == [] and private.weights == {}  # nothing to share
+    summary = json.loads((run_dir / "eval.json").read_text())
+    assert set(summary["agents"]) == set(SCENARIO.agent_ids)

@@ -1,0 +1,150 @@
+"""The in-process episode loop shared by the test harness and scripts/simulate.py.
+
+It calls the learners through exactly the API the agent process uses (begin_episode / act /
+settle(cleared=...) / update) and runs consensus (53) with ``consensus.mix`` over
+``critic_vector`` for learners that share their critic, after every training episode, as
+load_agent/process.py does over the bus. What clears an hour is a ``Market``: the synthetic
+linear rule of tests/harness.py, or the DSO's real OPF in scripts/simulate.py.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from load_agent.consensus import consensus_distance, mix, weights_row
+from load_agent.learners import Learner
+from load_agent.observation import Cleared, PublicInputs
+
+
+class Days(Protocol):
+    """E days of a market; ``uc_mw`` [E, T, A] is every agent's own meter data (MW)."""
+
+    @property
+    def uc_mw(self) -> np.ndarray: ...
+
+
+class Market(Protocol):
+    """What the DSO side does each hour: publish the forecast, clear the agents' demand."""
+
+    agent_ids: list[str]
+    horizon: int
+
+    def sample_days(self, rng: np.random.Generator, n_days: int) -> Days: ...
+
+    def inputs(self, days: Days, t: int, last: Cleared | None) -> PublicInputs: ...
+
+    def clear(self, days: Days, t: int, demand_mw: np.ndarray) -> Cleared: ...
+
+
+@dataclass(frozen=True)
+class EpisodeLog:
+    """Mean over the E days: team return ($), emission per agent (t), consensus distance;
+    ``day_cost`` [E] is the team emission of every day (t)."""
+
+    team_return: float
+    agent_cost: np.ndarray
+    consensus_distance: float
+    diagnostics: list[dict[str, float]]
+    day_cost: np.ndarray
+
+
+def public_inputs(
+    t: int,
+    price: np.ndarray,
+    grid_ci: np.ndarray,
+    res_avail_mw: np.ndarray,
+    last: Cleared | None,
+    n_agents: int,
+) -> PublicInputs:
+    """The public inputs of hour t: this hour's forecast and the last cleared hour (zeros at
+    the first hour, as the agent process fills them)."""
+    zeros = np.zeros((len(price), n_agents))
+    return PublicInputs(
+        hour_of_day=t % 24,
+        price_usd_per_mwh=price,
+        grid_ci_t_per_mwh=grid_ci,
+        res_avail_mw=res_avail_mw,
+        last_dlmp=zeros if last is None else last.dlmp_usd_per_mwh,
+        last_ci=zeros if last is None else last.ci_t_per_mwh,
+        last_demand_mw=zeros if last is None else last.demand_mw,
+    )
+
+
+def consensus_round(
+    groups: Sequence[tuple[Learner, Sequence[int]]],
+    agent_ids: Sequence[str],
+    edges: Sequence[tuple[str, str]],
+) -> float:
+    """One round of (53) among the learners that share their critic; returns the distance
+    after mixing (0.0 when none shares)."""
+    sharing = [(lr, agent_ids[cols[0]]) for lr, cols in groups if lr.shares_critic]
+    if not sharing:
+        return 0.0
+    vectors = {aid: lr.critic_vector() for lr, aid in sharing}
+    sharing_ids = list(vectors)
+    for lr, aid in sharing:
+        row = weights_row(aid, sharing_ids, edges)
+        received = {j: vectors[j] for j in row if j != aid}
+        lr.load_critic_vector(mix(aid, vectors[aid], received, row))
+    return consensus_distance([lr.critic_vector() for lr, _ in sharing])
+
+
+def run_days(
+    groups: Sequence[tuple[Learner, Sequence[int]]],
+    market: Market,
+    episodes: Iterable[Days],
+    edges: Sequence[tuple[str, str]],
+    train: bool = True,
+    deterministic: bool = False,
+) -> list[EpisodeLog]:
+    """Drive ``groups`` (a learner and the agent columns it controls) through one episode per
+    element of ``episodes``; consensus after every training episode."""
+    n_agents = len(market.agent_ids)
+    logs = []
+    for days in episodes:
+        n_days = days.uc_mw.shape[0]
+        for learner, cols in groups:
+            learner.begin_episode(days.uc_mw[:, :, list(cols)], train=train)
+        last: Cleared | None = None
+        rewards = np.zeros((n_days, n_agents))
+        costs = np.zeros((n_days, n_agents))
+        valid = np.ones((n_days, 1), dtype=bool)
+        for t in range(market.horizon):
+            inp = market.inputs(days, t, last)
+            demand = np.zeros((n_days, n_agents))
+            for learner, cols in groups:
+                demand[:, list(cols)] = learner.act(inp, deterministic)
+            last = market.clear(days, t, demand)
+            for learner, cols in groups:
+                c = list(cols)
+                r, k = learner.settle(
+                    last.dlmp_usd_per_mwh[:, c], last.ci_t_per_mwh[:, c], valid, last
+                )
+                rewards[:, c] += r
+                costs[:, c] += k
+        diags = [learner.update() for learner, _ in groups]
+        distance = consensus_round(groups, market.agent_ids, edges) if train else 0.0
+        logs.append(
+            EpisodeLog(float(rewards.sum(1).mean()), costs.mean(0), distance, diags, costs.sum(1))
+        )
+    return logs
+
+
+def run(
+    groups: Sequence[tuple[Learner, Sequence[int]]],
+    market: Market,
+    episodes: int,
+    n_days: int,
+    seed: int,
+    edges: Sequence[tuple[str, str]],
+    train: bool = True,
+    deterministic: bool = False,
+) -> list[EpisodeLog]:
+    """``run_days`` over ``episodes`` episodes of ``n_days`` days drawn with ``seed``."""
+    rng = np.random.default_rng(seed)
+    days = (market.sample_days(rng, n_days) for _ in range(episodes))
+    return run_days(groups, market, days, edges, train, deterministic)
