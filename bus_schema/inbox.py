@@ -63,14 +63,16 @@ class Inbox:
         )
 
     def next(self, timeout_s: float) -> Received | Liveliness | None:
-        """The next valid message or liveliness change within ``timeout_s``, else None."""
+        """The next valid message or liveliness change within ``timeout_s`` (0: only what has
+        already arrived), else None."""
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return None
             try:
-                kind, key, body = self._queue.get(timeout=remaining)
+                if remaining > 0:
+                    kind, key, body = self._queue.get(timeout=remaining)
+                else:
+                    kind, key, body = self._queue.get_nowait()
             except queue.Empty:
                 return None
             if kind == "live":

@@ -159,6 +159,8 @@ class AgentProcess:
         self.dso_gone_since: float | None = None
         self.pending: dict[tuple[int, int], Signal] = {}
         self.outgoing_critic: OutgoingCritic | None = None
+        # neighbours whose token is up: consensus waits for these only (a dead one is skipped)
+        self.neighbours_live: set[str] = set()
 
     # --- episode steps ------------------------------------------------------------------
     def _begin(self, start: EpisodeStart) -> None:
@@ -268,10 +270,14 @@ class AgentProcess:
             pub, encode(Critic(run=self.cfg.run, episode=episode, round=0, params=own)), deadline
         )
         received: dict[str, np.ndarray] = {}
-        while set(self.cfg.neighbours) - set(received) and time.monotonic() < deadline:
-            self.outgoing_critic.put_due()
-            item = critics.next(min(CRITIC_REPEAT_S, max(0.0, deadline - time.monotonic())))
-            if isinstance(item, Received) and isinstance(item.message, Critic):
+
+        def absorb(item: Received | Liveliness | None) -> None:
+            if isinstance(item, Liveliness):
+                neighbour = item.key.rsplit("/", 1)[-1]
+                (self.neighbours_live.add if item.alive else self.neighbours_live.discard)(
+                    neighbour
+                )
+            elif isinstance(item, Received) and isinstance(item.message, Critic):
                 sender = agent_of(item.key)
                 if (
                     item.message.episode == episode
@@ -279,6 +285,12 @@ class AgentProcess:
                     and item.message.params.shape == own.shape
                 ):
                     received[sender] = item.message.params
+
+        while (item := critics.next(0.0)) is not None:  # what arrived while learning
+            absorb(item)
+        while self.neighbours_live - set(received) and time.monotonic() < deadline:
+            self.outgoing_critic.put_due()
+            absorb(critics.next(min(CRITIC_REPEAT_S, max(0.0, deadline - time.monotonic()))))
         if len(received) < len(self.cfg.neighbours):
             log_event(
                 self.logger,
@@ -365,6 +377,7 @@ class AgentProcess:
             critics = Inbox(session, self.logger)
             for neighbour in cfg.neighbours:
                 critics.subscribe(critic_key(cfg.run, neighbour))
+                critics.watch_liveliness(alive_agent_key(cfg.run, neighbour))
             pubs = {
                 a: {
                     "bid": declare_publisher(session, bid_key(cfg.run, a)),
