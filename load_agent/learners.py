@@ -25,8 +25,20 @@ adjustable from the transferable part of a bid, so r_hat misattributes the utili
 harness the team return fell over 60 episodes with it (about 650 -> 550 $/day), while with the
 own reward r_i and the consensus V (the paper's (43)) it rises by half within 10.
 The cost critic is local (public + private input). The constraint value is
-c = mean episode emission - (1 - cost_margin) x allowance, undiscounted over the day, and cost
-advantages (cost_gamma = 1 by default, matching c) are centred but not scaled.
+c = J_C - (1 - cost_margin) x allowance, undiscounted over the day, and cost advantages
+(cost_gamma = 1 by default, matching c) are centred but not scaled.
+
+Exogenous split (``split_exogenous``, default on): a load's uncontrollable part P_uc is not an
+action, so its payment DLMP x P_uc and emission ci x P_uc (up to the agents' small effect on the
+nodal DLMP and intensity) have zero expected advantage; they are left out of the reward and
+cost the advantages and critics see, and J_C is the E-day mean of the controlled emission plus
+the mean uncontrolled emission over every training day so far. On ieee33 (SimBench single-
+customer meter data) the uncontrolled emission's spread made the plain 8-day mean of c
+scatter by ~0.13 t per agent, more than the 5% margin and more than one trust-region step
+can change: CPO alternated between recovery and unconstrained steps and stayed above the
+allowance (scripts/simulate.py, seed 0, 100 episodes: eval 4.49 t/day, 30 $/day). With the
+split the scatter is ~0.03 t, case 1 (dual step) is the commonest case and the eval is
+4.21 t/day at 50 $/day, where a constant alpha meeting the allowance earns about -70 $/day.
 """
 
 from __future__ import annotations
@@ -73,6 +85,7 @@ class LearnerConfig(BaseModel):
     gamma: float = Field(0.95, gt=0, le=1, description="reward discount (Table II)")
     gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda (Table II)")
     cost_gamma: float = Field(1.0, gt=0, le=1, description="cost discount (1: undiscounted c)")
+    cost_gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda of the cost")
     hidden: tuple[int, ...] = Field((128, 32), description="actor and critic hidden layers")
     critic_lr: float = Field(5e-4, gt=0, description="Adam step of all critics (Table II)")
     critic_epochs: int = Field(10, ge=1, description="full-batch critic steps per update")
@@ -99,6 +112,11 @@ class LearnerConfig(BaseModel):
     cost_margin: float = Field(
         0.05, ge=0, lt=1, description="aim at (1 - margin) x allowance: room for cost noise"
     )
+    split_exogenous: bool = Field(
+        True,
+        description="leave the uncontrollable load's payment and emission out of the "
+        "advantages, and estimate its share of J_C over every past training day",
+    )
     obs_scales: ObsScales = ObsScales()
     seed: int = 0
 
@@ -115,8 +133,11 @@ class _Hour:
     free: np.ndarray
     p_a_mw: np.ndarray
     demand_mw: np.ndarray
+    uc_mw: np.ndarray
     reward: np.ndarray | None = None
     cost: np.ndarray | None = None
+    exo_reward: np.ndarray | None = None
+    exo_cost: np.ndarray | None = None
     valid: np.ndarray | None = None
     post: np.ndarray | None = None
 
@@ -180,6 +201,8 @@ class Learner:
             else None
         )
         self.multiplier = cfg.lagrangian_init
+        self._exo_cost_sum = 0.0
+        self._exo_days = 0
         self.episode = 0
         self._state: LoadState | None = None
         self._uc: np.ndarray | None = None
@@ -226,7 +249,7 @@ class Learner:
         state.step(o)
         p_a = alpha * np.array([p.p_a_max_mw for p in self.loads])
         demand = uc_now + p_a + o * np.array([p.p_tr_mw for p in self.loads])
-        self._hours.append(_Hour(inp, pub, obs, alpha, o, free, p_a, demand))
+        self._hours.append(_Hour(inp, pub, obs, alpha, o, free, p_a, demand, uc_now))
         return demand
 
     def settle(
@@ -249,6 +272,7 @@ class Learner:
         hour = self._hours[-1]
         reward, cost = settle(hour.demand_mw, hour.p_a_mw, dlmp, ci, self.loads)
         hour.reward, hour.cost = reward, cost
+        hour.exo_reward, hour.exo_cost = settle(hour.uc_mw, 0.0 * hour.p_a_mw, dlmp, ci, self.loads)
         hour.valid = np.broadcast_to(np.asarray(valid, dtype=bool), reward.shape).copy()
         if cleared is not None and self.reward_head is not None:
             hour.post = self._post(hour.inp, cleared)
@@ -261,8 +285,10 @@ class Learner:
         self._require_state()
         if len(self._hours) != self.horizon or self._hours[-1].reward is None:
             raise RuntimeError(f"update() before all {self.horizon} hours were acted and settled")
-        reward = np.stack([h.reward.sum(-1) for h in self._hours], axis=1)  # [E, T]
-        cost = np.stack([h.cost.sum(-1) for h in self._hours], axis=1)
+        stack = lambda name: np.stack(  # noqa: E731
+            [getattr(h, name).sum(-1) for h in self._hours], axis=1
+        )  # [E, T], summed over the loads
+        reward, cost = stack("reward"), stack("cost")
         diag = {
             "episode_return": float(reward.sum(1).mean()),
             "episode_cost": float(cost.sum(1).mean()),
@@ -274,7 +300,9 @@ class Learner:
         diag.update(accepted_fraction=math.nan, c=math.nan, multiplier=math.nan)
         self.episode += 1
         if self._train and self.learns and diag["valid_fraction"] > 0:
-            diag.update(self._train_on_episode(reward, cost))
+            diag.update(
+                self._train_on_episode(reward, cost, stack("exo_reward"), stack("exo_cost"))
+            )
         self._hours = []
         self._state = None
         return diag
@@ -298,6 +326,7 @@ class Learner:
             "algo": self.cfg.algo,
             "episode": self.episode,
             "multiplier": self.multiplier,
+            "exo_cost": (self._exo_cost_sum, self._exo_days),
             "rng": self.rng.bit_generator.state,
             "actor": self.actor.state_dict(),
             "critics": [m.state_dict() for m in self._critics()],
@@ -312,6 +341,7 @@ class Learner:
         d = copy.deepcopy(d)
         self.episode = int(d["episode"])
         self.multiplier = float(d["multiplier"])
+        self._exo_cost_sum, self._exo_days = float(d["exo_cost"][0]), int(d["exo_cost"][1])
         self.rng.bit_generator.state = d["rng"]
         self.actor.load_state_dict(d["actor"])
         for module, sd in zip(self._critics(), d["critics"], strict=True):
@@ -339,8 +369,16 @@ class Learner:
     def _post(self, inp: PublicInputs, cleared: Cleared) -> np.ndarray:
         return public_obs(inp.with_cleared(cleared), self.cfg.obs_scales)
 
-    def _train_on_episode(self, reward: np.ndarray, cost: np.ndarray) -> dict[str, float]:
+    def _train_on_episode(
+        self, reward: np.ndarray, cost: np.ndarray, exo_reward: np.ndarray, exo_cost: np.ndarray
+    ) -> dict[str, float]:
+        """Critics and actor from one episode's [E, T] team reward and cost and their
+        exogenous parts (the uncontrollable load's payment and emission)."""
         cfg = self.cfg
+        day_cost = torch.from_numpy(cost.sum(1)).float()
+        j_c = self._cost_estimate(cost, exo_cost)
+        if cfg.split_exogenous:
+            reward, cost = reward - exo_reward, cost - exo_cost
         hours = self._hours
         stack = lambda name: torch.from_numpy(  # noqa: E731
             np.stack([getattr(h, name) for h in hours], axis=1)
@@ -352,7 +390,6 @@ class Learner:
         n_days = obs.shape[0]
         reward_t = torch.from_numpy(reward).float()
         cost_t = torch.from_numpy(cost).float()
-        day_cost = cost_t.sum(1)
         if cfg.algo == "ppo-penalty":
             reward_t[:, -1] -= cfg.penalty_coef * (day_cost - self.allowance_t).clamp(min=0.0)
         critic_in = obs if self.centralised else pub
@@ -368,10 +405,10 @@ class Learner:
         adv, ret = gae(actor_reward, values, cfg.gamma, cfg.gae_lambda)
         if post is not None:
             _, ret = gae(reward_t, values, cfg.gamma, cfg.gae_lambda)
-        adv_c, ret_c = gae(cost_t, cost_values, cfg.cost_gamma, cfg.gae_lambda)
+        adv_c, ret_c = gae(cost_t, cost_values, cfg.cost_gamma, cfg.cost_gae_lambda)
         adv = (adv - _wmean(adv, w)) / _wmean((adv - _wmean(adv, w)) ** 2, w).sqrt().clamp(1e-8)
         adv_c = adv_c - _wmean(adv_c, w)
-        c = float(day_cost.mean()) - (1.0 - cfg.cost_margin) * self.allowance_t
+        c = j_c - (1.0 - cfg.cost_margin) * self.allowance_t
 
         with torch.no_grad():
             old = self.actor(obs, free).detach()
@@ -385,6 +422,21 @@ class Learner:
             targets.append((self.reward_head, post, reward_t))
         diag.update(self._fit_critics(targets, w))
         return diag
+
+    def _cost_estimate(self, cost: np.ndarray, exo_cost: np.ndarray) -> float:
+        """J_C, the expected day emission of the policy, from this episode's [E, T] cost.
+
+        Plainly the batch mean. With ``split_exogenous`` it is the batch mean of the emission
+        the actions control plus the mean of the uncontrollable load's emission over every
+        training day so far: that part does not depend on the policy (up to the agents'
+        small effect on the nodal intensity), and its day-to-day spread (the meter data of a
+        single customer) is most of the noise of an E-day mean."""
+        if not self.cfg.split_exogenous:
+            return float(cost.sum(1).mean())
+        exo_day = exo_cost.sum(1)
+        self._exo_cost_sum += float(exo_day.sum())
+        self._exo_days += len(exo_day)
+        return float((cost.sum(1) - exo_day).mean()) + self._exo_cost_sum / self._exo_days
 
     @torch.no_grad()
     def _estimates(

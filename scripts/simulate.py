@@ -74,9 +74,11 @@ class RealMarket:
         """E distinct training days (as dso_service.process.episode_days draws them)."""
         return self.days(rng.choice(self.profiles.train_days, size=n_days, replace=False))
 
-    def test_episodes(self, n_days: int) -> list[ProfileDays]:
-        """Every held-out test day once, E per episode, in order (the last one wraps)."""
+    def test_episodes(self, n_days: int | None = None) -> list[ProfileDays]:
+        """Every held-out test day once, E per episode (default: all in one), in order (the
+        last one wraps), as dso_service.process.episode_days does."""
         test = np.asarray(self.profiles.test_days, dtype=np.int64)
+        n_days = n_days or len(test)
         n_episodes = -(-len(test) // n_days)
         return [
             self.days(test[(k * n_days + np.arange(n_days)) % len(test)]) for k in range(n_episodes)
@@ -123,6 +125,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--envs", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--eval-envs", type=int, help="E of the evaluation (default: all test days)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON", help="LearnerConfig")
     ap.add_argument("--out", type=Path, help="write the per-episode log and eval as JSON")
     args = ap.parse_args(argv)
@@ -146,6 +149,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             "violation": float(np.clip(log.day_cost - allowance, 0, None).mean()),
             "cases": cases,
             "accepted": [d["accepted_fraction"] for d in log.diagnostics],
+            "c": [d["c"] for d in log.diagnostics],
+            "agent_emission": log.agent_cost.tolist(),
         }
         history.append(row)
         print(
@@ -154,9 +159,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             f"{row['violation']:.3f} cases {cases} {time.perf_counter() - tic:.0f}s",
             flush=True,
         )
-    evals = run_days(
-        groups, market, market.test_episodes(args.envs), scn.edges, train=False, deterministic=True
-    )
+    tests = market.test_episodes(args.eval_envs)
+    evals = run_days(groups, market, tests, scn.edges, train=False, deterministic=True)
     day_cost = np.concatenate([log.day_cost for log in evals])
     agent_cost = np.mean([log.agent_cost for log in evals], axis=0)
     last = history[-20:] if history else []
