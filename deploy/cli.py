@@ -159,8 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     up.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
     up.add_argument("--algo", default="cmacpo", choices=algos, help="learner (default cmacpo)")
-    up.add_argument("--episodes", type=int, default=20, help="training episodes (default 20)")
-    up.add_argument("--envs", type=int, default=4, help="parallel days per episode E (default 4)")
+    up.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
+    up.add_argument("--envs", type=int, default=8, help="parallel days per episode E (default 8)")
     up.add_argument("--seed", type=int, default=0, help="seed of the DSO and the learners")
     up.add_argument("--kl-delta", type=float, default=0.02, help="trust region (default 0.02)")
     up.add_argument(
