@@ -120,15 +120,27 @@ def test_dso_and_agents_get_only_their_own_private_files(trained: Path) -> None:
     text = json.dumps(dso)
     for field in (*load_fields, "uc_mw", "learner"):
         assert f'"{field}"' not in text, f"the DSO's file holds agent field {field}"
+    shared = {"run", "zenoh_config", "agent_ids", "log_file", "seed"}
+    dso_only = set(DSOConfig.model_fields) - shared
+    dso_only |= {"gen", "res", "voll", "p_grid_max_mw", "line_max_i_ka"}  # grid asset names
     for process, agent_id in zip(AGENTS, SCENARIO.agent_ids, strict=True):
         cfg = AgentConfig.model_validate_json((private / f"{process}.json").read_text())
         assert [p.agent_id for p in cfg.loads] == [agent_id]
-        raw = json.loads((private / f"{process}.json").read_text())
-        assert "network" not in raw and "gen" not in json.dumps(raw).lower().replace("agent", "")
+        raw_keys = _keys(json.loads((private / f"{process}.json").read_text()))
+        assert not raw_keys & dso_only, f"{process}'s file holds DSO fields {raw_keys & dso_only}"
         assert (private / f"{process}.json").stat().st_mode & 0o777 == 0o600
     # each process was started with its own file and nothing else
     for entry in read_log(trained / "logs" / "dso.jsonl"):
         assert "util_a" not in json.dumps(entry)
+
+
+def _keys(obj: object) -> set[str]:
+    """Every mapping key anywhere in a JSON document."""
+    if isinstance(obj, dict):
+        return set(obj) | set().union(*(_keys(v) for v in obj.values()))
+    if isinstance(obj, list):
+        return set().union(*(_keys(v) for v in obj)) if obj else set()
+    return set()
 
 
 def test_recording_holds_only_schema_messages(trained: Path) -> None:
