@@ -54,12 +54,13 @@ def mix(
     ``weights`` is this agent's row of W keyed by agent id (own weight included). Neighbours
     missing from ``received`` are dropped and the remaining weights re-normalised to sum 1.
     Raises ValueError naming the sender for a vector of the wrong shape, a non-finite vector or
-    a sender that is not a neighbour.
+    a sender that is not a neighbour. Senders are summed in id order, so the result does not
+    depend on the order the vectors arrived in (floating-point sums are not associative).
     """
     own = np.asarray(own, dtype=float)
     total = weights[own_id] * own
     weight_sum = weights[own_id]
-    for sender, vector in received.items():
+    for sender, vector in sorted(received.items()):
         if sender == own_id or sender not in weights:
             raise ValueError(f"received parameters from {sender!r}, not a neighbour of {own_id!r}")
         vector = np.asarray(vector, dtype=float)

@@ -136,3 +136,14 @@ def test_consensus_distance_is_the_largest_distance_to_the_mean() -> None:
     # mean (1, 1): distances sqrt(2), sqrt(2), 2
     assert consensus_distance(vectors) == pytest.approx(2.0)
     assert consensus_distance([np.ones(4)] * 3) == 0.0
+
+
+def test_mix_does_not_depend_on_arrival_order() -> None:
+    rng = np.random.default_rng(7)
+    ids = [str(i) for i in range(6)]
+    weights = {a: 1.0 / 6 for a in ids}
+    received = {a: rng.normal(size=1000) * 10.0 ** rng.integers(-3, 3) for a in ids[1:]}
+    own = rng.normal(size=1000)
+    a = mix("0", own, dict(received), weights)
+    b = mix("0", own, dict(reversed(list(received.items()))), weights)
+    assert np.array_equal(a, b)  # bit for bit
