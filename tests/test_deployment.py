@@ -266,3 +266,24 @@ def test_a_centralised_learner_runs_as_one_process_holding_every_load(tmp_path: 
     assert private.neighbours == [] and private.weights == {}  # nothing to share
     summary = json.loads((run_dir / "eval.json").read_text())
     assert set(summary["agents"]) == set(SCENARIO.agent_ids)
+
+
+def test_a_run_is_reproducible_from_its_seed(tmp_path: Path) -> None:
+    """Same seed, same metrics to the last bit: nothing depends on process or message timing."""
+    tables = []
+    for i in range(2):
+        run_dir = tmp_path / f"run{i}"
+        up = _lcdm(
+            "up", "--episodes", "3", "--envs", "1", "--seed", "5", "--run-dir", str(run_dir),
+            "--no-eval",
+        )  # fmt: skip
+        assert up.returncode == 0, up.stderr[-4000:]
+        tables.append(
+            {p: (run_dir / "metrics" / f"{p}.csv").read_text().splitlines() for p in AGENTS}
+        )
+    for process in AGENTS:
+        first, second = tables[0][process], tables[1][process]
+        assert len(first) == 4
+        # episode .. loss_c: the learning itself; the consensus columns after them depend on
+        # which neighbours were heard in time, which the end-to-end test checks on its own
+        assert [r.split(",")[:12] for r in first] == [r.split(",")[:12] for r in second]
