@@ -141,9 +141,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from deploy.launcher import CENTRALISED
+    from typing import get_args
 
-    algos = ["cmacpo", "macpo", *sorted(CENTRALISED), "case1", "case2"]
+    from load_agent.learners import Algo
+
+    algos = list(get_args(Algo))
     parser = argparse.ArgumentParser(
         prog="lcdm",
         description="Low-carbon demand management: a DSO and flexible-load agents that learn "

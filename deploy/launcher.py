@@ -23,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from bus_schema.files import atomic_write_text
 from bus_schema.jsonlog import read_log
+from deploy import acl
 from deploy.router import start_router_process
 from deploy.scenario import Scenario, load_scenario
 from dso_service.config import DSOConfig
@@ -30,10 +31,8 @@ from dso_service.grid import load_grid
 from dso_service.profiles import load_profiles
 from load_agent.config import AgentConfig
 from load_agent.consensus import weights_row
-from load_agent.learners import LearnerConfig
+from load_agent.learners import CENTRALISED, SHARES_CRITIC, Algo, LearnerConfig
 
-Algo = Literal["cmacpo", "macpo", "cpo", "ppo-penalty", "ppo-lag", "case1", "case2"]
-CENTRALISED: frozenset[str] = frozenset({"cpo", "ppo-penalty", "ppo-lag"})
 CENTRAL_PROCESS = "agent-central"
 
 
@@ -136,13 +135,12 @@ def write_private_files(
     profiles = load_profiles()
     n_res = len(load_grid(scn.network).res_capacity_mw)
     by_id = {a.agent_id: a for a in scn.agents}
+    graph = acl.neighbours(scn.agent_ids, scn.edges)
     for k, (process, ids) in enumerate(speakers(scn, spec.algo).items()):
         specs = [by_id[a] for a in ids]
-        shares = spec.algo in ("cmacpo", "case2")
+        shares = spec.algo in SHARES_CRITIC
         own = ids[0]
-        neighbours = sorted(
-            {b for a, b in scn.edges if a == own} | {a for a, b in scn.edges if b == own}
-        )
+        neighbours = sorted(graph[own])
         files[process] = _write_private(
             phase.private / f"{process}.json",
             AgentConfig(
