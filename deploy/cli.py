@@ -68,6 +68,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 def _evaluate(run_dir: Path, n_envs: int) -> int:
     from deploy.launcher import Phase, RunSpec, run_phase
     from deploy.metrics import eval_table, summarize_eval
+    from dso_service.process import eval_episodes
     from dso_service.profiles import load_profiles
 
     spec_path = run_dir / "run.json"
@@ -77,12 +78,11 @@ def _evaluate(run_dir: Path, n_envs: int) -> int:
     spec = RunSpec.model_validate_json(spec_path.read_text())
     n_test = len(load_profiles().test_days)
     n_envs = n_envs or n_test
-    episodes = -(-n_test // n_envs)
+    episodes = eval_episodes(n_envs)
     phase = Phase(run_dir, "eval")
-    for stale in (phase.dso_results, *phase.agent_eval.glob("*.json")):
-        stale.unlink(missing_ok=True)
-    for state in (phase.dir / "dso").glob("*.json"):
-        state.unlink()
+    stale = [phase.dso_results, *phase.agent_eval.glob("*.json"), *phase.dso_state.glob("*.json")]
+    for path in stale:
+        path.unlink(missing_ok=True)
     print(f"lcdm eval: {n_test} test days, {episodes} episode(s) x {n_envs}", file=sys.stderr)
     result = run_phase(spec, phase, episodes, n_envs)
     if not result.ok:

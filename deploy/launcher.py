@@ -84,6 +84,12 @@ class Phase:
         return self.run_dir / "checkpoints" / process
 
     @property
+    def dso_state(self) -> Path:
+        """The DSO's resumable state: kept with the run's checkpoints when training, private to
+        the phase when evaluating (an evaluation starts from episode 0 every time)."""
+        return self.checkpoints("dso") if self.split == "train" else self.dir / "dso"
+
+    @property
     def dso_results(self) -> Path:
         return self.dir / "dso_results.jsonl"
 
@@ -126,7 +132,7 @@ def write_private_files(
                 start_deadline_s=scn.timing.start_deadline_s,
                 bid_deadline_s=scn.timing.bid_deadline_s,
                 ready_deadline_s=scn.timing.ready_deadline_s,
-                state_dir=phase.checkpoints("dso") if phase.split == "train" else phase.dir / "dso",
+                state_dir=phase.dso_state,
                 results_file=phase.dso_results,
                 log_file=phase.logs / "dso.jsonl",
             ),
@@ -136,11 +142,10 @@ def write_private_files(
     n_res = len(load_grid(scn.network).res_capacity_mw)
     by_id = {a.agent_id: a for a in scn.agents}
     graph = acl.neighbours(scn.agent_ids, scn.edges)
+    shares = spec.algo in SHARES_CRITIC  # networked learners only: one load per process
     for k, (process, ids) in enumerate(speakers(scn, spec.algo).items()):
         specs = [by_id[a] for a in ids]
-        shares = spec.algo in SHARES_CRITIC
         own = ids[0]
-        neighbours = sorted(graph[own])
         files[process] = _write_private(
             phase.private / f"{process}.json",
             AgentConfig(
@@ -157,10 +162,8 @@ def write_private_files(
                 learner=LearnerConfig(
                     algo=spec.algo, seed=spec.seed * 1000 + k, kl_delta=spec.kl_delta
                 ),
-                neighbours=neighbours if shares and len(ids) == 1 else [],
-                weights=weights_row(own, scn.agent_ids, scn.edges)
-                if shares and len(ids) == 1
-                else {},
+                neighbours=sorted(graph[own]) if shares else [],
+                weights=weights_row(own, scn.agent_ids, scn.edges) if shares else {},
                 consensus_deadline_s=scn.timing.consensus_deadline_s,
                 checkpoint_dir=phase.checkpoints(process),
                 metrics_file=phase.metrics / f"{process}.csv",
@@ -177,6 +180,7 @@ class Supervised:
 
     name: str
     argv: list[str]
+    stderr_path: Path
     max_restarts: int = 5
     proc: subprocess.Popen | None = None
     restarts: int = 0
@@ -184,9 +188,9 @@ class Supervised:
     stopping: bool = False
     exit_codes: list[int] = field(default_factory=list)
 
-    def start(self, stderr_path: Path) -> None:
-        stderr_path.parent.mkdir(parents=True, exist_ok=True)
-        with stderr_path.open("ab") as err:
+    def start(self) -> None:
+        self.stderr_path.parent.mkdir(parents=True, exist_ok=True)
+        with self.stderr_path.open("ab") as err:
             self.proc = subprocess.Popen(
                 self.argv, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True
             )
@@ -195,12 +199,12 @@ class Supervised:
     def pid(self) -> int | None:
         return self.proc.pid if self.proc else None
 
-    def poll(self, stderr_path: Path, log: Callable[[str], None]) -> int | None:
+    def poll(self, log: Callable[[str], None]) -> int | None:
         """Exit code once it has ended for good (clean exit or out of restarts), else None."""
         if self.proc is None:
             if self.restart_at is not None and time.monotonic() >= self.restart_at:
                 self.restart_at = None
-                self.start(stderr_path)
+                self.start()
                 log(f"{self.name}: restarted (restart {self.restarts})")
             return None
         code = self.proc.poll()
@@ -236,8 +240,9 @@ def _python(*args: str) -> list[str]:
     return [sys.executable, *args]
 
 
-def _dso_agents_live(log_file: Path) -> bool:
-    return log_file.exists() and any(e.get("event") == "agents live" for e in read_log(log_file))
+def _logged(log_file: Path, event: str) -> bool:
+    """Whether a process's JSON-lines log holds ``event`` yet."""
+    return log_file.exists() and any(e.get("event") == event for e in read_log(log_file))
 
 
 class PhaseResult(BaseModel):
@@ -264,28 +269,26 @@ def run_phase(
         scn.agent_ids, scn.edges, phase.dir, speakers=procs_of, run=run
     )
     zdir = phase.dir / "zenoh"
-    sup: dict[str, Supervised] = {}
+    argv: dict[str, list[str]] = {}
     if record is not None:
-        sup["recorder"] = Supervised(
-            "recorder",
-            _python(
-                "-m",
-                "deploy.recorder",
-                "--zenoh-config",
-                str(zdir / "recorder.json5"),
-                "--run",
-                run,
-                "--out",
-                str(record),
-                "--log",
-                str(phase.logs / "recorder.jsonl"),
-            ),
+        argv["recorder"] = _python(
+            "-m",
+            "deploy.recorder",
+            "--zenoh-config",
+            str(zdir / "recorder.json5"),
+            "--run",
+            run,
+            "--out",
+            str(record),
+            "--log",
+            str(phase.logs / "recorder.jsonl"),
         )
     for process in procs_of:
-        sup[process] = Supervised(
-            process, _python("-m", "load_agent", "--config", str(files[process]))
-        )
-    sup["dso"] = Supervised("dso", _python("-m", "dso_service", "--config", str(files["dso"])))
+        argv[process] = _python("-m", "load_agent", "--config", str(files[process]))
+    argv["dso"] = _python("-m", "dso_service", "--config", str(files["dso"]))
+    sup = {
+        name: Supervised(name, args, phase.logs / f"{name}.stderr") for name, args in argv.items()
+    }
 
     stop_requested: list[int] = []
     previous = {
@@ -297,15 +300,15 @@ def run_phase(
     dso_code: int | None = None
     try:
         for name, s in sup.items():
-            s.start(phase.logs / f"{name}.stderr")
+            s.start()
             if name == "recorder":
                 _wait_for_event(phase.logs / "recorder.jsonl", "recording", 20.0)
         while dso_code is None and not stop_requested:
             for name, s in sup.items():
-                code = s.poll(phase.logs / f"{name}.stderr", log)
+                code = s.poll(log)
                 if name == "dso" and code is not None:
                     dso_code = code
-            if not wrote_deployment and _dso_agents_live(phase.logs / "dso.jsonl"):
+            if not wrote_deployment and _logged(phase.logs / "dso.jsonl", "agents live"):
                 _write_deployment(phase, endpoint, router, sup, scn)
                 wrote_deployment = True
             if progress is not None and (line := progress()) and line != last_progress:
@@ -338,7 +341,7 @@ def run_phase(
 def _wait_for_event(log_file: Path, event: str, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if log_file.exists() and any(e.get("event") == event for e in read_log(log_file)):
+        if _logged(log_file, event):
             return
         time.sleep(0.1)
     raise TimeoutError(f"{log_file.name}: no {event!r} within {timeout_s} s")
