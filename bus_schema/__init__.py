@@ -30,13 +30,13 @@ from bus_schema.messages import (
     WIRE_DTYPES,
     AnyMessage,
     Bid,
-    Cleared,
     Critic,
     EpisodeStart,
     Forecast,
     Message,
     Ready,
     Signal,
+    SignalCleared,
 )
 
 __all__ = [
@@ -51,7 +51,6 @@ __all__ = [
     "WIRE_DTYPES",
     "AnyMessage",
     "Bid",
-    "Cleared",
     "Critic",
     "EpisodeStart",
     "Forecast",
@@ -59,6 +58,7 @@ __all__ = [
     "Ready",
     "SchemaError",
     "Signal",
+    "SignalCleared",
     "agent_of",
     "agent_process",
     "alive_agent_key",

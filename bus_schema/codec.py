@@ -120,7 +120,7 @@ def decode(key: str, payload: bytes, *, n_envs: int | None = None) -> Message:
         raise _from_validation_error(key, err) from None
     if msg.run != run:
         raise SchemaError(key, "run", f"message run {msg.run!r} differs from key run {run!r}")
-    envs = msg.n_envs if isinstance(msg, (EpisodeStart, Signal, Bid)) else None
-    if n_envs is not None and envs is not None and envs != n_envs:
-        raise SchemaError(key, msg.envs_field, f"E = {envs} but this run has E = {n_envs}")
+    msg_n_envs = msg.n_envs if isinstance(msg, (EpisodeStart, Signal, Bid)) else None
+    if n_envs is not None and msg_n_envs is not None and msg_n_envs != n_envs:
+        raise SchemaError(key, msg.envs_field, f"E = {msg_n_envs} but this run has E = {n_envs}")
     return msg

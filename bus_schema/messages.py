@@ -207,8 +207,8 @@ class EpisodeStart(Message):
     envs_field: ClassVar[str] = "days"
 
 
-class Cleared(_Model):
-    """Results of the market clearing of one hour, for E days and the A agent buses."""
+class SignalCleared(_Model):
+    """``Signal.cleared``: the wire form of one hour's market clearing, E days x A agent buses."""
 
     dlmp_usd_per_mwh: ndarray("float64", 2, min_len=1) = Field(
         description="[E, A] DLMP at each agent bus, $/MWh (dual of the bus balance (12))"
@@ -230,7 +230,7 @@ class Cleared(_Model):
     )
 
     @model_validator(mode="after")
-    def _consistent(self) -> Cleared:
+    def _consistent(self) -> SignalCleared:
         shape = self.dlmp_usd_per_mwh.shape
         for name in ("ci_t_per_mwh", "demand_mw", "imputed", "shed_mw"):
             _check_shape(name, getattr(self, name), shape, "(E, A) of dlmp_usd_per_mwh")
@@ -273,7 +273,9 @@ class Signal(Message):
     agent_ids: list[str] = Field(
         min_length=1, description="agent ids in the order of the A columns of `cleared`"
     )
-    cleared: Cleared | None = Field(description="results of hour t-1; None exactly when t == 0")
+    cleared: SignalCleared | None = Field(
+        description="results of hour t-1; None exactly when t == 0"
+    )
     forecast: Forecast | None = Field(
         description="forecast for hour t; None exactly when t == horizon"
     )

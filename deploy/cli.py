@@ -36,7 +36,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             scenario=args.scenario,
             algo=args.algo,
             episodes=args.episodes,
-            n_envs=args.envs,
+            n_envs=args.n_envs,
             seed=args.seed,
             run=f"r{secrets.token_hex(4)}",
             kl_delta=args.kl_delta,
@@ -62,7 +62,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         return 1
     if args.no_eval:
         return 0
-    return _evaluate(run_dir, args.eval_envs)
+    return _evaluate(run_dir, args.eval_n_envs)
 
 
 def _evaluate(run_dir: Path, n_envs: int) -> int:
@@ -96,7 +96,7 @@ def _evaluate(run_dir: Path, n_envs: int) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    return _evaluate(Path(args.run_dir), args.envs)
+    return _evaluate(Path(args.run_dir), args.n_envs)
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -137,7 +137,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return bench_opf([]) or 0
     from deploy.bench import bench_train
 
-    return bench_train(args.envs, args.episodes)
+    return bench_train(args.n_envs, args.episodes)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -162,7 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
     up.add_argument("--algo", default="cmacpo", choices=algos, help="learner (default cmacpo)")
     up.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
-    up.add_argument("--envs", type=int, default=8, help="parallel days per episode E (default 8)")
+    up.add_argument(
+        "--envs", dest="n_envs", type=int, default=8, help="parallel days per episode E (default 8)"
+    )
     up.add_argument("--seed", type=int, default=0, help="seed of the DSO and the learners")
     up.add_argument("--kl-delta", type=float, default=0.02, help="trust region (default 0.02)")
     up.add_argument(
@@ -171,7 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--record", type=Path, default=None, help="record all bus traffic to FILE")
     up.add_argument("--no-eval", action="store_true", help="skip the evaluation after training")
     up.add_argument(
-        "--eval-envs", type=int, default=0, help="E of the evaluation (default: all test days)"
+        "--eval-envs",
+        dest="eval_n_envs",
+        type=int,
+        default=0,
+        help="E of the evaluation (default: all test days)",
     )
     up.set_defaults(func=cmd_up)
 
@@ -183,7 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--run-dir", required=True, type=Path, help="a directory made by lcdm up")
     ev.add_argument("--split", default="test", choices=["test"], help="days to evaluate on")
-    ev.add_argument("--envs", type=int, default=0, help="days per episode (default: all)")
+    ev.add_argument(
+        "--envs", dest="n_envs", type=int, default=0, help="days per episode (default: all)"
+    )
     ev.set_defaults(func=cmd_eval)
 
     rt = sub.add_parser(
@@ -213,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
         "a short training over the bus vs the DSO's bare OPF throughput at the same E.",
     )
     bn.add_argument("what", choices=["opf", "train"])
-    bn.add_argument("--envs", type=int, default=4, help="train: E (default 4)")
+    bn.add_argument("--envs", dest="n_envs", type=int, default=4, help="train: E (default 4)")
     bn.add_argument("--episodes", type=int, default=3, help="train: episodes (default 3)")
     bn.set_defaults(func=cmd_bench)
     return parser

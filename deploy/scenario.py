@@ -10,10 +10,11 @@ from __future__ import annotations
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from bus_schema.timing import Timing
+from dso_service.grid import NetworkName
 from load_agent.loads import LoadParams
 
 
@@ -23,20 +24,11 @@ class AgentSpec(LoadParams):
     profile: int = Field(ge=0, lt=10, description="column of the profile set's agent_load")
 
 
-class Timing(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    start_deadline_s: float = Field(120.0, gt=0, description="DSO waits this long for agents")
-    bid_deadline_s: float = Field(10.0, gt=0, description="DSO waits this long for an hour's bids")
-    ready_deadline_s: float = Field(300.0, gt=0, description="DSO waits this long for Ready")
-    consensus_deadline_s: float = Field(20.0, gt=0, description="agents wait for neighbours")
-
-
 class Scenario(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: str
-    network: Literal["ieee33", "ieee123"]
+    network: NetworkName
     horizon: int = Field(24, ge=1, le=24)
     allowance_total_t: float = Field(gt=0, description="sum of the agents' daily allowances")
     agent_power_factor: float = Field(0.95, gt=0, le=1)

@@ -17,14 +17,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dso_service.grid import GridName, load_grid
+from dso_service.grid import NetworkName, load_grid
 from dso_service.opf import OPF
 
 
 @dataclass(frozen=True)
 class BenchRow:
     network: str
-    E: int
+    n_envs: int
     build_s: float
     whole_ms: float
     clarabel_ms: float
@@ -33,39 +33,39 @@ class BenchRow:
     n_solved: int
 
 
-def _hours(opf: OPF, E: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+def _hours(opf: OPF, n_envs: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     g = opf.grid
-    scale = rng.uniform(0.5, 1.1, (E, g.n_bus))
-    avail = rng.uniform(0.0, 1.0, (E, g.n_res)) * g.res_capacity_mw
-    price = rng.uniform(20.0, 200.0, E)
-    ci = rng.uniform(0.3, 0.7, E)
+    scale = rng.uniform(0.5, 1.1, (n_envs, g.n_bus))
+    avail = rng.uniform(0.0, 1.0, (n_envs, g.n_res)) * g.res_capacity_mw
+    price = rng.uniform(20.0, 200.0, n_envs)
+    ci = rng.uniform(0.3, 0.7, n_envs)
     return g.p_load_mw * scale, g.q_load_mvar * scale, avail, price, ci
 
 
-def bench(network: GridName, E: int, repeats: int, seed: int = 0) -> BenchRow:
+def bench(network: NetworkName, n_envs: int, repeats: int, seed: int = 0) -> BenchRow:
     """Median whole and Clarabel milliseconds per instance over ``repeats`` batches of E."""
     rng = np.random.default_rng(seed)
     opf = OPF(load_grid(network))
     t0 = time.perf_counter()
-    opf.solve_batch(*_hours(opf, E, rng))
+    opf.solve_batch(*_hours(opf, n_envs, rng))
     build = time.perf_counter() - t0
     whole, own, n_opt = [], [], 0
     for _ in range(repeats):
-        args = _hours(opf, E, rng)
+        args = _hours(opf, n_envs, rng)
         t0 = time.perf_counter()
         res = opf.solve_batch(*args)
-        whole.append((time.perf_counter() - t0) / E)
-        own.append(sum(r.solve_time_s for r in res) / E)  # each holds its share of the call
+        whole.append((time.perf_counter() - t0) / n_envs)
+        own.append(sum(r.solve_time_s for r in res) / n_envs)  # each holds its share of the call
         n_opt += sum(r.status == "optimal" for r in res)
     return BenchRow(
         network,
-        E,
+        n_envs,
         build,
         1e3 * float(np.median(whole)),
         1e3 * float(np.median(own)),
         float(np.median(np.array(whole) / np.array(own))),
         n_opt,
-        repeats * E,
+        repeats * n_envs,
     )
 
 
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> list[BenchRow]:
     ap.add_argument("--sizes", nargs="+", type=int, default=[1, 16])
     ap.add_argument("--repeats", type=int, default=20)
     args = ap.parse_args(argv)
-    rows = [bench(n, E, args.repeats) for n in args.networks for E in args.sizes]
+    rows = [bench(n, n_envs, args.repeats) for n in args.networks for n_envs in args.sizes]
     print(
         f"{'network':<8} {'E':>3} {'build s':>8} {'whole ms/inst':>14} "
         f"{'clarabel ms/inst':>17} {'ratio':>6} {'optimal':>9}"

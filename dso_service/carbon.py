@@ -34,12 +34,12 @@ def source_injections(grid: Grid, result: OPFResult) -> tuple[np.ndarray, np.nda
     gen = np.clip(result.gen_p_mw, 0, None)
     res = np.clip(result.res_p_mw, 0, None)
     np.add.at(p_in, grid.gen_bus, gen)
-    np.add.at(em_in, grid.gen_bus, gen * grid.gen_ef)
+    np.add.at(em_in, grid.gen_bus, gen * grid.gen_ef_t_per_mwh)
     np.add.at(p_in, grid.res_bus, res)
-    np.add.at(em_in, grid.res_bus, res * grid.res_ef)
+    np.add.at(em_in, grid.res_bus, res * grid.res_ef_t_per_mwh)
     p_grid = max(result.p_grid_mw, 0.0)
     p_in[0] += p_grid
-    em_in[0] += p_grid * result.grid_ci
+    em_in[0] += p_grid * result.grid_ci_t_per_mwh
     return p_in, em_in
 
 
@@ -68,7 +68,7 @@ def nodal_intensity(grid: Grid, result: OPFResult) -> np.ndarray:
         A[k] = 0.0
         A[k, k] = 1.0
         if k == 0:
-            rhs[k] = result.grid_ci
+            rhs[k] = result.grid_ci_t_per_mwh
         else:
             A[k, parent[k]] = -1.0
             rhs[k] = 0.0

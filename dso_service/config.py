@@ -12,12 +12,15 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from bus_schema.timing import Timing
+from dso_service.grid import NetworkName
+
 
 class DSOConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     run: str = Field(description="run id (the key prefix lcdm/<run>)")
-    network: Literal["ieee33", "ieee123"]
+    network: NetworkName
     zenoh_config: Path = Field(description="this process's Zenoh client config (json5)")
     agent_ids: list[str] = Field(min_length=1, description="agent ids = their bus names")
     episodes: int = Field(ge=0, description="episodes to run in this phase")
@@ -28,14 +31,7 @@ class DSOConfig(BaseModel):
     agent_power_factor: float = Field(
         gt=0.0, le=1.0, default=0.95, description="power factor of agent demand (Q = P tan phi)"
     )
-    start_deadline_s: float = Field(gt=0, default=120.0, description="wait for agents at start")
-    rejoin_deadline_s: float = Field(
-        gt=0, default=15.0, description="wait for a missing agent at each episode start"
-    )
-    bid_deadline_s: float = Field(gt=0, default=10.0, description="wait for bids of one hour")
-    ready_deadline_s: float = Field(
-        gt=0, default=300.0, description="wait for Ready after an episode"
-    )
+    timing: Timing = Timing()
     state_dir: Path = Field(description="checkpoints of the DSO's own state")
     results_file: Path = Field(description="JSON-lines file of network results per hour")
     log_file: Path | None = None

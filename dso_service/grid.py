@@ -24,7 +24,7 @@ from pandapower.pypower import idx_brch
 from pandapower.toolbox import reindex_buses
 from pydantic import BaseModel, ConfigDict, Field
 
-GridName = Literal["ieee33", "ieee123"]
+NetworkName = Literal["ieee33", "ieee123"]
 
 
 class GenKind(BaseModel):
@@ -109,21 +109,21 @@ class Grid:
     q_shunt_mvar: np.ndarray
     gen_bus: np.ndarray
     gen_kind: list[str]
-    gen_a: np.ndarray
-    gen_b: np.ndarray
-    gen_c: np.ndarray
+    gen_a_usd_per_mw2h: np.ndarray
+    gen_b_usd_per_mwh: np.ndarray
+    gen_c_usd_per_h: np.ndarray
     gen_p_min_mw: np.ndarray
     gen_p_max_mw: np.ndarray
     gen_q_min_mvar: np.ndarray
     gen_q_max_mvar: np.ndarray
-    gen_ef: np.ndarray
+    gen_ef_t_per_mwh: np.ndarray
     res_bus: np.ndarray
     res_kind: list[str]
     res_capacity_mw: np.ndarray
-    res_cost: np.ndarray
-    res_ef: np.ndarray
+    res_cost_usd_per_mwh: np.ndarray
+    res_ef_t_per_mwh: np.ndarray
     p_grid_max_mw: float
-    voll: float
+    voll_usd_per_mwh: float
     _net: pp.pandapowerNet = field(repr=False)
     _index: dict[str, int] = field(repr=False)
 
@@ -154,7 +154,7 @@ class Grid:
         return copy.deepcopy(self._net)
 
 
-def _network(name: GridName) -> pp.pandapowerNet:
+def _network(name: NetworkName) -> pp.pandapowerNet:
     if name == "ieee33":
         net = pn.case33bw()  # its five tie lines are out of service; _bare drops them
         net.bus["name"] = [str(i) for i in net.bus.index]
@@ -163,7 +163,7 @@ def _network(name: GridName) -> pp.pandapowerNet:
     return pp.from_json(str(path))
 
 
-def _assets(name: GridName) -> AssetFile:
+def _assets(name: NetworkName) -> AssetFile:
     text = (resources.files("dso_service") / "assets" / f"{name}.toml").read_text()
     assets = AssetFile.model_validate(tomllib.loads(text))
     if assets.network != name:
@@ -218,7 +218,7 @@ def _orient(n_bus: int, ends: np.ndarray) -> np.ndarray:
 
 
 @cache
-def load_grid(name: GridName) -> Grid:
+def load_grid(name: NetworkName) -> Grid:
     """The network ``name`` with its assets (cached; a Grid is immutable)."""
     return build_grid(name, _network(name), _assets(name))
 
@@ -305,21 +305,21 @@ def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
         q_shunt_mvar=_readonly(-per_bus("shunt", "q_mvar", "step")),
         gen_bus=_readonly(arr([g[0] for g in gens], dtype=int)),
         gen_kind=[g[1] for g in gens],
-        gen_a=_readonly(arr([g[2].a for g in gens])),
-        gen_b=_readonly(arr([g[2].b for g in gens])),
-        gen_c=_readonly(arr([g[2].c for g in gens])),
+        gen_a_usd_per_mw2h=_readonly(arr([g[2].a for g in gens])),
+        gen_b_usd_per_mwh=_readonly(arr([g[2].b for g in gens])),
+        gen_c_usd_per_h=_readonly(arr([g[2].c for g in gens])),
         gen_p_min_mw=_readonly(arr([g[2].p_min_mw for g in gens])),
         gen_p_max_mw=_readonly(arr([g[2].p_max_mw for g in gens])),
         gen_q_min_mvar=_readonly(arr([-g[2].q_ratio * g[2].p_max_mw for g in gens])),
         gen_q_max_mvar=_readonly(arr([g[2].q_ratio * g[2].p_max_mw for g in gens])),
-        gen_ef=_readonly(arr([g[2].ef for g in gens])),
+        gen_ef_t_per_mwh=_readonly(arr([g[2].ef for g in gens])),
         res_bus=_readonly(arr([r[0] for r in res], dtype=int)),
         res_kind=[r[1] for r in res],
         res_capacity_mw=_readonly(arr([r[3] for r in res], dtype=float)),
-        res_cost=_readonly(arr([r[2].cost for r in res])),
-        res_ef=_readonly(arr([r[2].ef for r in res])),
+        res_cost_usd_per_mwh=_readonly(arr([r[2].cost for r in res])),
+        res_ef_t_per_mwh=_readonly(arr([r[2].ef for r in res])),
         p_grid_max_mw=assets.p_grid_max_mw,
-        voll=assets.voll_usd_per_mwh,
+        voll_usd_per_mwh=assets.voll_usd_per_mwh,
         _net=net,
         _index=index,
     )

@@ -44,8 +44,9 @@ def hour_inputs(grid: Grid, profiles: Profiles, days: np.ndarray, hour: int) -> 
 
 
 @dataclass(frozen=True)
-class ClearedHour:
-    """What the DSO publishes about one cleared hour, at the agent buses, plus the raw results."""
+class MarketClearing:
+    """The DSO's own outcome of clearing one hour: what it publishes at the agent buses (as a
+    ``bus_schema.SignalCleared``) plus the raw OPF results it keeps."""
 
     dlmp_usd_per_mwh: np.ndarray  # [E, A]
     ci_t_per_mwh: np.ndarray  # [E, A]
@@ -66,7 +67,7 @@ def clear_hour(
     agent_bus: np.ndarray,
     demand_mw: np.ndarray,
     power_factor: float,
-) -> ClearedHour:
+) -> MarketClearing:
     """Clear E copies of one hour: agents' demand [E, A] added at their buses, one batched OPF.
 
     Agent reactive demand is P tan(acos(pf)). DLMP is the OPF's dual of (12), carbon intensity
@@ -89,12 +90,12 @@ def clear_hour(
     for e, res in enumerate(results):
         if res.status != "optimal":
             continue
-        dlmp[e] = res.dlmp[agent_bus]
+        dlmp[e] = res.dlmp_usd_per_mwh[agent_bus]
         ci[e] = nodal_intensity(grid, res)[agent_bus]
         shed[e] = res.shed_mw[agent_bus]
         v_min[e] = res.v_pu.min()
         v_max[e] = res.v_pu.max()
-    return ClearedHour(dlmp, ci, shed, v_min, v_max, results)
+    return MarketClearing(dlmp, ci, shed, v_min, v_max, results)
 
 
 class BidBook:

@@ -19,7 +19,7 @@ P, Q entering its series impedance at s, squared current I, squared voltages v):
 
 The relaxation is exact when cost strictly increases with losses, which holds here since every
 source has a positive marginal cost (so the wholesale price must be > 0: at a price <= 0 the
-relaxation may burn power in fictitious losses); ``OPFResult.gap`` reports
+relaxation may burn power in fictitious losses); ``OPFResult.gap_pu`` reports
 max |I tau v - P^2 - Q^2| so that any inexact hour is visible.
 """
 
@@ -45,18 +45,18 @@ CLARABEL_OPTS: dict[str, float | int] = {
 
 @dataclass(frozen=True)
 class OPFResult:
-    """One cleared hour. Powers in MW / Mvar, prices in $/MWh, ``gap`` and ``i_sq`` in the
+    """One cleared hour. Powers in MW / Mvar, prices in $/MWh, ``gap_pu`` and ``i_sq_pu`` in the
     model's per unit, ``solve_time_s`` Clarabel's own time for the call divided by the hours
     it cleared. ``status`` is ``"optimal"``, ``"optimal_inaccurate"`` (Clarabel met only its
     reduced tolerances; values are filled) or ``"solver_error: <why>"`` (values are NaN)."""
 
     status: str
-    cost: float
-    dlmp: np.ndarray
+    cost_usd_per_h: float
+    dlmp_usd_per_mwh: np.ndarray
     v_pu: np.ndarray
     p_from_mw: np.ndarray
     q_from_mvar: np.ndarray
-    i_sq: np.ndarray
+    i_sq_pu: np.ndarray
     loss_mw: np.ndarray
     gen_p_mw: np.ndarray
     gen_q_mvar: np.ndarray
@@ -68,20 +68,20 @@ class OPFResult:
     q_inj_mvar: np.ndarray
     p_load_mw: np.ndarray
     q_load_mvar: np.ndarray
-    price: float
-    grid_ci: float
-    gap: float
+    price_usd_per_mwh: float
+    grid_ci_t_per_mwh: float
+    gap_pu: float
     solve_time_s: float
 
 
 class _Block:
     """The cvxpy problem for E independent hours (variables hour-major: index e * k + j)."""
 
-    def __init__(self, grid: Grid, E: int) -> None:
+    def __init__(self, grid: Grid, n_envs: int) -> None:
         g = grid
         n, L, G, R = g.n_bus, g.n_line, g.n_gen, g.n_res
         base = g.base_mva
-        eye = sp.identity(E, format="csr")
+        eye = sp.identity(n_envs, format="csr")
 
         def block(m: sp.spmatrix) -> sp.csr_matrix:
             return sp.kron(eye, m, format="csr")
@@ -96,26 +96,26 @@ class _Block:
         r, x, z2 = g.r_pu, g.x_pu, g.r_pu**2 + g.x_pu**2
         b_half = Cf @ (g.b_pu / 2) + Ct @ (g.b_pu / 2)
 
-        self.p_load = cp.Parameter(E * n, name="p_load")
-        self.q_load = cp.Parameter(E * n, name="q_load")
-        self.shed_max = cp.Parameter(E * n, nonneg=True, name="shed_max")
-        self.res_avail = cp.Parameter(E * R, nonneg=True, name="res_avail")
-        self.price = cp.Parameter(E, name="price")
+        self.p_load = cp.Parameter(n_envs * n, name="p_load")
+        self.q_load = cp.Parameter(n_envs * n, name="q_load")
+        self.shed_max = cp.Parameter(n_envs * n, nonneg=True, name="shed_max")
+        self.res_avail = cp.Parameter(n_envs * R, nonneg=True, name="res_avail")
+        self.price = cp.Parameter(n_envs, name="price")
 
-        self.v = cp.Variable(E * n, name="v")
-        self.P = cp.Variable(E * L, name="P")
-        self.Q = cp.Variable(E * L, name="Q")
-        self.i_sq = cp.Variable(E * L, name="i_sq")
-        self.pg = cp.Variable(E * G, name="pg")
-        self.qg = cp.Variable(E * G, name="qg")
+        self.v = cp.Variable(n_envs * n, name="v")
+        self.P = cp.Variable(n_envs * L, name="P")
+        self.Q = cp.Variable(n_envs * L, name="Q")
+        self.i_sq = cp.Variable(n_envs * L, name="i_sq")
+        self.pg = cp.Variable(n_envs * G, name="pg")
+        self.qg = cp.Variable(n_envs * G, name="qg")
         # renewable output and shedding as fractions of their parametric bounds, so a zero
         # availability or load never makes a box degenerate (0 <= x <= 0), where an IPM loses
         # accuracy (ieee123, real profiles: 4 of 72 batches short of full accuracy, 25 without)
-        self.res_frac = cp.Variable(E * R, name="res_frac")
+        self.res_frac = cp.Variable(n_envs * R, name="res_frac")
         self.pre = cp.multiply(self.res_avail, self.res_frac)
-        self.p_grid = cp.Variable(E, name="p_grid")
-        self.q_grid = cp.Variable(E, name="q_grid")
-        self.shed_frac = cp.Variable(E * n, name="shed_frac")
+        self.p_grid = cp.Variable(n_envs, name="p_grid")
+        self.q_grid = cp.Variable(n_envs, name="q_grid")
+        self.shed_frac = cp.Variable(n_envs * n, name="shed_frac")
         self.shed = cp.multiply(self.shed_max, self.shed_frac)
 
         P, Q, i_sq, v = self.P, self.Q, self.i_sq, self.v
@@ -123,7 +123,7 @@ class _Block:
         supply_q = block(Cg) @ self.qg + block(e0) @ self.q_grid
         arrive_p = block(Ct) @ P - block(Ct @ sp.diags(r)) @ i_sq - block(Cf) @ P
         arrive_q = block(Ct) @ Q - block(Ct @ sp.diags(x)) @ i_sq - block(Cf) @ Q
-        q_fixed = np.tile(g.q_shunt_mvar / base, E)
+        q_fixed = np.tile(g.q_shunt_mvar / base, n_envs)
         # (12): written as (load - supply) == 0 so that its dual is d(cost)/d(load) directly
         self.balance_p = self.p_load - self.shed - supply_p - arrive_p == 0
         balance_q = self.q_load - q_fixed - supply_q - arrive_q - block(sp.diags(b_half)) @ v == 0
@@ -141,9 +141,9 @@ class _Block:
             cp.vstack([2 * base * P, 2 * base * Q, base**2 * i_sq - u_from]),
             axis=0,
         )
-        not_sub = np.tile(np.arange(n) != 0, E)
+        not_sub = np.tile(np.arange(n) != 0, n_envs)
         sub = ~not_sub
-        tile = lambda a: np.tile(a, E)  # noqa: E731
+        tile = lambda a: np.tile(a, n_envs)  # noqa: E731
         cons = [
             self.balance_p,
             balance_q,
@@ -166,15 +166,15 @@ class _Block:
         ]
         s = base / COST_SCALE
         cost = (
-            cp.sum_squares(cp.multiply(tile(np.sqrt(g.gen_a * base * s)), self.pg))
-            + tile(g.gen_b * s) @ self.pg
-            + tile(g.res_cost * s) @ self.pre
+            cp.sum_squares(cp.multiply(tile(np.sqrt(g.gen_a_usd_per_mw2h * base * s)), self.pg))
+            + tile(g.gen_b_usd_per_mwh * s) @ self.pg
+            + tile(g.res_cost_usd_per_mwh * s) @ self.pre
             + s * (self.price @ self.p_grid)
-            + g.voll * s * cp.sum(self.shed)
+            + g.voll_usd_per_mwh * s * cp.sum(self.shed)
         )
         self.problem = cp.Problem(cp.Minimize(cost), cons)
         assert self.problem.is_dcp(dpp=True)
-        self.grid, self.E = grid, E
+        self.grid, self.n_envs = grid, n_envs
 
 
 class OPF:
@@ -184,18 +184,18 @@ class OPF:
         self.grid = grid
         self._blocks: dict[int, _Block] = {}
 
-    def _block(self, E: int) -> _Block:
-        if E not in self._blocks:
-            self._blocks[E] = _Block(self.grid, E)
-        return self._blocks[E]
+    def _block(self, n_envs: int) -> _Block:
+        if n_envs not in self._blocks:
+            self._blocks[n_envs] = _Block(self.grid, n_envs)
+        return self._blocks[n_envs]
 
     def solve(
         self,
         p_load_mw: np.ndarray,
         q_load_mvar: np.ndarray,
         res_avail_mw: np.ndarray,
-        price: float,
-        grid_ci: float,
+        price_usd_per_mwh: float,
+        grid_ci_t_per_mwh: float,
     ) -> OPFResult:
         """Clear one hour: loads per bus, available renewable output per unit, wholesale price
         ($/MWh) and grid carbon intensity (t/MWh, carried through for the carbon flow)."""
@@ -203,8 +203,8 @@ class OPF:
             np.asarray(p_load_mw, dtype=float)[None],
             np.asarray(q_load_mvar, dtype=float)[None],
             np.asarray(res_avail_mw, dtype=float)[None],
-            np.array([price], dtype=float),
-            np.array([grid_ci], dtype=float),
+            np.array([price_usd_per_mwh], dtype=float),
+            np.array([grid_ci_t_per_mwh], dtype=float),
         )[0]
 
     def solve_batch(
@@ -212,8 +212,8 @@ class OPF:
         p_load_mw: np.ndarray,
         q_load_mvar: np.ndarray,
         res_avail_mw: np.ndarray,
-        price: np.ndarray,
-        grid_ci: np.ndarray,
+        price_usd_per_mwh: np.ndarray,
+        grid_ci_t_per_mwh: np.ndarray,
     ) -> list[OPFResult]:
         """Clear E independent hours in one Clarabel call; arrays are [E, n_bus], [E, n_res]
         and [E]. Never raises on a solver failure: the results carry the status."""
@@ -221,27 +221,28 @@ class OPF:
         p_load = np.asarray(p_load_mw, dtype=float)
         q_load = np.asarray(q_load_mvar, dtype=float)
         avail = np.asarray(res_avail_mw, dtype=float)
-        price = np.asarray(price, dtype=float).reshape(-1)
-        grid_ci = np.asarray(grid_ci, dtype=float).reshape(-1)
-        E = len(price)
+        price = np.asarray(price_usd_per_mwh, dtype=float).reshape(-1)
+        grid_ci = np.asarray(grid_ci_t_per_mwh, dtype=float).reshape(-1)
+        n_envs = len(price)
         if (
-            p_load.shape != (E, g.n_bus)
-            or q_load.shape != (E, g.n_bus)
-            or avail.shape != (E, g.n_res)
-            or grid_ci.shape != (E,)
+            p_load.shape != (n_envs, g.n_bus)
+            or q_load.shape != (n_envs, g.n_bus)
+            or avail.shape != (n_envs, g.n_res)
+            or grid_ci.shape != (n_envs,)
         ):
             raise ValueError(
                 f"shapes p{p_load.shape} q{q_load.shape} res{avail.shape} price{price.shape} "
-                f"ci{grid_ci.shape} do not fit E={E}, n_bus={g.n_bus}, n_res={g.n_res}"
+                f"ci{grid_ci.shape} do not fit n_envs={n_envs}, n_bus={g.n_bus}, n_res={g.n_res}"
             )
         inputs = {"p_load_mw": p_load, "q_load_mvar": q_load, "res_avail_mw": avail}
         bad = [k for k, a in {**inputs, "price": price}.items() if not np.isfinite(a).all()]
         if bad:
             status = f"solver_error: non-finite input {', '.join(bad)}"
             return [
-                self._failed(status, p_load[e], q_load[e], price[e], grid_ci[e]) for e in range(E)
+                self._failed(status, p_load[e], q_load[e], price[e], grid_ci[e])
+                for e in range(n_envs)
             ]
-        blk = self._block(E)
+        blk = self._block(n_envs)
         base = g.base_mva
         blk.p_load.value = p_load.reshape(-1) / base
         blk.q_load.value = q_load.reshape(-1) / base
@@ -257,14 +258,16 @@ class OPF:
             if not status.startswith("solver_error"):
                 status = f"solver_error: {status}"
             return [
-                self._failed(status, p_load[e], q_load[e], price[e], grid_ci[e]) for e in range(E)
+                self._failed(status, p_load[e], q_load[e], price[e], grid_ci[e])
+                for e in range(n_envs)
             ]
-        solve_time = float(blk.problem.solver_stats.solve_time or 0.0) / E
-        if status == "optimal_inaccurate" and E > 1:
+        solve_time = float(blk.problem.solver_stats.solve_time or 0.0) / n_envs
+        if status == "optimal_inaccurate" and n_envs > 1:
             # One near-degenerate hour (e.g. a price equal to k_re) can stall the whole block
             # just short of full accuracy; re-clear hour by hour, charging the block's time too.
             singles = [
-                self.solve(p_load[e], q_load[e], avail[e], price[e], grid_ci[e]) for e in range(E)
+                self.solve(p_load[e], q_load[e], avail[e], price[e], grid_ci[e])
+                for e in range(n_envs)
             ]
             return [replace(r, solve_time_s=r.solve_time_s + solve_time) for r in singles]
         return self._unpack(blk, status, p_load, q_load, price, grid_ci, solve_time)
@@ -279,40 +282,42 @@ class OPF:
         grid_ci: np.ndarray,
         solve_time: float,
     ) -> list[OPFResult]:
-        g, E, base = self.grid, blk.E, self.grid.base_mva
+        g, n_envs, base = self.grid, blk.n_envs, self.grid.base_mva
 
         def val(var: cp.Expression) -> np.ndarray:
-            return np.asarray(var.value).reshape(E, -1)
+            return np.asarray(var.value).reshape(n_envs, -1)
 
         v, P, Q, i_sq = val(blk.v), val(blk.P), val(blk.Q), val(blk.i_sq)
         pg, qg, pre, shed = val(blk.pg), val(blk.qg), val(blk.pre), val(blk.shed)
         p_grid, q_grid = val(blk.p_grid)[:, 0], val(blk.q_grid)[:, 0]
-        dlmp = np.asarray(blk.balance_p.dual_value).reshape(E, -1) * COST_SCALE / base
+        dlmp = np.asarray(blk.balance_p.dual_value).reshape(n_envs, -1) * COST_SCALE / base
         u_from = v[:, g.from_bus] * g.tau_from
         gap = np.abs(i_sq * u_from - P**2 - Q**2).max(axis=1)
         q_from = Q - v[:, g.from_bus] * g.b_pu / 2
-        p_inj = np.zeros((E, g.n_bus))
-        q_inj = np.tile(g.q_shunt_mvar, (E, 1)) - q_load
+        p_inj = np.zeros((n_envs, g.n_bus))
+        q_inj = np.tile(g.q_shunt_mvar, (n_envs, 1)) - q_load
         p_inj -= p_load - shed * base
         np.add.at(p_inj, (slice(None), g.gen_bus), pg * base)
         np.add.at(p_inj, (slice(None), g.res_bus), pre * base)
         np.add.at(q_inj, (slice(None), g.gen_bus), qg * base)
         pg_mw = pg * base
         cost = (
-            (g.gen_a * pg_mw**2 + g.gen_b * pg_mw + g.gen_c).sum(axis=1)
-            + (g.res_cost * pre * base).sum(axis=1)
+            (g.gen_a_usd_per_mw2h * pg_mw**2 + g.gen_b_usd_per_mwh * pg_mw + g.gen_c_usd_per_h).sum(
+                axis=1
+            )
+            + (g.res_cost_usd_per_mwh * pre * base).sum(axis=1)
             + price * p_grid * base
-            + g.voll * shed.sum(axis=1) * base
+            + g.voll_usd_per_mwh * shed.sum(axis=1) * base
         )
         return [
             OPFResult(
                 status=status,
-                cost=float(cost[e]),
-                dlmp=dlmp[e],
+                cost_usd_per_h=float(cost[e]),
+                dlmp_usd_per_mwh=dlmp[e],
                 v_pu=np.sqrt(np.clip(v[e], 0, None)),
                 p_from_mw=P[e] * base,
                 q_from_mvar=q_from[e] * base,
-                i_sq=i_sq[e],
+                i_sq_pu=i_sq[e],
                 loss_mw=g.r_pu * i_sq[e] * base,
                 gen_p_mw=pg_mw[e],
                 gen_q_mvar=qg[e] * base,
@@ -324,12 +329,12 @@ class OPF:
                 q_inj_mvar=q_inj[e],
                 p_load_mw=p_load[e].copy(),
                 q_load_mvar=q_load[e].copy(),
-                price=float(price[e]),
-                grid_ci=float(grid_ci[e]),
-                gap=float(gap[e]),
+                price_usd_per_mwh=float(price[e]),
+                grid_ci_t_per_mwh=float(grid_ci[e]),
+                gap_pu=float(gap[e]),
                 solve_time_s=solve_time,
             )
-            for e in range(E)
+            for e in range(n_envs)
         ]
 
     def _failed(
@@ -342,12 +347,12 @@ class OPF:
 
         return OPFResult(
             status=status,
-            cost=float("nan"),
-            dlmp=nan(g.n_bus),
+            cost_usd_per_h=float("nan"),
+            dlmp_usd_per_mwh=nan(g.n_bus),
             v_pu=nan(g.n_bus),
             p_from_mw=nan(g.n_line),
             q_from_mvar=nan(g.n_line),
-            i_sq=nan(g.n_line),
+            i_sq_pu=nan(g.n_line),
             loss_mw=nan(g.n_line),
             gen_p_mw=nan(g.n_gen),
             gen_q_mvar=nan(g.n_gen),
@@ -359,8 +364,8 @@ class OPF:
             q_inj_mvar=nan(g.n_bus),
             p_load_mw=p_load.copy(),
             q_load_mvar=q_load.copy(),
-            price=float(price),
-            grid_ci=float(grid_ci),
-            gap=float("nan"),
+            price_usd_per_mwh=float(price),
+            grid_ci_t_per_mwh=float(grid_ci),
+            gap_pu=float("nan"),
             solve_time_s=float("nan"),
         )

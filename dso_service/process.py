@@ -22,11 +22,11 @@ from pydantic import BaseModel
 
 from bus_schema import (
     Bid,
-    Cleared,
     EpisodeStart,
     Forecast,
     Ready,
     Signal,
+    SignalCleared,
     agent_of,
     alive_dso_key,
     encode,
@@ -130,7 +130,7 @@ class DSOService:
     def _collect_bids(self, inbox: Inbox, episode: int, t: int) -> None:
         """Take bids for (episode, t) until every live agent has bid or the deadline passes."""
         self.book.open_hour()
-        deadline = time.monotonic() + self.cfg.bid_deadline_s
+        deadline = time.monotonic() + self.cfg.timing.bid_deadline_s
         while any(not self.book.has(a) for a in self.live):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -162,7 +162,7 @@ class DSOService:
         """
         expected = set(self.live)
         ready: set[str] = set()
-        deadline = time.monotonic() + self.cfg.ready_deadline_s
+        deadline = time.monotonic() + self.cfg.timing.ready_deadline_s
         while (expected & self.live) - ready:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -207,13 +207,13 @@ class DSOService:
             pub_signal = declare_publisher(session, signal_key(cfg.run))
             token = declare_token(session, alive_dso_key(cfg.run))
             try:
-                self._wait_for_agents(inbox, cfg.start_deadline_s)
+                self._wait_for_agents(inbox, cfg.timing.start_deadline_s)
                 for pub in (pub_episode, pub_signal):
-                    wait_for_subscriber(pub, cfg.start_deadline_s)
+                    wait_for_subscriber(pub, cfg.timing.start_deadline_s)
                 with cfg.results_file.open("a", encoding="utf-8") as results:
                     while self.state.episode < cfg.episodes:
                         # a crashed agent being restarted joins at the next episode start
-                        self._wait_for_agents(inbox, cfg.rejoin_deadline_s)
+                        self._wait_for_agents(inbox, cfg.timing.rejoin_deadline_s)
                         self._run_episode(inbox, pub_episode, pub_signal, results)
                         self.state.episode += 1
                         self.state.rng = self.rng.bit_generator.state
@@ -254,7 +254,7 @@ class DSOService:
                 )
             )
         )
-        cleared: Cleared | None = None
+        cleared: SignalCleared | None = None
         n_imputed = 0
         opf_s = 0.0
         for t in range(cfg.horizon + 1):
@@ -289,7 +289,7 @@ class DSOService:
                 self.opf, self.grid, inputs, self.agent_bus, demand, cfg.agent_power_factor
             )
             opf_s += time.perf_counter() - tic
-            cleared = Cleared(
+            cleared = SignalCleared(
                 dlmp_usd_per_mwh=hour.dlmp_usd_per_mwh,
                 ci_t_per_mwh=hour.ci_t_per_mwh,
                 demand_mw=demand,
@@ -309,8 +309,8 @@ class DSOService:
                         "v_pu_min": hour.v_pu_min.tolist(),
                         "v_pu_max": hour.v_pu_max.tolist(),
                         "shed_mw": [float(r.shed_mw.sum()) for r in hour.results],
-                        "cost_usd": [float(r.cost) for r in hour.results],
-                        "gap": max(float(r.gap) for r in hour.results),
+                        "cost_usd": [float(r.cost_usd_per_h) for r in hour.results],
+                        "gap": max(float(r.gap_pu) for r in hour.results),
                         "imputed": [cfg.agent_ids[a] for a in np.flatnonzero(imputed[0])],
                     }
                 )

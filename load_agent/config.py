@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from bus_schema.timing import Timing
 from load_agent.learners import LearnerConfig
 from load_agent.loads import LoadParams
 
@@ -33,10 +34,7 @@ class AgentConfig(BaseModel):
     weights: dict[str, float] = Field(
         default_factory=dict, description="consensus weights (53): own id and each neighbour"
     )
-    consensus_deadline_s: float = Field(gt=0, default=20.0)
-    dso_grace_s: float = Field(
-        gt=0, default=60.0, description="exit when the DSO is gone this long"
-    )
+    timing: Timing = Timing()
     checkpoint_dir: Path
     metrics_file: Path
     eval_file: Path

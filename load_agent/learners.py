@@ -61,7 +61,7 @@ from load_agent.gae import gae
 from load_agent.loads import LoadParams, LoadState, settle
 from load_agent.observation import (
     PRIVATE_DIM,
-    Cleared,
+    ObservedClearing,
     ObsScales,
     PublicInputs,
     private_obs,
@@ -231,7 +231,9 @@ class Learner:
         if state.t >= self.horizon:
             raise RuntimeError("the episode's horizon is over: call update()")
         if self.reward_head is not None and self._hours and self._hours[-1].post is None:
-            last = Cleared(inp.last_dlmp, inp.last_ci, inp.last_demand_mw)
+            last = ObservedClearing(
+                inp.last_dlmp_usd_per_mwh, inp.last_ci_t_per_mwh, inp.last_demand_mw
+            )
             self._hours[-1].post = self._post(self._hours[-1].inp, last)
         pub = public_obs(inp, self.cfg.obs_scales)
         obs = np.concatenate([pub, private_obs(state, self._uc[:, state.t])], axis=1)
@@ -254,10 +256,10 @@ class Learner:
 
     def settle(
         self,
-        dlmp: np.ndarray,
-        ci: np.ndarray,
+        dlmp_usd_per_mwh: np.ndarray,
+        ci_t_per_mwh: np.ndarray,
         valid: np.ndarray,
-        cleared: Cleared | None = None,
+        cleared: ObservedClearing | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Settle the hour last acted: (reward $, cost t), each [E, n_loads].
 
@@ -270,9 +272,13 @@ class Learner:
         if not self._hours or self._hours[-1].reward is not None:
             raise RuntimeError("settle() without an unsettled act()")
         hour = self._hours[-1]
-        reward, cost = settle(hour.demand_mw, hour.p_a_mw, dlmp, ci, self.loads)
+        reward, cost = settle(
+            hour.demand_mw, hour.p_a_mw, dlmp_usd_per_mwh, ci_t_per_mwh, self.loads
+        )
         hour.reward, hour.cost = reward, cost
-        hour.exo_reward, hour.exo_cost = settle(hour.uc_mw, 0.0 * hour.p_a_mw, dlmp, ci, self.loads)
+        hour.exo_reward, hour.exo_cost = settle(
+            hour.uc_mw, 0.0 * hour.p_a_mw, dlmp_usd_per_mwh, ci_t_per_mwh, self.loads
+        )
         hour.valid = np.broadcast_to(np.asarray(valid, dtype=bool), reward.shape).copy()
         if cleared is not None and self.reward_head is not None:
             hour.post = self._post(hour.inp, cleared)
@@ -366,7 +372,7 @@ class Learner:
             raise RuntimeError("no episode in progress: call begin_episode()")
         return self._state
 
-    def _post(self, inp: PublicInputs, cleared: Cleared) -> np.ndarray:
+    def _post(self, inp: PublicInputs, cleared: ObservedClearing) -> np.ndarray:
         return public_obs(inp.with_cleared(cleared), self.cfg.obs_scales)
 
     def _train_on_episode(
@@ -387,7 +393,7 @@ class Learner:
         action = HybridAction(stack("alpha").float(), stack("o"))
         free = stack("free")
         w = stack("valid").all(-1).float()  # [E, T]
-        n_days = obs.shape[0]
+        n_envs = obs.shape[0]
         reward_t = torch.from_numpy(reward).float()
         cost_t = torch.from_numpy(cost).float()
         if cfg.algo == "ppo-penalty":
@@ -413,7 +419,7 @@ class Learner:
         with torch.no_grad():
             old = self.actor(obs, free).detach()
             old_logp = old.log_prob(action)
-        batch = _Batch(obs, free, action, old, old_logp, adv, adv_c, w, n_days)
+        batch = _Batch(obs, free, action, old, old_logp, adv, adv_c, w, n_envs)
         step = self._cpo_step if cfg.algo in TRUST_REGION else self._ppo_steps
         diag = step(batch, c)
         diag["c"] = c
@@ -476,7 +482,7 @@ class Learner:
         def surrogates(dist: HybridDist) -> tuple[Tensor, Tensor, Tensor]:
             ratio = torch.exp(dist.log_prob(batch.action) - batch.old_logp)
             reward_sur = _wmean(ratio * batch.adv, batch.w)
-            cost_sur = (ratio * batch.adv_c * batch.w).sum() / batch.n_days * cost_weight
+            cost_sur = (ratio * batch.adv_c * batch.w).sum() / batch.n_envs * cost_weight
             return reward_sur, cost_sur, _wmean(batch.old.kl(dist), batch.w)
 
         dist = self.actor(batch.obs, batch.free)
@@ -565,7 +571,7 @@ class _Batch:
     adv: Tensor
     adv_c: Tensor
     w: Tensor
-    n_days: int
+    n_envs: int
 
 
 def make_learner(

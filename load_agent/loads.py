@@ -57,14 +57,14 @@ def utility(p_a_mw: np.ndarray, params: LoadParams | Sequence[LoadParams]) -> np
 def settle(
     p_load_mw: np.ndarray,
     p_a_mw: np.ndarray,
-    dlmp: np.ndarray,
-    ci: np.ndarray,
+    dlmp_usd_per_mwh: np.ndarray,
+    ci_t_per_mwh: np.ndarray,
     params: LoadParams | Sequence[LoadParams],
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reward and cost of one hour: (utility - DLMP * P_load in $, ci * P_load in t) (5), (7)."""
     p_load = np.asarray(p_load_mw, dtype=float)
-    reward = utility(p_a_mw, params) - np.asarray(dlmp, dtype=float) * p_load
-    return reward, np.asarray(ci, dtype=float) * p_load
+    reward = utility(p_a_mw, params) - np.asarray(dlmp_usd_per_mwh, dtype=float) * p_load
+    return reward, np.asarray(ci_t_per_mwh, dtype=float) * p_load
 
 
 class LoadState:

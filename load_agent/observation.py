@@ -37,8 +37,9 @@ class ObsScales(BaseModel):
 
 
 @dataclass(frozen=True)
-class Cleared:
-    """Cleared results of one hour at all A agent buses, [E, A] each (what a Signal carries)."""
+class ObservedClearing:
+    """The agent's view of one cleared hour at all A agent buses, [E, A] each: what it takes
+    from a Signal's ``SignalCleared`` (or the in-process simulator's clearing)."""
 
     dlmp_usd_per_mwh: np.ndarray
     ci_t_per_mwh: np.ndarray
@@ -55,16 +56,16 @@ class PublicInputs:
     price_usd_per_mwh: np.ndarray
     grid_ci_t_per_mwh: np.ndarray
     res_avail_mw: np.ndarray
-    last_dlmp: np.ndarray
-    last_ci: np.ndarray
+    last_dlmp_usd_per_mwh: np.ndarray
+    last_ci_t_per_mwh: np.ndarray
     last_demand_mw: np.ndarray
 
-    def with_cleared(self, cleared: Cleared) -> PublicInputs:
+    def with_cleared(self, cleared: ObservedClearing) -> PublicInputs:
         """This hour's forecast with this hour's own cleared results: the post-decision inputs."""
         return replace(
             self,
-            last_dlmp=cleared.dlmp_usd_per_mwh,
-            last_ci=cleared.ci_t_per_mwh,
+            last_dlmp_usd_per_mwh=cleared.dlmp_usd_per_mwh,
+            last_ci_t_per_mwh=cleared.ci_t_per_mwh,
             last_demand_mw=cleared.demand_mw,
         )
 
@@ -85,8 +86,8 @@ def public_obs(inp: PublicInputs, scales: ObsScales) -> np.ndarray:
         price[:, None] / scales.price_usd_per_mwh,
         np.asarray(inp.grid_ci_t_per_mwh, dtype=float)[:, None] / scales.ci_t_per_mwh,
         np.asarray(inp.res_avail_mw, dtype=float).reshape(n_envs, -1) / scales.res_mw,
-        np.asarray(inp.last_dlmp, dtype=float) / scales.price_usd_per_mwh,
-        np.asarray(inp.last_ci, dtype=float) / scales.ci_t_per_mwh,
+        np.asarray(inp.last_dlmp_usd_per_mwh, dtype=float) / scales.price_usd_per_mwh,
+        np.asarray(inp.last_ci_t_per_mwh, dtype=float) / scales.ci_t_per_mwh,
         np.asarray(inp.last_demand_mw, dtype=float) / scales.demand_mw,
     ]
     return np.concatenate(parts, axis=1).astype(np.float32)

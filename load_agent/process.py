@@ -46,7 +46,7 @@ from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_s
 from load_agent.config import AgentConfig
 from load_agent.consensus import consensus_distance, mix
 from load_agent.learners import make_learner
-from load_agent.observation import Cleared as ClearedHour
+from load_agent.observation import Cleared as ObservedClearing
 from load_agent.observation import PublicInputs
 
 METRIC_FIELDS = [
@@ -185,7 +185,7 @@ class AgentProcess:
             cleared.dlmp_usd_per_mwh[:, self.cols],
             cleared.ci_t_per_mwh[:, self.cols],
             valid,
-            ClearedHour(cleared.dlmp_usd_per_mwh, cleared.ci_t_per_mwh, cleared.demand_mw),
+            ObservedClearing(cleared.dlmp_usd_per_mwh, cleared.ci_t_per_mwh, cleared.demand_mw),
         )
         self.rewards.append(reward)
         self.costs.append(cost)
@@ -208,8 +208,8 @@ class AgentProcess:
             price_usd_per_mwh=fc.price_usd_per_mwh,
             grid_ci_t_per_mwh=fc.grid_ci_t_per_mwh,
             res_avail_mw=fc.res_avail_mw,
-            last_dlmp=last[0],
-            last_ci=last[1],
+            last_dlmp_usd_per_mwh=last[0],
+            last_ci_t_per_mwh=last[1],
             last_demand_mw=last[2],
         )
         assert self.episode is not None
@@ -264,8 +264,8 @@ class AgentProcess:
         own_id = self.own[0]
         own = self.learner.critic_vector()
         pub = pubs[own_id]["critic"]
-        wait_for_subscriber(pub, self.cfg.consensus_deadline_s)
-        deadline = time.monotonic() + self.cfg.consensus_deadline_s
+        wait_for_subscriber(pub, self.cfg.timing.consensus_deadline_s)
+        deadline = time.monotonic() + self.cfg.timing.consensus_deadline_s
         self.outgoing_critic = OutgoingCritic(
             pub, encode(Critic(run=self.cfg.run, episode=episode, round=0, params=own)), deadline
         )
@@ -408,7 +408,7 @@ class AgentProcess:
                 continue
             if item is None:
                 gone = self.dso_gone_since
-                if gone is not None and time.monotonic() - gone > self.cfg.dso_grace_s:
+                if gone is not None and time.monotonic() - gone > self.cfg.timing.dso_grace_s:
                     log_event(self.logger, "dso gone, exiting", episodes_done=self.episodes_done)
                     return 0
                 continue

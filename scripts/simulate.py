@@ -35,7 +35,7 @@ from dso_service.market import clear_hour, hour_inputs  # noqa: E402
 from dso_service.opf import OPF  # noqa: E402
 from dso_service.profiles import load_profiles  # noqa: E402
 from load_agent.learners import Learner, LearnerConfig, make_learner  # noqa: E402
-from load_agent.observation import Cleared, PublicInputs  # noqa: E402
+from load_agent.observation import ObservedClearing, PublicInputs  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -70,21 +70,21 @@ class RealMarket:
         days = np.asarray(days, dtype=np.int64)
         return ProfileDays(days, self.uc_year[days, : self.horizon])
 
-    def sample_days(self, rng: np.random.Generator, n_days: int) -> ProfileDays:
+    def sample_days(self, rng: np.random.Generator, n_envs: int) -> ProfileDays:
         """E distinct training days (as dso_service.process.episode_days draws them)."""
-        return self.days(rng.choice(self.profiles.train_days, size=n_days, replace=False))
+        return self.days(rng.choice(self.profiles.train_days, size=n_envs, replace=False))
 
-    def test_episodes(self, n_days: int | None = None) -> list[ProfileDays]:
+    def test_episodes(self, n_envs: int | None = None) -> list[ProfileDays]:
         """Every held-out test day once, E per episode (default: all in one), in order (the
         last one wraps), as dso_service.process.episode_days does."""
         test = np.asarray(self.profiles.test_days, dtype=np.int64)
-        n_days = n_days or len(test)
-        n_episodes = -(-len(test) // n_days)
+        n_envs = n_envs or len(test)
+        n_episodes = -(-len(test) // n_envs)
         return [
-            self.days(test[(k * n_days + np.arange(n_days)) % len(test)]) for k in range(n_episodes)
+            self.days(test[(k * n_envs + np.arange(n_envs)) % len(test)]) for k in range(n_episodes)
         ]
 
-    def inputs(self, days: ProfileDays, t: int, last: Cleared | None) -> PublicInputs:
+    def inputs(self, days: ProfileDays, t: int, last: ObservedClearing | None) -> PublicInputs:
         hour = hour_inputs(self.grid, self.profiles, days.days, t)
         return public_inputs(
             t,
@@ -95,12 +95,12 @@ class RealMarket:
             len(self.agent_ids),
         )
 
-    def clear(self, days: ProfileDays, t: int, demand_mw: np.ndarray) -> Cleared:
+    def clear(self, days: ProfileDays, t: int, demand_mw: np.ndarray) -> ObservedClearing:
         hour = hour_inputs(self.grid, self.profiles, days.days, t)
         cleared = clear_hour(
             self.opf, self.grid, hour, self.agent_bus, demand_mw, self.scn.agent_power_factor
         )
-        return Cleared(cleared.dlmp_usd_per_mwh, cleared.ci_t_per_mwh, demand_mw.copy())
+        return ObservedClearing(cleared.dlmp_usd_per_mwh, cleared.ci_t_per_mwh, demand_mw.copy())
 
 
 def make_groups(
@@ -123,9 +123,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--scenario", default="ieee33")
     ap.add_argument("--algo", default="cmacpo")
     ap.add_argument("--episodes", type=int, default=200)
-    ap.add_argument("--envs", type=int, default=8)
+    ap.add_argument("--envs", dest="n_envs", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--eval-envs", type=int, help="E of the evaluation (default: all test days)")
+    ap.add_argument(
+        "--eval-envs",
+        dest="eval_n_envs",
+        type=int,
+        help="E of the evaluation (default: all test days)",
+    )
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON", help="LearnerConfig")
     ap.add_argument("--out", type=Path, help="write the per-episode log and eval as JSON")
     args = ap.parse_args(argv)
@@ -140,7 +145,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     history = []
     tic = time.perf_counter()
     for episode in range(args.episodes):
-        (log,) = run_days(groups, market, [market.sample_days(rng, args.envs)], scn.edges)
+        (log,) = run_days(groups, market, [market.sample_days(rng, args.n_envs)], scn.edges)
         cases = [d["cpo_case"] for d in log.diagnostics]
         row = {
             "episode": episode,
@@ -159,7 +164,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             f"{row['violation']:.3f} cases {cases} {time.perf_counter() - tic:.0f}s",
             flush=True,
         )
-    tests = market.test_episodes(args.eval_envs)
+    tests = market.test_episodes(args.eval_n_envs)
     evals = run_days(groups, market, tests, scn.edges, train=False, deterministic=True)
     day_cost = np.concatenate([log.day_cost for log in evals])
     agent_cost = np.mean([log.agent_cost for log in evals], axis=0)
@@ -167,7 +172,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     result = {
         "algo": args.algo,
         "seed": args.seed,
-        "envs": args.envs,
+        "n_envs": args.n_envs,
         "episodes": args.episodes,
         "overrides": overrides,
         "last20_return": float(np.mean([r["team_return"] for r in last])) if last else None,

@@ -17,7 +17,7 @@ import numpy as np
 
 from load_agent.consensus import consensus_distance, mix, weights_row
 from load_agent.learners import Learner
-from load_agent.observation import Cleared, PublicInputs
+from load_agent.observation import ObservedClearing, PublicInputs
 
 
 class Days(Protocol):
@@ -33,11 +33,11 @@ class Market(Protocol):
     agent_ids: list[str]
     horizon: int
 
-    def sample_days(self, rng: np.random.Generator, n_days: int) -> Days: ...
+    def sample_days(self, rng: np.random.Generator, n_envs: int) -> Days: ...
 
-    def inputs(self, days: Days, t: int, last: Cleared | None) -> PublicInputs: ...
+    def inputs(self, days: Days, t: int, last: ObservedClearing | None) -> PublicInputs: ...
 
-    def clear(self, days: Days, t: int, demand_mw: np.ndarray) -> Cleared: ...
+    def clear(self, days: Days, t: int, demand_mw: np.ndarray) -> ObservedClearing: ...
 
 
 @dataclass(frozen=True)
@@ -54,22 +54,22 @@ class EpisodeLog:
 
 def public_inputs(
     t: int,
-    price: np.ndarray,
-    grid_ci: np.ndarray,
+    price_usd_per_mwh: np.ndarray,
+    grid_ci_t_per_mwh: np.ndarray,
     res_avail_mw: np.ndarray,
-    last: Cleared | None,
+    last: ObservedClearing | None,
     n_agents: int,
 ) -> PublicInputs:
     """The public inputs of hour t: this hour's forecast and the last cleared hour (zeros at
     the first hour, as the agent process fills them)."""
-    zeros = np.zeros((len(price), n_agents))
+    zeros = np.zeros((len(price_usd_per_mwh), n_agents))
     return PublicInputs(
         hour_of_day=t % 24,
-        price_usd_per_mwh=price,
-        grid_ci_t_per_mwh=grid_ci,
+        price_usd_per_mwh=price_usd_per_mwh,
+        grid_ci_t_per_mwh=grid_ci_t_per_mwh,
         res_avail_mw=res_avail_mw,
-        last_dlmp=zeros if last is None else last.dlmp_usd_per_mwh,
-        last_ci=zeros if last is None else last.ci_t_per_mwh,
+        last_dlmp_usd_per_mwh=zeros if last is None else last.dlmp_usd_per_mwh,
+        last_ci_t_per_mwh=zeros if last is None else last.ci_t_per_mwh,
         last_demand_mw=zeros if last is None else last.demand_mw,
     )
 
@@ -106,16 +106,16 @@ def run_days(
     n_agents = len(market.agent_ids)
     logs = []
     for days in episodes:
-        n_days = days.uc_mw.shape[0]
+        n_envs = days.uc_mw.shape[0]
         for learner, cols in groups:
             learner.begin_episode(days.uc_mw[:, :, list(cols)], train=train)
-        last: Cleared | None = None
-        rewards = np.zeros((n_days, n_agents))
-        costs = np.zeros((n_days, n_agents))
-        valid = np.ones((n_days, 1), dtype=bool)
+        last: ObservedClearing | None = None
+        rewards = np.zeros((n_envs, n_agents))
+        costs = np.zeros((n_envs, n_agents))
+        valid = np.ones((n_envs, 1), dtype=bool)
         for t in range(market.horizon):
             inp = market.inputs(days, t, last)
-            demand = np.zeros((n_days, n_agents))
+            demand = np.zeros((n_envs, n_agents))
             for learner, cols in groups:
                 demand[:, list(cols)] = learner.act(inp, deterministic)
             last = market.clear(days, t, demand)
@@ -138,7 +138,7 @@ def run(
     groups: Sequence[tuple[Learner, Sequence[int]]],
     market: Market,
     episodes: int,
-    n_days: int,
+    n_envs: int,
     seed: int,
     edges: Sequence[tuple[str, str]],
     train: bool = True,
@@ -146,5 +146,5 @@ def run(
 ) -> list[EpisodeLog]:
     """``run_days`` over ``episodes`` episodes of ``n_days`` days drawn with ``seed``."""
     rng = np.random.default_rng(seed)
-    days = (market.sample_days(rng, n_days) for _ in range(episodes))
+    days = (market.sample_days(rng, n_envs) for _ in range(episodes))
     return run_days(groups, market, days, edges, train, deterministic)

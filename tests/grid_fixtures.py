@@ -9,7 +9,7 @@ from functools import cache
 
 import numpy as np
 
-from dso_service.grid import Grid, GridName, load_grid
+from dso_service.grid import Grid, NetworkName, load_grid
 from dso_service.opf import OPF
 
 
@@ -20,19 +20,25 @@ class Hours:
     p_load_mw: np.ndarray
     q_load_mvar: np.ndarray
     res_avail_mw: np.ndarray
-    price: np.ndarray
-    grid_ci: np.ndarray
+    price_usd_per_mwh: np.ndarray
+    grid_ci_t_per_mwh: np.ndarray
 
     def args(self) -> tuple[np.ndarray, ...]:
-        return self.p_load_mw, self.q_load_mvar, self.res_avail_mw, self.price, self.grid_ci
+        return (
+            self.p_load_mw,
+            self.q_load_mvar,
+            self.res_avail_mw,
+            self.price_usd_per_mwh,
+            self.grid_ci_t_per_mwh,
+        )
 
     def hour(self, e: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
         return (
             self.p_load_mw[e],
             self.q_load_mvar[e],
             self.res_avail_mw[e],
-            float(self.price[e]),
-            float(self.grid_ci[e]),
+            float(self.price_usd_per_mwh[e]),
+            float(self.grid_ci_t_per_mwh[e]),
         )
 
 
@@ -48,9 +54,15 @@ def sample_day(grid: Grid, seed: int) -> Hours:
     for k, kind in enumerate(grid.res_kind):
         level = rng.uniform(0, 1, 24) if kind == "wind" else sun * rng.uniform(0.5, 1.0, 24)
         avail[:, k] = np.clip(level, 0, 1) * grid.res_capacity_mw[k]
-    price = np.clip(20 + 180 * (shape - 0.5) / 0.6 + rng.normal(0, 15, 24), 20, 200)
-    grid_ci = rng.uniform(0.3, 0.7, 24)
-    return Hours(grid.p_load_mw * scale, grid.q_load_mvar * scale, avail, price, grid_ci)
+    price_usd_per_mwh = np.clip(20 + 180 * (shape - 0.5) / 0.6 + rng.normal(0, 15, 24), 20, 200)
+    grid_ci_t_per_mwh = rng.uniform(0.3, 0.7, 24)
+    return Hours(
+        grid.p_load_mw * scale,
+        grid.q_load_mvar * scale,
+        avail,
+        price_usd_per_mwh,
+        grid_ci_t_per_mwh,
+    )
 
 
 def stack(hours: list[Hours]) -> Hours:
@@ -59,6 +71,6 @@ def stack(hours: list[Hours]) -> Hours:
 
 
 @cache
-def opf_for(name: GridName) -> OPF:
+def opf_for(name: NetworkName) -> OPF:
     """One OPF per network for the whole test session (its problems are cached per E)."""
     return OPF(load_grid(name))

@@ -32,7 +32,7 @@ from driver import EpisodeLog, public_inputs
 
 from load_agent.learners import Learner
 from load_agent.loads import LoadParams
-from load_agent.observation import Cleared, PublicInputs
+from load_agent.observation import ObservedClearing, PublicInputs
 
 HORIZON = 24
 N_RES = 2
@@ -85,9 +85,9 @@ def harness_loads() -> list[LoadParams]:
 class Days:
     """E synthetic days: forecasts [E, T] (res [E, T, R]) and uncontrollable load [E, T, A] MW."""
 
-    price: np.ndarray
-    grid_ci: np.ndarray
-    res: np.ndarray
+    price_usd_per_mwh: np.ndarray
+    grid_ci_t_per_mwh: np.ndarray
+    res_avail_mw: np.ndarray
     uc_mw: np.ndarray
 
 
@@ -108,43 +108,48 @@ class SyntheticGrid:
         self.uc_shape = 0.6 + 0.25 * morning + 0.45 * evening
         self.p_uc = np.array([p.p_uc_mw for p in self.loads])
 
-    def sample_days(self, rng: np.random.Generator, n_days: int) -> Days:
-        e = (n_days, 1)
-        price = self.price_shape * (1 + 0.1 * rng.standard_normal(e))
-        price = price + 3.0 * rng.standard_normal((n_days, HORIZON))
+    def sample_days(self, rng: np.random.Generator, n_envs: int) -> Days:
+        e = (n_envs, 1)
+        price_usd_per_mwh = self.price_shape * (1 + 0.1 * rng.standard_normal(e))
+        price_usd_per_mwh = price_usd_per_mwh + 3.0 * rng.standard_normal((n_envs, HORIZON))
         ci = self.ci_shape * (1 + 0.1 * rng.standard_normal(e))
         pv = 0.5 * self.solar * rng.uniform(0.5, 1.0, e)
-        wind = 0.3 * rng.uniform(0.3, 1.0, (n_days, HORIZON))
+        wind = 0.3 * rng.uniform(0.3, 1.0, (n_envs, HORIZON))
         uc = (
             self.uc_shape[None, :, None]
             * self.p_uc
-            * (1 + 0.05 * rng.standard_normal((n_days, HORIZON, len(self.loads))))
+            * (1 + 0.05 * rng.standard_normal((n_envs, HORIZON, len(self.loads))))
         )
-        return Days(price, ci, np.stack([pv, wind], axis=-1), uc)
+        return Days(price_usd_per_mwh, ci, np.stack([pv, wind], axis=-1), uc)
 
-    def inputs(self, days: Days, t: int, last: Cleared | None) -> PublicInputs:
+    def inputs(self, days: Days, t: int, last: ObservedClearing | None) -> PublicInputs:
         n_agents = len(self.agent_ids)
         return public_inputs(
-            t, days.price[:, t], days.grid_ci[:, t], days.res[:, t], last, n_agents
+            t,
+            days.price_usd_per_mwh[:, t],
+            days.grid_ci_t_per_mwh[:, t],
+            days.res_avail_mw[:, t],
+            last,
+            n_agents,
         )
 
-    def clear(self, days: Days, t: int, demand_mw: np.ndarray) -> Cleared:
+    def clear(self, days: Days, t: int, demand_mw: np.ndarray) -> ObservedClearing:
         total = demand_mw.sum(axis=1, keepdims=True)
         bus = 1.0 + 0.03 * np.arange(demand_mw.shape[1])
-        dlmp = days.price[:, t : t + 1] * bus + K_DLMP * (total - D_REF)
-        ci = np.broadcast_to(days.grid_ci[:, t : t + 1] + K_CI * total, demand_mw.shape)
-        return Cleared(dlmp, ci.copy(), demand_mw.copy())
+        dlmp = days.price_usd_per_mwh[:, t : t + 1] * bus + K_DLMP * (total - D_REF)
+        ci = np.broadcast_to(days.grid_ci_t_per_mwh[:, t : t + 1] + K_CI * total, demand_mw.shape)
+        return ObservedClearing(dlmp, ci.copy(), demand_mw.copy())
 
 
 def run(
     groups: Sequence[tuple[Learner, Sequence[int]]],
     grid: SyntheticGrid,
     episodes: int,
-    n_days: int,
+    n_envs: int,
     seed: int,
     edges: Sequence[tuple[str, str]] = RING,
     train: bool = True,
     deterministic: bool = False,
 ) -> list[EpisodeLog]:
     """``driver.run`` on the synthetic grid, over the ring by default."""
-    return driver.run(groups, grid, episodes, n_days, seed, edges, train, deterministic)
+    return driver.run(groups, grid, episodes, n_envs, seed, edges, train, deterministic)

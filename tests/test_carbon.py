@@ -7,10 +7,10 @@ import pytest
 from grid_fixtures import opf_for, sample_day
 
 from dso_service.carbon import line_loss_emission, nodal_intensity, source_injections
-from dso_service.grid import Grid, GridName
+from dso_service.grid import Grid, NetworkName
 from dso_service.opf import OPFResult
 
-NETWORKS: list[GridName] = ["ieee33", "ieee123"]
+NETWORKS: list[NetworkName] = ["ieee33", "ieee123"]
 
 
 def _loss_emission(g: Grid, r: OPFResult, psi: np.ndarray, k: int) -> float:
@@ -25,7 +25,7 @@ def _loss_emission(g: Grid, r: OPFResult, psi: np.ndarray, k: int) -> float:
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_emission_is_conserved_and_intensities_are_bounded(name: GridName) -> None:
+def test_emission_is_conserved_and_intensities_are_bounded(name: NetworkName) -> None:
     opf = opf_for(name)
     g = opf.grid
     reversed_lines = 0
@@ -36,16 +36,16 @@ def test_emission_is_conserved_and_intensities_are_bounded(name: GridName) -> No
             p_in, em_in = source_injections(g, r)
             # every source: generators, renewables and the grid import with its factor
             emitted = (
-                (np.clip(r.gen_p_mw, 0, None) * g.gen_ef).sum()
-                + (np.clip(r.res_p_mw, 0, None) * g.res_ef).sum()
-                + max(r.p_grid_mw, 0.0) * r.grid_ci
+                (np.clip(r.gen_p_mw, 0, None) * g.gen_ef_t_per_mwh).sum()
+                + (np.clip(r.res_p_mw, 0, None) * g.res_ef_t_per_mwh).sum()
+                + max(r.p_grid_mw, 0.0) * r.grid_ci_t_per_mwh
             )
             assert em_in.sum() == pytest.approx(emitted, rel=1e-12)
             load_em = ((r.p_load_mw - r.shed_mw) * psi).sum()
             loss_em = np.array([_loss_emission(g, r, psi, k) for k in range(g.n_line)])
             assert load_em + loss_em.sum() == pytest.approx(emitted, rel=1e-6)
             np.testing.assert_allclose(line_loss_emission(g, r, psi), loss_em, atol=1e-12)
-            factors = np.r_[g.gen_ef, g.res_ef, r.grid_ci]
+            factors = np.r_[g.gen_ef_t_per_mwh, g.res_ef_t_per_mwh, r.grid_ci_t_per_mwh]
             assert psi.min() >= factors.min() - 1e-12 and psi.max() <= factors.max() + 1e-12
             reversed_lines += int((r.p_from_mw < -1e-6).sum())
     assert reversed_lines > 0  # flows toward the substation were exercised

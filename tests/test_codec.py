@@ -41,7 +41,7 @@ def finite(dtype: str, shape: tuple[int, ...], lo: float = -1e6, hi: float = 1e6
 
 @st.composite
 def signals(draw: st.DrawFn) -> Signal:
-    E = draw(st.integers(1, 5))
+    n_envs = draw(st.integers(1, 5))
     A = draw(st.integers(1, 6))
     R = draw(st.integers(0, 4))
     horizon = draw(st.integers(1, 48))
@@ -52,20 +52,20 @@ def signals(draw: st.DrawFn) -> Signal:
     cleared = None
     if t > 0:
         cleared = {
-            "dlmp_usd_per_mwh": draw(finite("float64", (E, A))),
-            "ci_t_per_mwh": draw(finite("float64", (E, A), 0.0, 2.0)),
-            "demand_mw": draw(finite("float64", (E, A), 0.0, MAX_DEMAND_MW)),
-            "imputed": draw(hnp.arrays("bool", (E, A))),
-            "shed_mw": draw(finite("float64", (E, A), 0.0, 10.0)),
-            "v_pu_min": draw(finite("float64", (E,), 0.8, 1.1)),
+            "dlmp_usd_per_mwh": draw(finite("float64", (n_envs, A))),
+            "ci_t_per_mwh": draw(finite("float64", (n_envs, A), 0.0, 2.0)),
+            "demand_mw": draw(finite("float64", (n_envs, A), 0.0, MAX_DEMAND_MW)),
+            "imputed": draw(hnp.arrays("bool", (n_envs, A))),
+            "shed_mw": draw(finite("float64", (n_envs, A), 0.0, 10.0)),
+            "v_pu_min": draw(finite("float64", (n_envs,), 0.8, 1.1)),
         }
     forecast = None
     if t < horizon:
         forecast = {
             "hour_of_day": t % 24,
-            "price_usd_per_mwh": draw(finite("float64", (E,))),
-            "grid_ci_t_per_mwh": draw(finite("float64", (E,), 0.0, 2.0)),
-            "res_avail_mw": draw(finite("float64", (E, R), 0.0, 5.0)),
+            "price_usd_per_mwh": draw(finite("float64", (n_envs,))),
+            "grid_ci_t_per_mwh": draw(finite("float64", (n_envs,), 0.0, 2.0)),
+            "res_avail_mw": draw(finite("float64", (n_envs, R), 0.0, 5.0)),
         }
     return Signal(
         run=RUN,
@@ -103,8 +103,8 @@ def test_signal_roundtrip(msg: Signal) -> None:
 @FAST
 @given(
     st.integers(1, 8).flatmap(
-        lambda E: st.tuples(
-            hnp.arrays("int64", (E,), elements=st.integers(0, 364)),
+        lambda n_envs: st.tuples(
+            hnp.arrays("int64", (n_envs,), elements=st.integers(0, 364)),
             st.integers(0, 2**63 - 1),
             st.sampled_from(["train", "eval"]),
             st.integers(1, 168),
@@ -121,7 +121,7 @@ def test_episode_roundtrip(args: tuple[np.ndarray, int, str, int]) -> None:
 
 
 @FAST
-@given(st.integers(1, 16).flatmap(lambda E: finite("float64", (E,), 0.0, MAX_DEMAND_MW)))
+@given(st.integers(1, 16).flatmap(lambda n_envs: finite("float64", (n_envs,), 0.0, MAX_DEMAND_MW)))
 def test_bid_roundtrip(demand: np.ndarray) -> None:
     back = roundtrip(BID_KEY, Bid(run=RUN, episode=0, t=5, demand_mw=demand), n_envs=len(demand))
     assert isinstance(back, Bid)
@@ -158,7 +158,7 @@ def test_largest_critic_roundtrip() -> None:
 # ---------------------------------------------------------------- rejections
 
 
-def good_signal(E: int = 2, A: int = 3, R: int = 2, t: int = 4) -> Signal:
+def good_signal(n_envs: int = 2, A: int = 3, R: int = 2, t: int = 4) -> Signal:
     rng = np.random.default_rng(0)
     return Signal(
         run=RUN,
@@ -167,24 +167,24 @@ def good_signal(E: int = 2, A: int = 3, R: int = 2, t: int = 4) -> Signal:
         horizon=24,
         agent_ids=[str(12 + i) for i in range(A)],
         cleared={
-            "dlmp_usd_per_mwh": rng.uniform(20, 80, (E, A)),
-            "ci_t_per_mwh": rng.uniform(0, 1, (E, A)),
-            "demand_mw": rng.uniform(0, 1, (E, A)),
-            "imputed": np.zeros((E, A), bool),
-            "shed_mw": np.zeros((E, A)),
-            "v_pu_min": np.full(E, 0.95),
+            "dlmp_usd_per_mwh": rng.uniform(20, 80, (n_envs, A)),
+            "ci_t_per_mwh": rng.uniform(0, 1, (n_envs, A)),
+            "demand_mw": rng.uniform(0, 1, (n_envs, A)),
+            "imputed": np.zeros((n_envs, A), bool),
+            "shed_mw": np.zeros((n_envs, A)),
+            "v_pu_min": np.full(n_envs, 0.95),
         },
         forecast={
             "hour_of_day": t,
-            "price_usd_per_mwh": rng.uniform(20, 80, E),
-            "grid_ci_t_per_mwh": rng.uniform(0, 1, E),
-            "res_avail_mw": rng.uniform(0, 1, (E, R)),
+            "price_usd_per_mwh": rng.uniform(20, 80, n_envs),
+            "grid_ci_t_per_mwh": rng.uniform(0, 1, n_envs),
+            "res_avail_mw": rng.uniform(0, 1, (n_envs, R)),
         },
     )
 
 
-def good_bid(E: int = 2) -> Bid:
-    return Bid(run=RUN, episode=1, t=4, demand_mw=np.full(E, 0.5))
+def good_bid(n_envs: int = 2) -> Bid:
+    return Bid(run=RUN, episode=1, t=4, demand_mw=np.full(n_envs, 0.5))
 
 
 def wire(msg: bs.Message) -> dict[str, Any]:
@@ -271,7 +271,7 @@ def test_rejects_the_python_name_of_the_schema_field() -> None:
 
 
 def test_rejects_bool_data_other_than_zero_or_one() -> None:
-    w = wire(good_signal(E=2, A=3))
+    w = wire(good_signal(n_envs=2, A=3))
     w["cleared"]["imputed"]["data"] = b"\x00\x01\x02\x00\x00\x00"
     rejects(SIGNAL_KEY, pack(w), "cleared.imputed")
 
@@ -353,54 +353,54 @@ def test_rejects_columns_that_do_not_match_agent_ids() -> None:
 
 
 def test_rejects_forecast_with_other_days_than_cleared() -> None:
-    w = wire(good_signal(E=2))
-    w["forecast"] = wire(good_signal(E=3))["forecast"]
+    w = wire(good_signal(n_envs=2))
+    w["forecast"] = wire(good_signal(n_envs=3))["forecast"]
     rejects(SIGNAL_KEY, pack(w), "forecast.price_usd_per_mwh")
 
 
 def test_rejects_renewables_with_other_days() -> None:
-    w = wire(good_signal(E=2))
+    w = wire(good_signal(n_envs=2))
     w["forecast"]["res_avail_mw"] = arr(np.zeros((1, 2)))
     rejects(SIGNAL_KEY, pack(w), "forecast.res_avail_mw")
 
 
 def test_rejects_signal_days_other_than_the_runs() -> None:
-    rejects(SIGNAL_KEY, encode(good_signal(E=2)), "cleared.dlmp_usd_per_mwh", n_envs=4)
+    rejects(SIGNAL_KEY, encode(good_signal(n_envs=2)), "cleared.dlmp_usd_per_mwh", n_envs=4)
 
 
 def test_rejects_bid_days_other_than_the_runs() -> None:
-    rejects(BID_KEY, encode(good_bid(E=2)), "demand_mw", n_envs=3)
+    rejects(BID_KEY, encode(good_bid(n_envs=2)), "demand_mw", n_envs=3)
 
 
 def test_rejects_array_data_of_the_wrong_length() -> None:
-    w = wire(good_bid(E=2))
+    w = wire(good_bid(n_envs=2))
     w["demand_mw"]["data"] = w["demand_mw"]["data"][:-1]
     err = rejects(BID_KEY, pack(w), "demand_mw")
     assert "bytes" in err.reason
 
 
 def test_rejects_a_dtype_outside_the_whitelist() -> None:
-    w = wire(good_bid(E=2))
+    w = wire(good_bid(n_envs=2))
     w["demand_mw"] = arr(np.array([0.5, 0.5], np.float16))
     err = rejects(BID_KEY, pack(w), "demand_mw")
     assert "whitelist" in err.reason
 
 
 def test_rejects_a_whitelisted_dtype_the_field_does_not_have() -> None:
-    w = wire(good_bid(E=2))
+    w = wire(good_bid(n_envs=2))
     w["demand_mw"] = arr(np.array([0.5, 0.5], np.float32))
     rejects(BID_KEY, pack(w), "demand_mw")
 
 
 def test_rejects_a_wrong_rank() -> None:
-    w = wire(good_bid(E=2))
+    w = wire(good_bid(n_envs=2))
     w["demand_mw"] = arr(np.full((2, 1), 0.5))
     err = rejects(BID_KEY, pack(w), "demand_mw")
     assert "rank" in err.reason
 
 
 def test_rejects_a_malformed_array_map() -> None:
-    w = wire(good_bid(E=2))
+    w = wire(good_bid(n_envs=2))
     w["demand_mw"]["order"] = "F"
     rejects(BID_KEY, pack(w), "demand_mw")
 

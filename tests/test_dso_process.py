@@ -21,6 +21,7 @@ from bus_procs import Client
 
 from bus_schema import Bid, Ready, Signal, decode, encode, keys
 from bus_schema.jsonlog import read_log
+from bus_schema.timing import Timing
 from deploy.acl import default_speakers
 from deploy.router import start_router_process
 from deploy.scenario import load_scenario
@@ -70,9 +71,7 @@ def test_dso_rejects_imputes_and_stops_waiting_for_the_departed(router: Path) ->
         episodes=1,
         n_envs=2,
         horizon=2,
-        start_deadline_s=5.0,
-        bid_deadline_s=BID_DEADLINE_S,
-        ready_deadline_s=30.0,
+        timing=Timing(start_deadline_s=5.0, bid_deadline_s=BID_DEADLINE_S, ready_deadline_s=30.0),
         state_dir=router / "dso_state",
         results_file=router / "results.jsonl",
         log_file=router / "dso.jsonl",

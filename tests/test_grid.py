@@ -56,14 +56,14 @@ def test_ieee33_assets_follow_section_iv_and_table_i() -> None:
     g = load_grid("ieee33")
     assert [g.bus_names[b] for b in g.gen_bus] == ["1", "2", "18", "28"]
     assert g.gen_kind == ["diesel", "diesel", "gas", "gas"]
-    np.testing.assert_array_equal(g.gen_a, [25.5, 25.5, 10.5, 10.5])
-    np.testing.assert_array_equal(g.gen_b, [205, 205, 90, 90])
-    np.testing.assert_array_equal(g.gen_c, [50, 50, 12, 12])
+    np.testing.assert_array_equal(g.gen_a_usd_per_mw2h, [25.5, 25.5, 10.5, 10.5])
+    np.testing.assert_array_equal(g.gen_b_usd_per_mwh, [205, 205, 90, 90])
+    np.testing.assert_array_equal(g.gen_c_usd_per_h, [50, 50, 12, 12])
     np.testing.assert_array_equal(g.gen_p_max_mw, [3, 3, 1.5, 1.5])
-    np.testing.assert_array_equal(g.gen_ef, [0.9, 0.9, 0.5, 0.5])
+    np.testing.assert_array_equal(g.gen_ef_t_per_mwh, [0.9, 0.9, 0.5, 0.5])
     assert [g.bus_names[b] for b in g.res_bus] == ["3", "7"] and g.res_kind == ["wind", "pv"]
-    np.testing.assert_array_equal(g.res_cost, [55, 55])
-    np.testing.assert_array_equal(g.res_ef, [0.1, 0.1])
+    np.testing.assert_array_equal(g.res_cost_usd_per_mwh, [55, 55])
+    np.testing.assert_array_equal(g.res_ef_t_per_mwh, [0.1, 0.1])
     assert (g.v_min_pu, g.v_max_pu, g.p_grid_max_mw) == (0.93, 1.05, 5.0)
 
 
@@ -135,7 +135,7 @@ def test_fixed_tap_transformer_matches_ac_power_flow() -> None:
     assert np.all(g.tau_to == 1) and np.all(g.tau_from[:3] == 1)
     assert g.q_shunt_mvar[3] == pytest.approx(0.3)
     r = OPF(g).solve(g.p_load_mw, g.q_load_mvar, np.zeros(0), 150.0, 0.5)
-    assert r.status == "optimal" and r.gap < 1e-6 and r.gen_p_mw[0] > 0.1
+    assert r.status == "optimal" and r.gap_pu < 1e-6 and r.gen_p_mw[0] > 0.1
     net = g.to_pandapower()
     assert len(net.trafo) == 1 and net.trafo.tap_pos.iloc[0] == 2
     for b in range(g.n_bus):

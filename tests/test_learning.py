@@ -45,7 +45,7 @@ def _agent_cost(logs: list[EpisodeLog]) -> np.ndarray:
 @pytest.mark.parametrize("algo", ["cmacpo", "macpo", "case2", "cpo", "ppo-penalty", "ppo-lag"])
 def test_every_algorithm_trains_and_reports(algo: str) -> None:
     groups = _groups(algo)
-    logs = run(groups, SyntheticGrid(harness_loads()), episodes=2, n_days=4, seed=0)
+    logs = run(groups, SyntheticGrid(harness_loads()), episodes=2, n_envs=4, seed=0)
     for diag in logs[-1].diagnostics:
         for key in ("episode_return", "episode_cost", "loss_v", "loss_c", "kl", "entropy", "c"):
             assert np.isfinite(diag[key]), key
@@ -62,7 +62,7 @@ def test_every_algorithm_trains_and_reports(algo: str) -> None:
 
 def test_ppo_lag_multiplier_rises_on_violation() -> None:
     groups = _groups("ppo-lag", lagrangian_lr=1.0)
-    logs = run(groups, SyntheticGrid(harness_loads(), ci_scale=2.0), episodes=2, n_days=4, seed=0)
+    logs = run(groups, SyntheticGrid(harness_loads(), ci_scale=2.0), episodes=2, n_envs=4, seed=0)
     assert logs[0].diagnostics[0]["c"] > 0  # doubled intensity: over the allowance
     assert 0 < logs[0].diagnostics[0]["multiplier"] < logs[1].diagnostics[0]["multiplier"]
 
@@ -70,7 +70,7 @@ def test_ppo_lag_multiplier_rises_on_violation() -> None:
 def test_case1_is_inflexible_and_does_not_train() -> None:
     groups = _groups("case1")
     before = [learner.state_dict() for learner, _ in groups]
-    logs = run(groups, SyntheticGrid(harness_loads()), episodes=1, n_days=2, seed=0)
+    logs = run(groups, SyntheticGrid(harness_loads()), episodes=1, n_envs=2, seed=0)
     for (learner, _), sd in zip(groups, before, strict=True):
         after = learner.state_dict()["actor"]
         assert all(torch.equal(after[k], sd["actor"][k]) for k in after)
@@ -81,13 +81,13 @@ def test_case1_is_inflexible_and_does_not_train() -> None:
 def test_state_dict_round_trip_resumes_bit_exactly(algo: str) -> None:
     grid = SyntheticGrid(harness_loads())
     trained = _groups(algo)
-    run(trained, grid, episodes=2, n_days=4, seed=0)
+    run(trained, grid, episodes=2, n_envs=4, seed=0)
     saved = [learner.state_dict() for learner, _ in trained]
     fresh = _groups(algo, seed=99)  # a different initialisation, overwritten by the state
     for (learner, _), sd in zip(fresh, saved, strict=True):
         learner.load_state_dict(sd)
-    a = run(trained, grid, episodes=1, n_days=4, seed=7)[0]
-    b = run(fresh, grid, episodes=1, n_days=4, seed=7)[0]
+    a = run(trained, grid, episodes=1, n_envs=4, seed=7)[0]
+    b = run(fresh, grid, episodes=1, n_envs=4, seed=7)[0]
     assert a.team_return == b.team_return
     assert np.array_equal(a.agent_cost, b.agent_cost)
     np.testing.assert_equal(a.diagnostics, b.diagnostics)  # NaN == NaN here, otherwise exact
@@ -102,8 +102,8 @@ def test_cmacpo_learns_within_the_allowance_and_the_unconstrained_case_exceeds_i
     above the total allowance, so the constraint really binds."""
     t0 = time.perf_counter()
     grid = SyntheticGrid(harness_loads())
-    cm = run(_groups("cmacpo"), grid, episodes=40, n_days=N_DAYS, seed=0)
-    free = run(_groups("case2"), grid, episodes=40, n_days=N_DAYS, seed=0)
+    cm = run(_groups("cmacpo"), grid, episodes=40, n_envs=N_DAYS, seed=0)
+    free = run(_groups("case2"), grid, episodes=40, n_envs=N_DAYS, seed=0)
     elapsed = time.perf_counter() - t0
 
     start, end = _team_return(cm[:3]), _team_return(cm[-10:])
@@ -124,7 +124,7 @@ def test_team_estimate_reward_head_is_trained_and_shared() -> None:
     local = _groups("cmacpo")
     head = _groups("cmacpo", actor_reward="team_estimate")
     assert head[0][0].critic_vector().size > local[0][0].critic_vector().size  # V + r_hat
-    logs = run(head, SyntheticGrid(harness_loads()), episodes=2, n_days=4, seed=0)
+    logs = run(head, SyntheticGrid(harness_loads()), episodes=2, n_envs=4, seed=0)
     assert all(np.isfinite(d["loss_r"]) for d in logs[-1].diagnostics)
     assert all(
         np.isnan(d["loss_r"])
@@ -168,7 +168,7 @@ def test_reward_head_needs_the_last_cleared_hour() -> None:
 
 def test_critic_vector_round_trip_and_mixing_through_the_learner() -> None:
     groups = _groups("cmacpo")
-    logs = run(groups, SyntheticGrid(harness_loads()), episodes=1, n_days=4, seed=0)
+    logs = run(groups, SyntheticGrid(harness_loads()), episodes=1, n_envs=4, seed=0)
     assert logs[0].consensus_distance > 0  # one round of (53) after local training
     learner = groups[0][0]
     v = learner.critic_vector()

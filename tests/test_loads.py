@@ -25,9 +25,9 @@ def test_random_rollouts_run_exactly_delta_contiguous_hours() -> None:
     loads = harness_loads()
     delta = np.array([p.delta_h for p in loads])
     rng = np.random.default_rng(0)
-    n_days = 1000
-    state = LoadState(loads, n_days, T)
-    p_on = rng.uniform(0.0, 1.0, (n_days, len(loads))) ** 3  # many days wait until forced
+    n_envs = 1000
+    state = LoadState(loads, n_envs, T)
+    p_on = rng.uniform(0.0, 1.0, (n_envs, len(loads))) ** 3  # many days wait until forced
     history = []
     for _ in range(T):
         forced_on, free = state.mask()
@@ -37,28 +37,28 @@ def test_random_rollouts_run_exactly_delta_contiguous_hours() -> None:
     o = np.stack(history, axis=1)
     _assert_one_contiguous_run(o, delta)
     late = o[:, T - delta[0] :, 0].all(axis=1)
-    assert 0 < late.sum() < n_days  # the forced last-chance start really happens, not always
+    assert 0 < late.sum() < n_envs  # the forced last-chance start really happens, not always
 
 
 def test_policy_rollouts_through_the_learner_respect_the_mask() -> None:
     loads = harness_loads()
-    n_days = 1000
+    n_envs = 1000
     rng = np.random.default_rng(1)
     for k, params in enumerate(loads):
         learner = make_learner(LearnerConfig(algo="cmacpo", seed=k), [params], 5, 2)
-        learner.begin_episode(rng.uniform(0.1, 0.3, (n_days, T, 1)), train=False)
+        learner.begin_episode(rng.uniform(0.1, 0.3, (n_envs, T, 1)), train=False)
         on = []
         for t in range(T):
             inp = PublicInputs(
                 t,
-                rng.uniform(30, 90, n_days),
-                rng.uniform(0.05, 0.2, n_days),
-                rng.uniform(0, 1, (n_days, 2)),
-                *(rng.uniform(0, 1, (n_days, 5)) for _ in range(3)),
+                rng.uniform(30, 90, n_envs),
+                rng.uniform(0.05, 0.2, n_envs),
+                rng.uniform(0, 1, (n_envs, 2)),
+                *(rng.uniform(0, 1, (n_envs, 5)) for _ in range(3)),
             )
             learner.act(inp, deterministic=False)
             on.append(learner._hours[-1].o)  # the decision the learner stored for this hour
-            learner.settle(np.full((n_days, 1), 50.0), np.full((n_days, 1), 0.1), np.ones(1, bool))
+            learner.settle(np.full((n_envs, 1), 50.0), np.full((n_envs, 1), 0.1), np.ones(1, bool))
         _assert_one_contiguous_run(np.stack(on, axis=1), np.array([params.delta_h]))
 
 
@@ -132,18 +132,18 @@ def test_private_observation() -> None:
 
 
 def test_public_observation_layout() -> None:
-    n_days, n_agents, n_res = 2, 5, 2
+    n_envs, n_agents, n_res = 2, 5, 2
     inp = PublicInputs(
         hour_of_day=6,
         price_usd_per_mwh=np.array([50.0, 100.0]),
         grid_ci_t_per_mwh=np.array([0.5, 0.25]),
-        res_avail_mw=np.ones((n_days, n_res)),
-        last_dlmp=np.full((n_days, n_agents), 200.0),
-        last_ci=np.full((n_days, n_agents), 0.1),
-        last_demand_mw=np.full((n_days, n_agents), 0.3),
+        res_avail_mw=np.ones((n_envs, n_res)),
+        last_dlmp_usd_per_mwh=np.full((n_envs, n_agents), 200.0),
+        last_ci_t_per_mwh=np.full((n_envs, n_agents), 0.1),
+        last_demand_mw=np.full((n_envs, n_agents), 0.3),
     )
     obs = public_obs(inp, ObsScales())
-    assert obs.shape == (n_days, public_dim(n_agents, n_res)) and obs.dtype == np.float32
+    assert obs.shape == (n_envs, public_dim(n_agents, n_res)) and obs.dtype == np.float32
     np.testing.assert_allclose(obs[0, :3], [1.0, 0.0, 0.25], atol=1e-6)  # 06:00 on the clock
     np.testing.assert_allclose(obs[:, 3], [0.5, 1.0])
     np.testing.assert_allclose(obs[:, 4], [0.5, 0.25])

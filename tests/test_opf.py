@@ -9,10 +9,10 @@ import pandapower as pp
 import pytest
 from grid_fixtures import Hours, opf_for, sample_day, stack
 
-from dso_service.grid import Grid, GridName, load_grid
+from dso_service.grid import Grid, NetworkName, load_grid
 from dso_service.opf import OPFResult
 
-NETWORKS: list[GridName] = ["ieee33", "ieee123"]
+NETWORKS: list[NetworkName] = ["ieee33", "ieee123"]
 AGENTS = {
     "ieee33": ["12", "17", "19", "22", "25"],
     "ieee123": ["11", "24", "33", "39", "51", "66", "75", "83", "96", "113"],
@@ -33,16 +33,16 @@ def uniform_hour(g: Grid, scale: float, price: float, res_level: float) -> Hours
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_relaxation_is_exact_on_20_days(name: GridName) -> None:
+def test_relaxation_is_exact_on_20_days(name: NetworkName) -> None:
     opf = opf_for(name)
     results = [r for d in range(20) for r in opf.solve_batch(*sample_day(opf.grid, d).args())]
     assert len(results) == 480
     assert all(r.status == "optimal" for r in results)
-    assert max(r.gap for r in results) <= 1e-6
+    assert max(r.gap_pu for r in results) <= 1e-6
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_ac_power_flow_reproduces_opf_voltages(name: GridName) -> None:
+def test_ac_power_flow_reproduces_opf_voltages(name: NetworkName) -> None:
     opf = opf_for(name)
     g = opf.grid
     for k in range(10):
@@ -61,7 +61,7 @@ def test_ac_power_flow_reproduces_opf_voltages(name: GridName) -> None:
         assert net.res_line.pl_mw.sum() == pytest.approx(r.loss_mw.sum(), abs=1e-4)
 
 
-def _finite_difference(name: GridName, hour: Hours, base: OPFResult, dp: float = 1e-3) -> None:
+def _finite_difference(name: NetworkName, hour: Hours, base: OPFResult, dp: float = 1e-3) -> None:
     """Central difference of the optimal cost in each agent bus's load vs its DLMP."""
     opf = opf_for(name)
     g = opf.grid
@@ -72,16 +72,23 @@ def _finite_difference(name: GridName, hour: Hours, base: OPFResult, dp: float =
         p[2 * j + 1, b] -= dp
     rep = lambda a: np.repeat(a, 2 * len(buses), axis=0)  # noqa: E731
     res = opf.solve_batch(
-        p, rep(hour.q_load_mvar), rep(hour.res_avail_mw), rep(hour.price), rep(hour.grid_ci)
+        p,
+        rep(hour.q_load_mvar),
+        rep(hour.res_avail_mw),
+        rep(hour.price_usd_per_mwh),
+        rep(hour.grid_ci_t_per_mwh),
     )
     assert all(r.status == "optimal" for r in res)
     for j, b in enumerate(buses):
-        fd = (res[2 * j].cost - res[2 * j + 1].cost) / (2 * dp)
-        assert fd == pytest.approx(base.dlmp[b], rel=0.01, abs=0.05), (g.bus_names[b], fd)
+        fd = (res[2 * j].cost_usd_per_h - res[2 * j + 1].cost_usd_per_h) / (2 * dp)
+        assert fd == pytest.approx(base.dlmp_usd_per_mwh[b], rel=0.01, abs=0.05), (
+            g.bus_names[b],
+            fd,
+        )
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_dlmp_is_the_marginal_cost_of_load(name: GridName) -> None:
+def test_dlmp_is_the_marginal_cost_of_load(name: NetworkName) -> None:
     opf = opf_for(name)
     g = opf.grid
     day = sample_day(g, 7)
@@ -93,7 +100,7 @@ def test_dlmp_is_the_marginal_cost_of_load(name: GridName) -> None:
     base = opf.solve_batch(*heavy.args())[0]
     assert base.v_pu.min() == pytest.approx(g.v_min_pu, abs=1e-6)  # the voltage floor binds
     assert base.shed_mw.sum() < 1e-6
-    assert np.ptp(base.dlmp) > 10.0  # and separates the prices
+    assert np.ptp(base.dlmp_usd_per_mwh) > 10.0  # and separates the prices
     _finite_difference(name, heavy, base)
 
 
@@ -123,9 +130,9 @@ def _ac_opf(g: Grid, hour: Hours) -> pp.pandapowerNet:
             net,
             s,
             "sgen",
-            cp0_eur=g.gen_c[k],
-            cp1_eur_per_mw=g.gen_b[k],
-            cp2_eur_per_mw2=g.gen_a[k],
+            cp0_eur=g.gen_c_usd_per_h[k],
+            cp1_eur_per_mw=g.gen_b_usd_per_mwh[k],
+            cp2_eur_per_mw2=g.gen_a_usd_per_mw2h[k],
         )
     for k in range(g.n_res):
         s = pp.create_sgen(
@@ -138,7 +145,7 @@ def _ac_opf(g: Grid, hour: Hours) -> pp.pandapowerNet:
             min_q_mvar=0.0,
             max_q_mvar=0.0,
         )
-        pp.create_poly_cost(net, s, "sgen", cp1_eur_per_mw=g.res_cost[k])
+        pp.create_poly_cost(net, s, "sgen", cp1_eur_per_mw=g.res_cost_usd_per_mwh[k])
     net.ext_grid["min_p_mw"] = 0.0
     net.ext_grid["max_p_mw"] = g.p_grid_max_mw
     net.ext_grid["min_q_mvar"] = -50.0
@@ -162,13 +169,13 @@ def test_dlmp_matches_pandapower_ac_opf(scale: float, binding: bool) -> None:
     assert bool(r.v_pu.min() - g.v_min_pu < 1e-6) == binding
     assert bool(net.res_bus.vm_pu.min() - g.v_min_pu < 1e-6) == binding
     lam = net.res_bus.lam_p.to_numpy()
-    np.testing.assert_allclose(r.dlmp, lam, rtol=5e-3)
-    assert r.cost == pytest.approx(net.res_cost, rel=1e-5)
+    np.testing.assert_allclose(r.dlmp_usd_per_mwh, lam, rtol=5e-3)
+    assert r.cost_usd_per_h == pytest.approx(net.res_cost, rel=1e-5)
     np.testing.assert_allclose(r.v_pu, net.res_bus.vm_pu, atol=1e-5)
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_batch_equals_single_solves(name: GridName) -> None:
+def test_batch_equals_single_solves(name: NetworkName) -> None:
     """E = 16 hours in one block problem give the single-hour answers. Clarabel stops at a
     1e-7 duality gap, so primal values and duals agree to ~1e-5 and the cost to 1e-6."""
     opf = opf_for(name)
@@ -179,9 +186,9 @@ def test_batch_equals_single_solves(name: GridName) -> None:
     for e, rb in enumerate(batch):
         rs = opf.solve(*hours.hour(e))
         assert rb.status == rs.status == "optimal"
-        assert rb.cost == pytest.approx(rs.cost, rel=1e-6)
+        assert rb.cost_usd_per_h == pytest.approx(rs.cost_usd_per_h, rel=1e-6)
         np.testing.assert_allclose(rb.v_pu, rs.v_pu, atol=5e-5)
-        np.testing.assert_allclose(rb.dlmp, rs.dlmp, rtol=5e-5)
+        np.testing.assert_allclose(rb.dlmp_usd_per_mwh, rs.dlmp_usd_per_mwh, rtol=5e-5)
         np.testing.assert_allclose(rb.gen_p_mw, rs.gen_p_mw, atol=1e-4)
         np.testing.assert_allclose(rb.p_from_mw, rs.p_from_mw, atol=1e-4)
 
@@ -198,9 +205,9 @@ def test_shedding_keeps_an_overloaded_hour_feasible_at_voll() -> None:
     partly = (r.shed_mw > 1e-4) & (r.shed_mw < load - 1e-4)
     wholly = (r.shed_mw >= load - 1e-4) & (load > 0)
     assert partly.any() and wholly.any()
-    np.testing.assert_allclose(r.dlmp[partly], g.voll, rtol=1e-4)
-    assert (r.dlmp[wholly] >= g.voll * (1 - 1e-4)).all()
-    assert (r.dlmp[r.shed_mw < 1e-6] <= g.voll * (1 + 1e-4)).all()
+    np.testing.assert_allclose(r.dlmp_usd_per_mwh[partly], g.voll_usd_per_mwh, rtol=1e-4)
+    assert (r.dlmp_usd_per_mwh[wholly] >= g.voll_usd_per_mwh * (1 - 1e-4)).all()
+    assert (r.dlmp_usd_per_mwh[r.shed_mw < 1e-6] <= g.voll_usd_per_mwh * (1 + 1e-4)).all()
 
 
 def test_injections_balance_supply_and_losses() -> None:
@@ -211,9 +218,13 @@ def test_injections_balance_supply_and_losses() -> None:
     supply = r.gen_p_mw.sum() + r.res_p_mw.sum()
     assert r.p_inj_mw.sum() == pytest.approx(supply - served.sum(), abs=1e-9)
     pg = r.gen_p_mw
-    expected = (g.gen_a * pg**2 + g.gen_b * pg + g.gen_c).sum()
-    expected += (g.res_cost * r.res_p_mw).sum() + r.price * r.p_grid_mw + g.voll * r.shed_mw.sum()
-    assert r.cost == pytest.approx(expected, rel=1e-12)
+    expected = (g.gen_a_usd_per_mw2h * pg**2 + g.gen_b_usd_per_mwh * pg + g.gen_c_usd_per_h).sum()
+    expected += (
+        (g.res_cost_usd_per_mwh * r.res_p_mw).sum()
+        + r.price_usd_per_mwh * r.p_grid_mw
+        + g.voll_usd_per_mwh * r.shed_mw.sum()
+    )
+    assert r.cost_usd_per_h == pytest.approx(expected, rel=1e-12)
 
 
 def test_failure_is_a_status_not_an_exception() -> None:
@@ -222,7 +233,7 @@ def test_failure_is_a_status_not_an_exception() -> None:
     p[5] = np.nan
     r = opf_for("ieee33").solve(p, g.q_load_mvar, g.res_capacity_mw, 50.0, 0.4)
     assert r.status.startswith("solver_error") and "p_load_mw" in r.status
-    assert np.isnan(r.dlmp).all() and np.isnan(r.cost)
+    assert np.isnan(r.dlmp_usd_per_mwh).all() and np.isnan(r.cost_usd_per_h)
     ok = opf_for("ieee33").solve(g.p_load_mw, g.q_load_mvar, g.res_capacity_mw, 50.0, 0.4)
     assert ok.status == "optimal"  # the OPF is still usable afterwards
     with pytest.raises(ValueError, match="shapes"):
@@ -234,4 +245,4 @@ def test_gap_exposes_an_inexact_relaxation_at_a_free_grid() -> None:
     fictitious losses, and the reported gap shows it (the exactness above is not vacuous)."""
     g = load_grid("ieee33")
     r = opf_for("ieee33").solve(*uniform_hour(g, 0.5, 0.0, 0.0).hour(0))
-    assert r.status == "optimal" and r.gap > 1e-3
+    assert r.status == "optimal" and r.gap_pu > 1e-3
