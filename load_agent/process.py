@@ -46,8 +46,7 @@ from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_s
 from load_agent.config import AgentConfig
 from load_agent.consensus import consensus_distance, mix
 from load_agent.learners import make_learner
-from load_agent.observation import Cleared as ObservedClearing
-from load_agent.observation import PublicInputs
+from load_agent.observation import ObservedClearing, PublicInputs
 
 METRIC_FIELDS = [
     "episode",
