@@ -1,7 +1,9 @@
 """A process's inbox: subscriber callbacks enqueue raw samples, the main thread decodes them.
 
 Decoding happens in one place (``bus_schema.decode``); anything that fails is counted, logged
-and dropped, never fatal. Liveliness changes arrive in the same queue, in order.
+and dropped, never fatal. Liveliness changes arrive in the same queue, in order. With a fault
+plan, every payload passes through the process's ``bus_schema.faults.Injector`` between the
+queue and the decoder; without one, nothing extra runs.
 """
 
 from __future__ import annotations
@@ -9,12 +11,13 @@ from __future__ import annotations
 import logging
 import queue
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import zenoh
 
 from bus_schema.codec import SchemaError, decode
+from bus_schema.faults import Injector
 from bus_schema.jsonlog import log_event
 from bus_schema.messages import Message
 
@@ -38,12 +41,20 @@ class Received:
 class Inbox:
     """Subscriptions feeding one FIFO queue; ``next`` returns decoded messages in arrival order."""
 
-    def __init__(self, session: zenoh.Session, logger: logging.Logger, n_envs: int | None = None):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        logger: logging.Logger,
+        n_envs: int | None = None,
+        faults: Injector | None = None,
+    ):
         self.session = session
         self.logger = logger
         self.n_envs = n_envs
+        self.faults = faults
         self.rejected: Counter[str] = Counter()
         self._queue: queue.Queue[tuple[str, str, bytes | bool]] = queue.Queue()
+        self._delivered: deque[tuple[str, str, bytes]] = deque()  # faults: admitted, not read
         self._handles: list[zenoh.Subscriber] = []
 
     def subscribe(self, key: str) -> None:
@@ -66,20 +77,13 @@ class Inbox:
         """The next valid message or liveliness change within ``timeout_s`` (0: only what has
         already arrived), else None."""
         deadline = time.monotonic() + timeout_s
-        while True:
-            remaining = deadline - time.monotonic()
-            try:
-                if remaining > 0:
-                    kind, key, body = self._queue.get(timeout=remaining)
-                else:
-                    kind, key, body = self._queue.get_nowait()
-            except queue.Empty:
-                return None
+        while (item := self._take(deadline)) is not None:
+            kind, key, body = item
             if kind == "live":
                 return Liveliness(key, bool(body))
             assert isinstance(body, bytes)
             try:
-                return Received(key, decode(key, body, n_envs=self.n_envs))
+                msg = decode(key, body, n_envs=self.n_envs)
             except SchemaError as err:
                 self.rejected[key] += 1
                 log_event(
@@ -91,6 +95,40 @@ class Inbox:
                     reason=err.reason,
                     rejected_on_key=self.rejected[key],
                 )
+                continue
+            if self.faults is not None:
+                self.faults.observe(getattr(msg, "episode", None), getattr(msg, "t", None))
+            return Received(key, msg)
+        return None
+
+    def _get(self, until: float) -> tuple[str, str, bytes | bool] | None:
+        remaining = until - time.monotonic()
+        try:
+            if remaining > 0:
+                return self._queue.get(timeout=remaining)
+            return self._queue.get_nowait()
+        except queue.Empty:
+            return None
+
+    def _take(self, deadline: float) -> tuple[str, str, bytes | bool] | None:
+        """The next raw item by ``deadline``; with faults, payloads pass the injector first
+        and a held one is delivered when due."""
+        if self.faults is None:
+            return self._get(deadline)
+        while True:
+            self._delivered.extend(self.faults.release())
+            if self._delivered:
+                return self._delivered.popleft()
+            item = self._get(min(deadline, self.faults.next_due()))
+            if item is None:
+                if time.monotonic() >= deadline:
+                    self._delivered.extend(self.faults.release())
+                    return self._delivered.popleft() if self._delivered else None
+                continue
+            if item[0] != "msg":
+                return item
+            assert isinstance(item[2], bytes)
+            self._delivered.extend(self.faults.admit((item[0], item[1], item[2])))
 
     def close(self) -> None:
         for handle in self._handles:

@@ -8,8 +8,12 @@ import secrets
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from bus_schema.files import atomic_write_text
+
+if TYPE_CHECKING:
+    from deploy.faults.plan import FaultPlan
 
 
 def _run_dir(args: argparse.Namespace) -> Path:
@@ -18,12 +22,26 @@ def _run_dir(args: argparse.Namespace) -> Path:
     return Path("runs") / f"{Path(args.scenario).stem}-{args.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+def _checked_plan(path: Path, scenario: str, algo: str) -> FaultPlan:
+    """The fault plan at ``path`` checked against the deployment; ValueError naming the field."""
+    from deploy.faults.plan import check_plan, load_plan
+    from deploy.launcher import speakers
+    from deploy.scenario import load_scenario
+
+    scn = load_scenario(scenario)
+    plan = load_plan(path)
+    processes = ["dso", *speakers(scn, algo)]
+    check_plan(plan, processes, scn.agent_ids, scn.horizon, str(path))
+    return plan
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     from deploy.launcher import Phase, RunSpec, run_phase
     from deploy.metrics import progress_line
     from deploy.scenario import load_scenario
 
     n_agents = len(load_scenario(args.scenario).agents)  # fail early, naming the field
+    plan = None if args.faults is None else _checked_plan(args.faults, args.scenario, args.algo)
     run_dir = _run_dir(args)
     run_dir.mkdir(parents=True, exist_ok=True)
     spec_path = run_dir / "run.json"
@@ -42,6 +60,8 @@ def cmd_up(args: argparse.Namespace) -> int:
             kl_delta=args.kl_delta,
         )
     atomic_write_text(spec_path, spec.model_dump_json(indent=1))
+    if plan is not None:
+        atomic_write_text(run_dir / "fault_plan.json", plan.model_dump_json(indent=1))
     phase = Phase(run_dir, "train")
     print(
         f"lcdm up: {spec.scenario}, {spec.algo}, {spec.episodes} episodes x {spec.n_envs} days, "
@@ -55,6 +75,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         spec.n_envs,
         record=args.record,
         progress=lambda: progress_line(phase.metrics, spec.episodes, n_agents),
+        plan=plan,
     )
     atomic_write_text(run_dir / "train_result.json", result.model_dump_json(indent=1))
     if not result.ok:
@@ -130,6 +151,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_faults(args: argparse.Namespace) -> int:
+    from deploy.faults.plan import describe
+
+    plan = _checked_plan(args.plan, args.scenario, args.algo)
+    print("\n".join(describe(plan)))
+    print(f"{args.plan}: valid for {args.scenario} ({args.algo})")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "opf":
         from dso_service.bench import main as bench_opf
@@ -179,6 +209,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="E of the evaluation (default: all test days)",
     )
+    up.add_argument(
+        "--faults",
+        type=Path,
+        default=None,
+        metavar="PLAN",
+        help="inject the faults of a TOML fault plan into training (see lcdm faults check)",
+    )
     up.set_defaults(func=cmd_up)
 
     ev = sub.add_parser(
@@ -213,6 +250,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--run-dir", required=True, type=Path)
     rp.set_defaults(func=cmd_report)
+
+    fl = sub.add_parser(
+        "faults",
+        help="fault plans: check one against a scenario without running it",
+        description="Fault plans (TOML, see deploy/faults/): 'check' validates a plan against "
+        "a scenario and an algorithm and prints what each fault will do.",
+    )
+    fl.add_argument("action", choices=["check"], help="what to do with the plan")
+    fl.add_argument("plan", type=Path, help="the TOML fault plan")
+    fl.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
+    fl.add_argument("--algo", default="cmacpo", choices=algos, help="decides the process set")
+    fl.set_defaults(func=cmd_faults)
 
     bn = sub.add_parser(
         "bench",

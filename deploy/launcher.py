@@ -21,9 +21,12 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from bus_schema.faults import MessageFaults
 from bus_schema.files import atomic_write_text
 from bus_schema.jsonlog import read_log
 from deploy import acl
+from deploy.faults.evidence import fault_counts
+from deploy.faults.plan import FaultPlan, message_faults
 from deploy.router import start_router_process
 from deploy.scenario import Scenario, load_scenario
 from dso_service.config import DSOConfig
@@ -108,13 +111,25 @@ def _write_private(path: Path, model: BaseModel) -> Path:
 
 
 def write_private_files(
-    spec: RunSpec, scn: Scenario, phase: Phase, episodes: int, n_envs: int, run: str
+    spec: RunSpec,
+    scn: Scenario,
+    phase: Phase,
+    episodes: int,
+    n_envs: int,
+    run: str,
+    plan: FaultPlan | None = None,
 ) -> dict[str, Path]:
-    """Split the scenario: one private config per process, each with only what it may know."""
+    """Split the scenario: one private config per process, each with only what it may know
+    (and, with a fault plan, the message faults it applies to what it receives)."""
     for d in (phase.private, phase.logs, phase.metrics):
         d.mkdir(parents=True, exist_ok=True)
     os.chmod(phase.private, 0o700)
     zenoh = phase.dir / "zenoh"
+    procs_of = speakers(scn, spec.algo)
+
+    def faults(process: str) -> MessageFaults | None:
+        return None if plan is None else message_faults(plan, process, run, spec.seed, procs_of)
+
     files = {
         "dso": _write_private(
             phase.private / "dso.json",
@@ -133,6 +148,7 @@ def write_private_files(
                 state_dir=phase.dso_state,
                 results_file=phase.dso_results,
                 log_file=phase.logs / "dso.jsonl",
+                faults=faults("dso"),
             ),
         )
     }
@@ -141,7 +157,7 @@ def write_private_files(
     by_id = {a.agent_id: a for a in scn.agents}
     graph = acl.neighbours(scn.agent_ids, scn.edges)
     shares = spec.algo in SHARES_CRITIC  # networked learners only: one load per process
-    for k, (process, ids) in enumerate(speakers(scn, spec.algo).items()):
+    for k, (process, ids) in enumerate(procs_of.items()):
         specs = [by_id[a] for a in ids]
         own = ids[0]
         files[process] = _write_private(
@@ -167,6 +183,7 @@ def write_private_files(
                 metrics_file=phase.metrics / f"{process}.csv",
                 eval_file=phase.eval_file(process),
                 log_file=phase.logs / f"{process}.jsonl",
+                faults=faults(process),
             ),
         )
     return files
@@ -257,12 +274,15 @@ def run_phase(
     record: Path | None = None,
     progress: Callable[[], str | None] | None = None,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True),
+    plan: FaultPlan | None = None,
 ) -> PhaseResult:
-    """Run one phase to the end of the DSO's episodes; stop everything on return or signal."""
+    """Run one phase to the end of the DSO's episodes; stop everything on return or signal.
+
+    With a fault ``plan``, the phase directory gets ``faults.json``: what was injected."""
     scn = load_scenario(spec.scenario)
     run = spec.run if phase.split == "train" else f"{spec.run}-eval"
     procs_of = speakers(scn, spec.algo)
-    files = write_private_files(spec, scn, phase, episodes, n_envs, run)
+    files = write_private_files(spec, scn, phase, episodes, n_envs, run, plan)
     router, endpoint = start_router_process(
         scn.agent_ids, scn.edges, phase.dir, speakers=procs_of, run=run
     )
@@ -328,6 +348,9 @@ def run_phase(
             router.kill()
         for s, handler in previous.items():
             signal.signal(s, handler)
+        if plan is not None:
+            counts = fault_counts(phase.logs)
+            atomic_write_text(phase.dir / "faults.json", json.dumps(counts, indent=1))
     codes = {name: s.exit_codes for name, s in sup.items()}
     return PhaseResult(
         ok=dso_code == 0 and not stop_requested,

@@ -12,6 +12,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from bus_schema.faults import MessageFaults
 from bus_schema.timing import Timing
 from dso_service.grid import NetworkName
 
@@ -35,6 +36,9 @@ class DSOConfig(BaseModel):
     state_dir: Path = Field(description="checkpoints of the DSO's own state")
     results_file: Path = Field(description="JSON-lines file of network results per hour")
     log_file: Path | None = None
+    faults: MessageFaults | None = Field(
+        None, description="message faults of a fault plan this process applies to what it receives"
+    )
 
     @model_validator(mode="after")
     def _unique_agents(self) -> DSOConfig:

@@ -34,6 +34,7 @@ from bus_schema import (
     run_prefix,
     signal_key,
 )
+from bus_schema.faults import Injector
 from bus_schema.files import atomic_write_text
 from bus_schema.inbox import Inbox, Liveliness, Received
 from bus_schema.jsonlog import log_event, setup_logging
@@ -199,7 +200,8 @@ class DSOService:
         )
         with Bus(cfg.zenoh_config) as bus:
             session = bus.session
-            inbox = Inbox(session, self.logger, n_envs=cfg.n_envs)
+            faults = Injector(cfg.faults, self.logger) if cfg.faults else None
+            inbox = Inbox(session, self.logger, n_envs=cfg.n_envs, faults=faults)
             inbox.subscribe(f"{self.prefix}/agent/*/bid")
             inbox.subscribe(f"{self.prefix}/agent/*/ready")
             inbox.watch_liveliness(f"{self.prefix}/alive/agent/*")

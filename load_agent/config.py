@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from bus_schema.faults import MessageFaults
 from bus_schema.timing import Timing
 from load_agent.learners import LearnerConfig
 from load_agent.loads import LoadParams
@@ -39,6 +40,9 @@ class AgentConfig(BaseModel):
     metrics_file: Path
     eval_file: Path
     log_file: Path | None = None
+    faults: MessageFaults | None = Field(
+        None, description="message faults of a fault plan this process applies to what it receives"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> AgentConfig:

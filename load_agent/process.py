@@ -39,6 +39,7 @@ from bus_schema import (
     ready_key,
     signal_key,
 )
+from bus_schema.faults import Injector
 from bus_schema.files import atomic_write_bytes, atomic_write_text
 from bus_schema.inbox import Inbox, Liveliness, Received
 from bus_schema.jsonlog import log_event, setup_logging
@@ -369,11 +370,13 @@ class AgentProcess:
         )
         with Bus(cfg.zenoh_config) as bus:
             session = bus.session
-            inbox = Inbox(session, self.logger)
+            # one injector for both inboxes: one seed, one view of the current episode
+            faults = Injector(cfg.faults, self.logger) if cfg.faults else None
+            inbox = Inbox(session, self.logger, faults=faults)
             inbox.subscribe(episode_key(cfg.run))
             inbox.subscribe(signal_key(cfg.run))
             inbox.watch_liveliness(alive_dso_key(cfg.run))
-            critics = Inbox(session, self.logger)
+            critics = Inbox(session, self.logger, faults=faults)
             for neighbour in cfg.neighbours:
                 critics.subscribe(critic_key(cfg.run, neighbour))
                 critics.watch_liveliness(alive_agent_key(cfg.run, neighbour))
