@@ -8,13 +8,12 @@ finiteness, shapes), the run id of the key against the message's, and optionally
 
 from __future__ import annotations
 
-import re
 from typing import Any
 
 import msgpack
 from pydantic import ValidationError
 
-from bus_schema.keys import PREFIX
+from bus_schema.keys import KeyKind, parse_key
 from bus_schema.messages import (
     SCHEMA_VERSION,
     Bid,
@@ -30,14 +29,13 @@ MAX_PAYLOAD_BYTES = 32 * 1024 * 1024
 """Largest payload accepted (32 MiB, checked before unpacking): room for a Critic with
 MAX_CRITIC_PARAMS float32 parameters (20 MB) and any realistic Signal."""
 
-_RUN = r"(?P<run>[A-Za-z0-9_-]{1,64})"
-_KEY_TYPES: list[tuple[re.Pattern[str], type[Message]]] = [
-    (re.compile(rf"^{PREFIX}/{_RUN}/dso/episode$"), EpisodeStart),
-    (re.compile(rf"^{PREFIX}/{_RUN}/dso/signal$"), Signal),
-    (re.compile(rf"^{PREFIX}/{_RUN}/agent/[A-Za-z0-9_]{{1,32}}/bid$"), Bid),
-    (re.compile(rf"^{PREFIX}/{_RUN}/agent/[A-Za-z0-9_]{{1,32}}/ready$"), Ready),
-    (re.compile(rf"^{PREFIX}/{_RUN}/agent/[A-Za-z0-9_]{{1,32}}/critic$"), Critic),
-]
+_KIND_TYPES: dict[KeyKind, type[Message]] = {
+    "episode": EpisodeStart,
+    "signal": Signal,
+    "bid": Bid,
+    "ready": Ready,
+    "critic": Critic,
+}
 
 
 class SchemaError(ValueError):
@@ -56,10 +54,9 @@ def message_type(key: str) -> type[Message]:
 
 
 def _match(key: str) -> tuple[str, type[Message]]:
-    for pattern, cls in _KEY_TYPES:
-        m = pattern.match(key)
-        if m:
-            return m.group("run"), cls
+    parsed = parse_key(key)
+    if parsed is not None and parsed.kind in _KIND_TYPES:
+        return parsed.run, _KIND_TYPES[parsed.kind]
     raise SchemaError(key, "key", "not a message key of the lcdm contract")
 
 

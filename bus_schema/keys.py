@@ -1,16 +1,31 @@
 """Key expressions of the bus contract: everything lives under ``lcdm/<run>/``.
 
-Agent ids are the agent's bus name (``"12"``); its process is ``agent-<id>``.
+Agent ids are the agent's bus name (``"12"``); its process is ``agent-<id>``. Every key and
+key expression a process uses comes from a builder here (``ANY_AGENT`` / ``ANY_RUN`` make the
+wildcard expressions), and :func:`parse_key` reads any contract key back, so the layout below
+is written down once::
+
+    lcdm/<run>/dso/episode | dso/signal                 messages of the DSO
+    lcdm/<run>/agent/<id>/bid | ready | critic          messages of agent <id>
+    lcdm/<run>/alive/dso | alive/agent/<id>             liveliness tokens
 """
 
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
+from typing import Literal
 
 PREFIX = "lcdm"
-_RUN_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-_AGENT_RE = re.compile(r"^[A-Za-z0-9_]{1,32}$")
+_RUN_CHARS = r"[A-Za-z0-9_-]{1,64}"
+_AGENT_CHARS = r"[A-Za-z0-9_]{1,32}"
+_RUN_RE = re.compile(rf"^{_RUN_CHARS}$")
+_AGENT_RE = re.compile(rf"^{_AGENT_CHARS}$")
 ANY_RUN = "*"
+ANY_AGENT = "*"
+
+KeyKind = Literal["episode", "signal", "bid", "ready", "critic", "alive_dso", "alive_agent"]
+AGENT_MESSAGE_KINDS: tuple[KeyKind, ...] = ("bid", "ready", "critic")
 
 
 def check_run(run: str) -> str:
@@ -21,8 +36,8 @@ def check_run(run: str) -> str:
 
 
 def check_agent(agent_id: str) -> str:
-    """Return ``agent_id`` if it is a valid agent id (a bus name such as ``12``)."""
-    if agent_id != "*" and not _AGENT_RE.match(agent_id):
+    """Return ``agent_id`` if it is a valid agent id (a bus name such as ``12``) or ``*``."""
+    if agent_id != ANY_AGENT and not _AGENT_RE.match(agent_id):
         raise ValueError(f"agent id {agent_id!r}: must match [A-Za-z0-9_]{{1,32}}")
     return agent_id
 
@@ -34,6 +49,11 @@ def run_prefix(run: str) -> str:
 def everything(run: str) -> str:
     """Every key of one run (what the recorder subscribes to)."""
     return f"{run_prefix(run)}/**"
+
+
+def dso_messages(run: str) -> str:
+    """Every message key of the DSO (what agents subscribe to, what the DSO may put)."""
+    return f"{run_prefix(run)}/dso/**"
 
 
 def episode_key(run: str) -> str:
@@ -56,6 +76,11 @@ def critic_key(run: str, agent_id: str) -> str:
     return f"{run_prefix(run)}/agent/{check_agent(agent_id)}/critic"
 
 
+def everything_alive(run: str) -> str:
+    """Every liveliness token of one run (DSO and agents)."""
+    return f"{run_prefix(run)}/alive/**"
+
+
 def alive_dso_key(run: str) -> str:
     return f"{run_prefix(run)}/alive/dso"
 
@@ -69,10 +94,49 @@ def agent_process(agent_id: str) -> str:
     return f"agent-{check_agent(agent_id)}"
 
 
-_AGENT_KEY_RE = re.compile(rf"^{PREFIX}/[A-Za-z0-9_-]+/agent/([A-Za-z0-9_]+)/(bid|ready|critic)$")
+@dataclass(frozen=True)
+class ParsedKey:
+    """A contract key read back: its run, what it is, and the agent it belongs to (if any)."""
+
+    run: str
+    kind: KeyKind
+    agent_id: str | None = None
+
+    @property
+    def is_liveliness(self) -> bool:
+        return self.kind in ("alive_dso", "alive_agent")
+
+
+_KEY_RE = re.compile(
+    rf"^{PREFIX}/(?P<run>{_RUN_CHARS})/(?:"
+    r"dso/(?P<dso>episode|signal)"
+    rf"|agent/(?P<agent>{_AGENT_CHARS})/(?P<msg>bid|ready|critic)"
+    rf"|alive/(?:(?P<alive_dso>dso)|agent/(?P<alive_agent>{_AGENT_CHARS})))$"
+)
+
+
+def parse_key(key: str) -> ParsedKey | None:
+    """The parts of a concrete contract key (no wildcards), or None for any other key."""
+    m = _KEY_RE.match(key)
+    if m is None:
+        return None
+    run = m["run"]
+    if m["dso"]:
+        return ParsedKey(run, m["dso"])
+    if m["agent"]:
+        return ParsedKey(run, m["msg"], m["agent"])
+    if m["alive_dso"]:
+        return ParsedKey(run, "alive_dso")
+    return ParsedKey(run, "alive_agent", m["alive_agent"])
 
 
 def agent_of(key: str) -> str | None:
-    """The agent id an agent key belongs to, or None for a non-agent key."""
-    m = _AGENT_KEY_RE.match(key)
-    return m.group(1) if m else None
+    """The agent id of an agent message key (bid, ready, critic), or None for any other key."""
+    parsed = parse_key(key)
+    return parsed.agent_id if parsed and parsed.kind in AGENT_MESSAGE_KINDS else None
+
+
+def alive_agent_of(key: str) -> str | None:
+    """The agent id of an agent's liveliness key, or None for any other key."""
+    parsed = parse_key(key)
+    return parsed.agent_id if parsed and parsed.kind == "alive_agent" else None

@@ -94,19 +94,18 @@ def roles(
                 raise ValueError(f"agent {a!r} spoken for by both {owner[a]!r} and {proc!r}")
             owner[a] = proc
     adj = neighbours(list(owner), edges)
-    prefix = keys.run_prefix(run)
     out = {
         DSO: Role(
-            publishes=[f"{prefix}/dso/**"],
+            publishes=[keys.dso_messages(run)],
             tokens=[keys.alive_dso_key(run)],
-            subscribes=[keys.bid_key(run, "*"), keys.ready_key(run, "*")],
-            watches=[keys.alive_agent_key(run, "*")],
+            subscribes=[keys.bid_key(run, keys.ANY_AGENT), keys.ready_key(run, keys.ANY_AGENT)],
+            watches=[keys.alive_agent_key(run, keys.ANY_AGENT)],
         ),
         RECORDER: Role(
             publishes=[],
             tokens=[],
             subscribes=[keys.everything(run)],
-            watches=[f"{prefix}/alive/**"],
+            watches=[keys.everything_alive(run)],
         ),
     }
     for proc, ids in speakers.items():
@@ -116,7 +115,7 @@ def roles(
                 k(run, a) for a in ids for k in (keys.bid_key, keys.ready_key, keys.critic_key)
             ],
             tokens=[keys.alive_agent_key(run, a) for a in ids],
-            subscribes=[f"{prefix}/dso/**", *(keys.critic_key(run, b) for b in heard)],
+            subscribes=[keys.dso_messages(run), *(keys.critic_key(run, b) for b in heard)],
             watches=[keys.alive_dso_key(run), *(keys.alive_agent_key(run, b) for b in heard)],
         )
     return out

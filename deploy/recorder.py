@@ -77,7 +77,7 @@ def record(zenoh_config: Path, run: str, out: Path, logger: logging.Logger, fsyn
             with Bus(zenoh_config) as bus:
                 subs = [
                     declare_subscriber(bus.session, keys.everything(run)),
-                    declare_liveliness_subscriber(bus.session, f"{keys.run_prefix(run)}/alive/**"),
+                    declare_liveliness_subscriber(bus.session, keys.everything_alive(run)),
                 ]
                 pumps = [_Pump(sub, writer, failed) for sub in subs]
                 for p in pumps:

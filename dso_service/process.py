@@ -21,6 +21,7 @@ import zenoh
 from pydantic import BaseModel
 
 from bus_schema import (
+    ANY_AGENT,
     Bid,
     EpisodeStart,
     Forecast,
@@ -28,10 +29,13 @@ from bus_schema import (
     Signal,
     SignalCleared,
     agent_of,
+    alive_agent_key,
+    alive_agent_of,
     alive_dso_key,
+    bid_key,
     encode,
     episode_key,
-    run_prefix,
+    ready_key,
     signal_key,
 )
 from bus_schema.faults import Injector
@@ -97,13 +101,12 @@ class DSOService:
             self.book.load_state(self.state.bid_book)
         self.live: set[str] = set()
         self.announced = False
-        self.prefix = run_prefix(cfg.run)
 
     # --- bus plumbing -------------------------------------------------------------------
     def _handle(self, item: Received | Liveliness | None) -> Received | None:
         """Track liveliness; pass messages through."""
         if isinstance(item, Liveliness):
-            agent_id = item.key.rsplit("/", 1)[-1]
+            agent_id = alive_agent_of(item.key)
             if agent_id in self.cfg.agent_ids:
                 (self.live.add if item.alive else self.live.discard)(agent_id)
                 log_event(self.logger, "agent liveliness", agent=agent_id, alive=item.alive)
@@ -202,9 +205,9 @@ class DSOService:
             session = bus.session
             faults = Injector(cfg.faults, self.logger) if cfg.faults else None
             inbox = Inbox(session, self.logger, n_envs=cfg.n_envs, faults=faults)
-            inbox.subscribe(f"{self.prefix}/agent/*/bid")
-            inbox.subscribe(f"{self.prefix}/agent/*/ready")
-            inbox.watch_liveliness(f"{self.prefix}/alive/agent/*")
+            inbox.subscribe(bid_key(cfg.run, ANY_AGENT))
+            inbox.subscribe(ready_key(cfg.run, ANY_AGENT))
+            inbox.watch_liveliness(alive_agent_key(cfg.run, ANY_AGENT))
             pub_episode = declare_publisher(session, episode_key(cfg.run))
             pub_signal = declare_publisher(session, signal_key(cfg.run))
             token = declare_token(session, alive_dso_key(cfg.run))

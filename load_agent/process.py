@@ -31,6 +31,7 @@ from bus_schema import (
     Signal,
     agent_of,
     alive_agent_key,
+    alive_agent_of,
     alive_dso_key,
     bid_key,
     critic_key,
@@ -273,10 +274,9 @@ class AgentProcess:
 
         def absorb(item: Received | Liveliness | None) -> None:
             if isinstance(item, Liveliness):
-                neighbour = item.key.rsplit("/", 1)[-1]
-                (self.neighbours_live.add if item.alive else self.neighbours_live.discard)(
-                    neighbour
-                )
+                if (neighbour := alive_agent_of(item.key)) is not None:
+                    live = self.neighbours_live
+                    (live.add if item.alive else live.discard)(neighbour)
             elif isinstance(item, Received) and isinstance(item.message, Critic):
                 sender = agent_of(item.key)
                 if (

@@ -423,8 +423,41 @@ def test_rejects_empty_critic_params() -> None:
 
 
 def test_rejects_an_unknown_key() -> None:
-    key = f"lcdm/{RUN}/agent/12/reward"
+    key = bs.bid_key(RUN, "12").removesuffix("bid") + "reward"  # not a contract key
     rejects(key, encode(good_bid()), "key")
+
+
+def test_every_key_builder_parses_back_to_its_parts() -> None:
+    built = {
+        bs.episode_key(RUN): bs.ParsedKey(RUN, "episode"),
+        bs.signal_key(RUN): bs.ParsedKey(RUN, "signal"),
+        bs.bid_key(RUN, "12"): bs.ParsedKey(RUN, "bid", "12"),
+        bs.ready_key(RUN, "17"): bs.ParsedKey(RUN, "ready", "17"),
+        bs.critic_key(RUN, "a_1"): bs.ParsedKey(RUN, "critic", "a_1"),
+        bs.alive_dso_key(RUN): bs.ParsedKey(RUN, "alive_dso"),
+        bs.alive_agent_key(RUN, "25"): bs.ParsedKey(RUN, "alive_agent", "25"),
+    }
+    for key, parts in built.items():
+        assert bs.parse_key(key) == parts, key
+    assert bs.agent_of(bs.critic_key(RUN, "a_1")) == "a_1"
+    assert bs.agent_of(bs.alive_agent_key(RUN, "25")) is None  # a token, not a message
+    assert bs.alive_agent_of(bs.alive_agent_key(RUN, "25")) == "25"
+    assert bs.alive_agent_of(bs.bid_key(RUN, "25")) is None
+    assert bs.parse_key(bs.alive_dso_key(RUN)).is_liveliness
+    assert not bs.parse_key(bs.bid_key(RUN, "12")).is_liveliness
+
+
+def test_wildcard_expressions_and_foreign_keys_do_not_parse() -> None:
+    for key in (
+        bs.bid_key(RUN, bs.ANY_AGENT),
+        bs.alive_agent_key(RUN, bs.ANY_AGENT),
+        bs.dso_messages(RUN),
+        bs.everything_alive(RUN),
+        bs.everything(RUN),
+        bs.signal_key(RUN) + "/extra",
+        "other/" + bs.signal_key(RUN),
+    ):
+        assert bs.parse_key(key) is None, key
 
 
 def test_rejects_a_message_of_another_run() -> None:

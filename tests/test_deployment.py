@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from bus_schema import Critic, SchemaError, critic_key, decode
+from bus_schema import Critic, SchemaError, critic_key, decode, parse_key
 from bus_schema.jsonlog import read_log
 from deploy.recording import read_recording
 from deploy.scenario import load_scenario
@@ -149,7 +149,8 @@ def test_recording_holds_only_schema_messages(trained: Path) -> None:
     seen: dict[str, int] = {}
     critics: set[tuple[str, int]] = set()
     for record in rec.records:
-        if "/alive/" in record.key:
+        parsed = parse_key(record.key)
+        if parsed is not None and parsed.is_liveliness:
             assert record.payload == b""
             continue
         try:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bus_schema import Bid, bid_key, decode, encode, episode_key
+from bus_schema import Bid, bid_key, decode, encode, episode_key, everything, signal_key
 from bus_schema.keys import alive_agent_key
 from deploy.recording import (
     FORMAT_VERSION,
@@ -34,7 +34,7 @@ def sample_records(n: int = 6) -> list[Record]:
     return [
         Record(
             time_ns=1_700_000_000_000_000_000 + i,
-            key=f"lcdm/{RUN}/agent/{12 + i}/bid",
+            key=bid_key(RUN, str(12 + i)),
             kind="delete" if i % 3 == 2 else "put",
             encoding="zenoh/bytes" if i % 2 else "",
             attachment=b"att" * (i % 2),
@@ -168,7 +168,7 @@ def test_append_cuts_the_torn_tail_and_continues(tmp_path: Path) -> None:
     offsets = write_all(path, records)
     path.write_bytes(path.read_bytes()[: offsets[-1] - 3])
     with RecordingWriter(path, RUN, append=True) as w:
-        w.write("lcdm/rec-1/dso/signal", b"after restart", time_ns=5)
+        w.write(signal_key(RUN), b"after restart", time_ns=5)
     rec = read_recording(path)
     assert rec.records[:-1] == records[:-1]
     assert rec.records[-1].payload == b"after restart"
@@ -266,7 +266,7 @@ def test_recorder_process_records_everything_and_closes_on_sigterm(tmp_path: Pat
 
     rec = read_recording(out)
     assert (rec.skipped_bytes, rec.bad_crc) == (0, 0)
-    assert rec.header.run == RUN and rec.header.metadata["subscribed"] == f"lcdm/{RUN}/**"
+    assert rec.header.run == RUN and rec.header.metadata["subscribed"] == everything(RUN)
     by_key = {(r.key, r.kind): r for r in rec.records}
     got = by_key[(bid_key(RUN, "12"), "put")]
     assert decode(got.key, got.payload) == bid and got.attachment == b"seq=1"

@@ -69,20 +69,20 @@ def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bus]:
         )
         clients = b.everyone
         assert all(c.opened() for c in clients)
-        b.dso.call("sub", key=keys.bid_key(RUN, "*"))
-        b.dso.call("sub", key=keys.ready_key(RUN, "*"))
-        b.dso.call("watch", key=keys.alive_agent_key(RUN, "*"))
+        b.dso.call("sub", key=keys.bid_key(RUN, keys.ANY_AGENT))
+        b.dso.call("sub", key=keys.ready_key(RUN, keys.ANY_AGENT))
+        b.dso.call("watch", key=keys.alive_agent_key(RUN, keys.ANY_AGENT))
         b.dso.call("token", key=keys.alive_dso_key(RUN))
         for a, c in b.agents.items():
-            c.call("sub", key=f"{keys.run_prefix(RUN)}/dso/**")
+            c.call("sub", key=keys.dso_messages(RUN))
             # Every other agent's critic and liveliness, neighbour or not, and the wildcards:
             # only the neighbours' may arrive.
             for other in AGENTS:
                 if other != a:
                     c.call("sub", key=keys.critic_key(RUN, other), ring=4)
                     c.call("watch", key=keys.alive_agent_key(RUN, other))
-            c.call("sub", key=keys.critic_key(RUN, "*"))
-            c.call("watch", key=keys.alive_agent_key(RUN, "*"))
+            c.call("sub", key=keys.critic_key(RUN, keys.ANY_AGENT))
+            c.call("watch", key=keys.alive_agent_key(RUN, keys.ANY_AGENT))
             c.call("watch", key=keys.alive_dso_key(RUN))
             c.call("token", key=keys.alive_agent_key(RUN, a))
         b.recorder.call("sub", key=keys.everything(RUN))
@@ -160,7 +160,7 @@ def test_liveliness_dso_sees_agents_agents_see_dso_and_only_neighbours(bus: Bus)
         assert bus.dso.wait_for(lambda e, k=k: e.get("key") == k, DELIVER_S), k
     # A liveliness query, from a session without a liveliness subscriber (see live_tokens).
     everyone_alive = {*alive_agents, keys.alive_dso_key(RUN)}
-    alive_root = f"{keys.run_prefix(RUN)}/alive/**"
+    alive_root = keys.everything_alive(RUN)
     assert set(bus.recorder.call("alive", key=alive_root)["alive"]) == everyone_alive
     for a, c in bus.agents.items():
         assert c.wait_for(lambda e: e.get("key") == keys.alive_dso_key(RUN), DELIVER_S)
@@ -168,9 +168,8 @@ def test_liveliness_dso_sees_agents_agents_see_dso_and_only_neighbours(bus: Bus)
             k = keys.alive_agent_key(RUN, b)
             assert c.wait_for(lambda e, k=k: e.get("key") == k, DELIVER_S), (a, k)
     time.sleep(GRACE_S)
-    prefix = keys.alive_agent_key(RUN, "*").removesuffix("*")
     for a, c in bus.agents.items():
-        seen = {e["key"].removeprefix(prefix) for e in c.samples() if e["key"].startswith(prefix)}
+        seen = {keys.alive_agent_of(e["key"]) for e in c.samples()} - {None}
         assert seen - {a} == NEIGHBOURS[a], f"agent {a} saw tokens of {seen}"
 
 
@@ -246,7 +245,7 @@ def test_bad_credentials_cannot_connect(
 def test_sigterm_closes_the_session_and_exits(bus: Bus) -> None:
     c = Client(bus.config("agent-12"))
     assert c.opened()
-    c.call("sub", key=f"{keys.run_prefix(RUN)}/dso/**")
+    c.call("sub", key=keys.dso_messages(RUN))
     # The DSO already has matching subscribers, so its first put may beat the new declaration.
     for i in range(20):
         bus.dso.call("pub", key=keys.signal_key(RUN), payload=f"before sigterm {i}", wait=0.0)
@@ -268,12 +267,11 @@ def test_policy_allows_agent_exactly_its_keys_and_neighbour_critics() -> None:
     assert policy["enabled"] is True and policy["default_permission"] == "deny"
     rules = {r["id"]: r for r in policy["rules"]}
     assert all(r["permission"] == "allow" for r in rules.values())
-    p = keys.run_prefix(RUN)
     assert rules["agent-12/put"]["key_exprs"] == sorted(
-        [f"{p}/agent/12/bid", f"{p}/agent/12/critic", f"{p}/agent/12/ready"]
+        [keys.bid_key(RUN, "12"), keys.critic_key(RUN, "12"), keys.ready_key(RUN, "12")]
     )
     assert rules["agent-12/deliver"]["key_exprs"] == sorted(
-        [f"{p}/dso/**", f"{p}/agent/17/critic", f"{p}/agent/25/critic"]
+        [keys.dso_messages(RUN), keys.critic_key(RUN, "17"), keys.critic_key(RUN, "25")]
     )
     assert not any(r["id"].startswith("recorder/put") for r in policy["rules"])
     policy_of = {pol["id"]: pol for pol in policy["policies"]}
@@ -285,7 +283,7 @@ def test_policy_allows_agent_exactly_its_keys_and_neighbour_critics() -> None:
 def test_policy_for_a_centralised_learner_and_invalid_graphs() -> None:
     central = acl.roles({"learner": AGENTS}, EDGES, RUN)["learner"]
     assert len(central.publishes) == 3 * len(AGENTS)
-    assert central.subscribes == [f"{keys.run_prefix(RUN)}/dso/**"]  # no one outside to hear
+    assert central.subscribes == [keys.dso_messages(RUN)]  # no one outside to hear
     with pytest.raises(ValueError, match="'99'"):
         acl.access_control(acl.default_speakers(AGENTS), [("12", "99")], RUN)
     with pytest.raises(ValueError, match="spoken for by both"):
