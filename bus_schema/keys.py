@@ -64,6 +64,11 @@ def signal_key(run: str) -> str:
     return f"{run_prefix(run)}/dso/signal"
 
 
+def agent_messages(run: str, agent_id: str) -> str:
+    """Every message key of one agent (or of all, with ``ANY_AGENT``)."""
+    return f"{run_prefix(run)}/agent/{check_agent(agent_id)}/**"
+
+
 def bid_key(run: str, agent_id: str) -> str:
     return f"{run_prefix(run)}/agent/{check_agent(agent_id)}/bid"
 

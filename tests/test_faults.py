@@ -106,9 +106,9 @@ def test_each_process_gets_its_own_rules_and_seed() -> None:
     assert [r.kind for r in dso.rules] == ["drop", "corrupt", "cut"]
     assert [r.kind for r in a12.rules] == ["drop", "cut"]
     # the partitioned process hears nothing; the others do not hear it
-    assert a17.rules[1].keys == [f"lcdm/{RUN}/**"]
-    assert a12.rules[1].keys == [f"lcdm/{RUN}/agent/17/**"]
-    assert dso.rules[0].keys == [f"lcdm/{RUN}/agent/*/critic"]
+    assert a17.rules[1].keys == [keys.everything(RUN)]
+    assert a12.rules[1].keys == [keys.agent_messages(RUN, "17")]
+    assert dso.rules[0].keys == [keys.critic_key(RUN, keys.ANY_AGENT)]
     assert len({dso.seed, a17.seed, a12.seed}) == 3
     assert message_faults(plan, "dso", RUN, 3, SPEAKERS) == dso  # same plan and run: same seed
     assert message_faults(plan, "dso", RUN, 4, SPEAKERS).seed != dso.seed
@@ -165,7 +165,9 @@ def test_episode_window_and_cut(tmp_path: Path) -> None:
     inj = _injector(
         tmp_path,
         MessageRule(kind="drop", keys=[key], episodes=(2, 3)),
-        MessageRule(kind="cut", keys=[f"lcdm/{RUN}/**"], at_episode=5, at_hour=3, duration_s=0.3),
+        MessageRule(
+            kind="cut", keys=[keys.everything(RUN)], at_episode=5, at_hour=3, duration_s=0.3
+        ),
     )
     delivered = []
     for episode in range(7):
@@ -206,7 +208,7 @@ def test_inbox_over_the_router_applies_faults_before_the_codec(router: Path) -> 
     got: dict[str, list[int]] = {a: [] for a in agents}
     with Bus(router / "dso.json5") as bus:
         inbox = Inbox(bus.session, logger, faults=Injector(faults, logger))
-        inbox.subscribe(f"lcdm/{RUN}/agent/*/bid")
+        inbox.subscribe(keys.bid_key(RUN, keys.ANY_AGENT))
         for a, c in agents.items():
             assert c.opened()
             for t in range(n):

@@ -239,10 +239,10 @@ def message_faults(
             )
         elif isinstance(f, ProcessFault) and f.kind == "partition":
             if process in f.targets:
-                cut = [f"{prefix}/**"]
+                cut = [keys.everything(run)]
             else:
                 cut = [
-                    f"{prefix}/dso/**" if t == "dso" else f"{prefix}/agent/{a}/**"
+                    keys.dso_messages(run) if t == "dso" else keys.agent_messages(run, a)
                     for t in f.targets
                     for a in (speakers.get(t, [None]) if t != "dso" else [None])
                 ]
