@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from bus_schema.jsonlog import read_log
-from deploy.launcher import Phase, RunSpec, run_phase
+from deploy.launcher import Phase, PhaseResult, RunSpec, run_phase
 from deploy.scenario import load_scenario
 from dso_service.grid import load_grid
 from dso_service.market import clear_hour, hour_inputs
@@ -68,4 +68,20 @@ def bench_train(n_envs: int, episodes: int, scenario: str = "ieee33") -> int:
     print(f"training over the bus: {bus:8.1f} env-steps/s (median of {len(walls)} episodes)")
     print(f"bare batched OPF:      {bare:8.1f} env-steps/s (median of 3 days)")
     print(f"ratio bus/bare:        {bus / bare:8.3f}")
+    print(memory_summary(result))
     return 0
+
+
+def memory_summary(result: PhaseResult) -> str:
+    """Peak PSS by kind of process (agents: mean and max) and the router's CPU time."""
+    mib = {n: (u.pss_peak_kib or 0) / 1024 for n, u in result.usage.items()}
+    agents = [v for n, v in mib.items() if n.startswith("agent-")]
+    total = sum(mib.values())
+    lines = [
+        f"peak PSS, MiB: {len(agents)} agent(s) mean {statistics.fmean(agents):.0f} "
+        f"max {max(agents):.0f}; dso {mib.get('dso', 0):.0f}; router {mib.get('router', 0):.0f}; "
+        f"sum {total:.0f}",
+    ]
+    if (router := result.usage.get("router")) and router.cpu_s is not None:
+        lines.append(f"router CPU: {router.cpu_s:.1f} s")
+    return "\n".join(lines)

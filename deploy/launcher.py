@@ -29,6 +29,7 @@ from deploy.faults.evidence import fault_counts
 from deploy.faults.plan import FaultPlan, message_faults
 from deploy.router import start_router_process
 from deploy.scenario import Scenario, load_scenario
+from deploy.usage import ProcessUsage, UsageMeter
 from dso_service.config import DSOConfig
 from dso_service.grid import load_grid
 from dso_service.profiles import load_profiles
@@ -37,6 +38,7 @@ from load_agent.consensus import weights_row
 from load_agent.learners import CENTRALISED, SHARES_CRITIC, Algo, LearnerConfig
 
 CENTRAL_PROCESS = "agent-central"
+USAGE_EVERY_S = 5.0  # how often the supervisor samples every process's PSS and CPU time
 
 
 class RunSpec(BaseModel):
@@ -264,6 +266,9 @@ class PhaseResult(BaseModel):
     ok: bool
     exit_codes: dict[str, list[int]]
     restarts: dict[str, int]
+    usage: dict[str, ProcessUsage] = Field(
+        default_factory=dict, description="per process (and the router): PSS and CPU time"
+    )
 
 
 def run_phase(
@@ -316,6 +321,13 @@ def run_phase(
     wrote_deployment = False
     last_progress = ""
     dso_code: int | None = None
+    meter = UsageMeter()
+    next_sample = 0.0
+    started: dict[str, int | None] = {}  # pids as in deployment.json (an ended process keeps its)
+
+    def pids() -> dict[str, int | None]:
+        return {"router": router.pid, **{name: s.pid for name, s in sup.items()}}
+
     try:
         for name, s in sup.items():
             s.start()
@@ -326,8 +338,13 @@ def run_phase(
                 code = s.poll(log)
                 if name == "dso" and code is not None:
                     dso_code = code
+            if time.monotonic() >= next_sample:
+                meter.sample(pids())
+                next_sample = time.monotonic() + USAGE_EVERY_S
             if not wrote_deployment and _logged(phase.logs / "dso.jsonl", "agents live"):
-                _write_deployment(phase, endpoint, router, sup, scn)
+                started = pids()
+                meter.sample(started)
+                _write_deployment(phase, endpoint, started, scn, meter)
                 wrote_deployment = True
             if progress is not None and (line := progress()) and line != last_progress:
                 log(line)
@@ -335,6 +352,10 @@ def run_phase(
             time.sleep(0.2)
         if stop_requested:
             log(f"stopping on signal {stop_requested[0]}")
+        meter.sample(pids())  # the DSO has ended: the others, at their peak, before they stop
+        if wrote_deployment:
+            live = {name: pid for name, pid in pids().items() if pid is not None}
+            _write_deployment(phase, endpoint, {**started, **live}, scn, meter)
     finally:
         # the clock first, so no episode runs on without its agents; the router last
         sup["dso"].stop()
@@ -356,6 +377,7 @@ def run_phase(
         ok=dso_code == 0 and not stop_requested,
         exit_codes=codes,
         restarts={name: s.restarts for name, s in sup.items()},
+        usage=meter.usage,
     )
 
 
@@ -369,11 +391,23 @@ def _wait_for_event(log_file: Path, event: str, timeout_s: float) -> None:
 
 
 def _write_deployment(
-    phase: Phase, endpoint: str, router: subprocess.Popen, sup: dict[str, Supervised], scn: Scenario
+    phase: Phase,
+    endpoint: str,
+    pids: dict[str, int | None],
+    scn: Scenario,
+    meter: UsageMeter,
 ) -> None:
+    """deployment.json: who runs where, with every process's PSS and CPU time as last sampled
+    (rewritten when the DSO has ended, so the peaks then cover the whole phase)."""
+    usage = {name: u.model_dump() for name, u in meter.usage.items()}
     info = {
-        "router": {"endpoint": endpoint, "pid": router.pid},
-        "processes": [{"name": name, "pid": s.pid} for name, s in sup.items()],
+        "router": {"endpoint": endpoint, "pid": pids["router"], **usage.get("router", {})},
+        "processes": [
+            {"name": name, "pid": pid, **usage.get(name, {})}
+            for name, pid in pids.items()
+            if name != "router"
+        ],
+        "pss_total_peak_kib": meter.total_peak_kib(),
         "comm_edges": [list(e) for e in scn.edges],
         "split": phase.split,
     }

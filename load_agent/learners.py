@@ -56,6 +56,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
 from load_agent import cpo
+from load_agent.adam import Adam
 from load_agent.critics import ValueNet, from_vector, to_vector
 from load_agent.gae import gae
 from load_agent.loads import LoadParams, LoadState, settle
@@ -194,9 +195,9 @@ class Learner:
         )
         self.cost_value = ValueNet(d_obs, cfg.hidden, cfg.value_norm_beta, gen)
         critic_params = [p for m in self._critics() for p in m.parameters()]
-        self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.critic_lr)
+        self.critic_opt = Adam(critic_params, lr=cfg.critic_lr)
         self.actor_opt = (
-            torch.optim.Adam(self.actor.parameters(), lr=cfg.ppo_lr)
+            Adam(self.actor.parameters(), lr=cfg.ppo_lr)
             if cfg.algo in ("ppo-penalty", "ppo-lag")
             else None
         )

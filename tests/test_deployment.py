@@ -67,6 +67,12 @@ def test_deployment_json_names_every_process(trained: Path) -> None:
     assert info["router"]["endpoint"].startswith("tcp/127.0.0.1:")
     assert {p["name"] for p in info["processes"]} == {"dso", "recorder", *AGENTS}
     assert all(isinstance(p["pid"], int) for p in info["processes"])
+    # rewritten when the DSO has ended: every process's peak PSS over the phase, in KiB
+    for p in [info["router"], *info["processes"]]:
+        assert p["pss_peak_kib"] > 10 * 1024 and p["cpu_s"] > 0, p
+    assert info["pss_total_peak_kib"] == sum(
+        p["pss_peak_kib"] for p in [info["router"], *info["processes"]]
+    )
     assert sorted(map(sorted, info["comm_edges"])) == sorted(map(sorted, SCENARIO.edges))
     for process in ("dso", "recorder", *AGENTS):
         path = trained / "zenoh" / f"{process}.json5"
