@@ -1,6 +1,10 @@
-"""The bus contract: message models, their msgpack codec and the key expressions.
+"""The bus contract: message models, their msgpack codec, the key expressions, and the few
+helpers every bus process shares (session, inbox, JSON-lines log, atomic files, process main).
 
-``decode(key, payload)`` is the only way a process should turn bus bytes into a message.
+``decode(key, payload)`` is the only way a process should turn bus bytes into a message. This
+package is what the DSO and the agents agree on, so it imports no other lcdm package
+(import-linter enforces it); besides the standard library it uses pydantic, msgpack, numpy
+and eclipse-zenoh. See docs/design.md#bus-contract.
 """
 
 from bus_schema.codec import MAX_PAYLOAD_BYTES, SchemaError, decode, encode, message_type

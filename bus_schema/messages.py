@@ -1,4 +1,4 @@
-"""Message models of the bus contract (DESIGN section 3).
+"""Message models of the bus contract (docs/design.md#messages).
 
 Every message carries ``schema`` (the contract version, :data:`SCHEMA_VERSION`) and ``run``.
 Arrays are numpy arrays in the models; on the wire they are msgpack maps

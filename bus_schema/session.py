@@ -1,4 +1,4 @@
-"""Thin helpers every bus process uses to talk to the router (DESIGN section 3).
+"""Thin helpers every bus process uses to talk to the router (docs/design.md#session-rules).
 
 Zenoh rules these helpers encode (measured on eclipse-zenoh 1.10):
 

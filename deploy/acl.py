@@ -1,7 +1,7 @@
 """The router's access-control policy, generated from the roles and the communication graph.
 
-The router enforces the privacy split of DESIGN section 2: default deny, then one subject per
-process (matched by its Zenoh username) with allow rules for exactly what it may do.
+The router enforces the privacy split (docs/design.md#access-control): default deny, then one
+subject per process (matched by its Zenoh username) with allow rules for exactly what it may do.
 
 How Zenoh 1.10 applies the rules on the router (each point verified by experiment; the tests in
 tests/test_router_acl.py exercise the resulting policy):

@@ -1,4 +1,6 @@
-"""The recording format: a framed, versioned, append-only log of bus samples (DESIGN section 7).
+"""The recording format: a framed, versioned, append-only log of bus samples.
+
+See docs/design.md#recording-and-replay.
 
 Layout (all integers little-endian)::
 

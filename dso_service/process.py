@@ -1,4 +1,4 @@
-"""The DSO process: the clock of every episode (DESIGN section 4), wired to the bus.
+"""The DSO process: the clock of every episode (docs/design.md#episode-protocol), wired to the bus.
 
 Per episode: publish EpisodeStart, then for t = 0..T publish Signal(t) (cleared results of
 hour t-1, forecast for hour t), collect the live agents' bids for hour t until a deadline,

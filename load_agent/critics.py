@@ -1,5 +1,5 @@
-"""Critics (DESIGN section 5): value networks with target normalisers, and the flat vector of the
-critic parameters that consensus averages.
+"""Critics: value networks with target normalisers, and the flat vector of the critic
+parameters that consensus averages (docs/design.md#critics).
 
 Each value network regresses *normalised* targets (Huber loss) through its own ``ValueNorm``:
 a debiased exponential moving mean and variance of the targets, updated before each fit; the

@@ -1,8 +1,8 @@
 """CMACPO and its baselines behind one ``Learner`` (one code path, strategy by ``algo``).
 
 A learner holds n loads (n = 1 for the networked algorithms, all loads for the centralised
-ones) and runs the episode protocol of DESIGN section 4 through ``begin_episode`` / ``act`` /
-``settle`` / ``update``. What differs by algorithm:
+ones) and runs the episode protocol (docs/design.md#episode-protocol) through
+``begin_episode`` / ``act`` / ``settle`` / ``update``. What differs by algorithm:
 
 | algo         | loads | actor reward r_t             | critic input | cost constraint     | step |
 |--------------|-------|------------------------------|--------------|---------------------|------|

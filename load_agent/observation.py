@@ -1,6 +1,7 @@
 """Observations of a load agent: the public part (what the DSO publishes) and the private part.
 
-Public part s_pub for E parallel days (DESIGN section 5), fixed normalisation by ``ObsScales``::
+Public part s_pub for E parallel days, fixed normalisation by ``ObsScales``
+(docs/design.md#observation)::
 
     [sin(2 pi h/24), cos(2 pi h/24), h/24,
      price / price_scale, grid_ci / ci_scale, res_avail [R] / res_scale,

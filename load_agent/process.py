@@ -1,9 +1,10 @@
 """The agent process: acts for E days each hour, settles privately, learns, runs consensus.
 
-DESIGN section 4 from the agent's side. On EpisodeStart it begins E days of its own meter
-data; on Signal(t) it settles hour t-1 from the cleared DLMP and carbon intensity at its
-bus, then bids for hour t; after hour T-1 it updates its learner, averages its critic with
-the neighbours heard from before a deadline (53), checkpoints atomically and says Ready.
+The episode protocol (docs/design.md#episode-protocol) from the agent's side. On EpisodeStart
+it begins E days of its own meter data; on Signal(t) it settles hour t-1 from the cleared DLMP
+and carbon intensity at its bus, then bids for hour t; after hour T-1 it updates its learner,
+averages its critic with the neighbours heard from before a deadline (53), checkpoints
+atomically and says Ready.
 Everything private (rewards, costs, parameters) stays in this process and its run files.
 """
 

@@ -8,7 +8,7 @@ Neither the OPF nor the bus: each hour the "grid" clears all agents' demands wit
 where D_t is the total agent demand (MW). The daily shapes (in ``SyntheticGrid``) have cheap,
 clean midday hours (solar) and an expensive, dirty evening peak; days differ by seeded noise.
 ``SyntheticGrid`` is a ``driver.Market``: ``run`` drives learners through it with the episode
-loop of tests/driver.py (the agent process's API, consensus (53) after training episodes).
+loop of ``tests.driver`` (the agent process's API, consensus (53) after training episodes).
 
 Loads (``harness_loads``): the ieee33 agents at buses 12, 17, 19, 22, 25 with Table I's
 Delta = [4, 3, 5, 3, 4] h and the paper's total allowance of 4.25 t/day split in proportion to
@@ -21,18 +21,16 @@ marginal utility stays above the price for most hours), so the allowance binds.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
-import driver
 import numpy as np
-import pytest
-import torch
-from driver import EpisodeLog, public_inputs
 
 from load_agent.learners import Learner
 from load_agent.loads import LoadParams
 from load_agent.observation import ObservedClearing, PublicInputs
+from tests import driver
+from tests.driver import EpisodeLog, public_inputs
 
 HORIZON = 24
 N_RES = 2
@@ -42,16 +40,6 @@ K_CI = 0.0085
 AGENT_IDS = ("12", "17", "19", "22", "25")
 RING = tuple((AGENT_IDS[k], AGENT_IDS[(k + 1) % 5]) for k in range(5))
 TOTAL_ALLOWANCE_T = 4.25
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    """Autouse in the modules that import it: on this shared machine one intra-op thread is
-    several times faster than two contended ones."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def harness_loads() -> list[LoadParams]:

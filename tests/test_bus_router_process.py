@@ -10,9 +10,12 @@ import sys
 import time
 from pathlib import Path
 
-from bus_procs import Client
+import pytest
 
 from deploy import router
+from tests.bus_procs import Client
+
+pytestmark = pytest.mark.integration  # OS processes over a real router
 
 AGENTS = ["12", "17", "19", "22", "25"]
 

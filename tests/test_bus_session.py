@@ -14,10 +14,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from bus_procs import Client, digest
 
 from bus_schema import keys
 from deploy import router
+from tests.bus_procs import Client, digest
+
+pytestmark = pytest.mark.integration  # OS processes over a real router
 
 RUN = "s1"
 AGENTS = ["12", "17", "19", "22", "25"]

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from grid_fixtures import opf_for, sample_day
 
 from dso_service.carbon import line_loss_emission, nodal_intensity, source_injections
 from dso_service.grid import Grid, NetworkName
 from dso_service.opf import OPFResult
+from tests.grid_fixtures import opf_for, sample_day
 
 NETWORKS: list[NetworkName] = ["ieee33", "ieee123"]
 

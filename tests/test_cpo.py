@@ -189,7 +189,7 @@ def copied_formula_step(H: np.ndarray, g: np.ndarray, b: np.ndarray, c: float, d
     "case", [CPOCase.FEASIBLE_BINDING, CPOCase.INFEASIBLE_RECOVERABLE], ids=lambda k: k.name
 )
 def test_widely_copied_sign_of_r_gives_a_worse_step(case: CPOCase) -> None:
-    """Documents the pitfall of DESIGN section 5: the copied formulas with the ascent r."""
+    """The sign pitfall (docs/design.md#cpo-step): the copied formulas with the ascent r."""
     for seed in range(10):
         H, g, b, c, delta = make_instance(case, seed)
         step, _ = ours(H, g, b, c, delta)

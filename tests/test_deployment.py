@@ -26,6 +26,8 @@ from dso_service.config import DSOConfig
 from load_agent.config import AgentConfig
 from load_agent.loads import LoadParams
 
+pytestmark = pytest.mark.integration  # OS processes over a real router
+
 SCENARIO = load_scenario("ieee33")
 AGENTS = [f"agent-{a}" for a in SCENARIO.agent_ids]
 EPISODES, ENVS = 3, 2

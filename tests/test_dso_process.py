@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bus_procs import Client
 
 from bus_schema import Bid, Ready, Signal, decode, encode, keys
 from bus_schema.jsonlog import read_log
@@ -26,6 +25,9 @@ from deploy.acl import default_speakers
 from deploy.router import start_router_process
 from deploy.scenario import load_scenario
 from dso_service.config import DSOConfig
+from tests.bus_procs import Client
+
+pytestmark = pytest.mark.integration  # OS processes over a real router
 
 RUN = "tdso"
 SCN = load_scenario("ieee33")

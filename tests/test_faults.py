@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bus_procs import Client
 
 from bus_schema import Bid, SchemaError, decode, encode, keys
 from bus_schema.faults import Injector, MessageFaults, MessageRule
@@ -29,6 +28,7 @@ from deploy.faults.evidence import fault_counts
 from deploy.faults.plan import check_plan, load_plan, message_faults, parse_plan
 from deploy.router import start_router_process
 from deploy.scenario import load_scenario
+from tests.bus_procs import Client
 
 SCN = load_scenario("ieee33")
 PROCESSES = ["dso", *(f"agent-{a}" for a in SCN.agent_ids)]
@@ -190,6 +190,7 @@ def router(tmp_path: Path) -> Iterator[Path]:
     proc.wait(10)
 
 
+@pytest.mark.integration
 def test_inbox_over_the_router_applies_faults_before_the_codec(router: Path) -> None:
     """The DSO's role receives 40 bids from each of three agents: 12's corrupted (every one
     rejected by the codec and counted), 17's duplicated, 19's half dropped."""

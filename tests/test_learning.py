@@ -8,19 +8,12 @@ import time
 import numpy as np
 import pytest
 import torch
-from harness import (  # noqa: F401 (one_thread: autouse fixture)
-    AGENT_IDS,
-    N_RES,
-    RING,
-    EpisodeLog,
-    SyntheticGrid,
-    harness_loads,
-    one_thread,
-    run,
-)
 
 from load_agent.consensus import consensus_distance, mix, weights_row
 from load_agent.learners import CENTRALISED, Learner, LearnerConfig, make_learner
+from tests.harness import AGENT_IDS, N_RES, RING, EpisodeLog, SyntheticGrid, harness_loads, run
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 N_DAYS = 12
 ALLOWANCE = np.array([p.allowance_t for p in harness_loads()])
@@ -96,6 +89,7 @@ def test_state_dict_round_trip_resumes_bit_exactly(algo: str) -> None:
         assert all(torch.equal(pa[k], pb[k]) for k in pa)
 
 
+@pytest.mark.integration
 def test_cmacpo_learns_within_the_allowance_and_the_unconstrained_case_exceeds_it() -> None:
     """Learning works (fixed seeds, defaults of LearnerConfig): cmacpo raises the team return
     and ends with every agent's mean emission under its allowance; case2 (no allowance) ends

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from harness import harness_loads, one_thread  # noqa: F401 (autouse fixture)
 from pydantic import ValidationError
 
 from load_agent.learners import LearnerConfig, make_learner
 from load_agent.loads import LoadParams, LoadState, settle, utility
 from load_agent.observation import ObsScales, PublicInputs, private_obs, public_dim, public_obs
+from tests.harness import harness_loads
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 T = 24
 

@@ -7,10 +7,10 @@ import warnings
 import numpy as np
 import pandapower as pp
 import pytest
-from grid_fixtures import Hours, opf_for, sample_day, stack
 
 from dso_service.grid import Grid, NetworkName, load_grid
 from dso_service.opf import OPFResult
+from tests.grid_fixtures import Hours, opf_for, sample_day, stack
 
 NETWORKS: list[NetworkName] = ["ieee33", "ieee123"]
 AGENTS = {

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
-from harness import one_thread  # noqa: F401 (autouse fixture)
 from torch.distributions import Bernoulli, Beta, kl_divergence
 
 from load_agent.policy import HybridAction, HybridDist, HybridPolicy
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _policy(n_loads: int = 3, seed: int = 0) -> HybridPolicy:

@@ -206,6 +206,7 @@ def _wait_for(pred, timeout_s: float = 15.0) -> None:  # noqa: ANN001
         time.sleep(0.05)
 
 
+@pytest.mark.integration
 def test_recorder_process_records_everything_and_closes_on_sigterm(tmp_path: Path) -> None:
     from bus_schema.session import (
         declare_publisher,

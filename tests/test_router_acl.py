@@ -17,10 +17,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from bus_procs import Client
 
 from bus_schema import keys
 from deploy import acl, router
+from tests.bus_procs import Client
 
 RUN = "t1"
 AGENTS = ["12", "17", "19", "22", "25"]
@@ -97,6 +97,7 @@ def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bus]:
 # -- configuration files ------------------------------------------------------------------
 
 
+@pytest.mark.integration
 def test_client_configs_are_private_clients_without_scouting(bus: Bus) -> None:
     zdir = bus.run_dir / "zenoh"
     processes = ["dso", "recorder", *(keys.agent_process(a) for a in AGENTS)]
@@ -121,6 +122,7 @@ def test_client_configs_are_private_clients_without_scouting(bus: Bus) -> None:
 # -- allowed flows ------------------------------------------------------------------------
 
 
+@pytest.mark.integration
 def test_dso_signal_and_episode_reach_every_agent_and_the_recorder(bus: Bus) -> None:
     for key, payload in [(keys.episode_key(RUN), "episode-1"), (keys.signal_key(RUN), "signal-1")]:
         assert bus.dso.call("pub", key=key, payload=payload, wait=DELIVER_S)["matched"]
@@ -128,6 +130,7 @@ def test_dso_signal_and_episode_reach_every_agent_and_the_recorder(bus: Bus) -> 
             assert received(c, payload), (c.config.name, payload)
 
 
+@pytest.mark.integration
 def test_every_bid_and_ready_reaches_the_dso_and_the_recorder(bus: Bus) -> None:
     for a, c in bus.agents.items():
         for key in (keys.bid_key(RUN, a), keys.ready_key(RUN, a)):
@@ -138,6 +141,7 @@ def test_every_bid_and_ready_reaches_the_dso_and_the_recorder(bus: Bus) -> None:
             assert received(bus.recorder, f"allowed {key}"), key
 
 
+@pytest.mark.integration
 def test_critics_reach_neighbours_and_never_anyone_else(bus: Bus) -> None:
     for a, c in bus.agents.items():
         key = keys.critic_key(RUN, a)
@@ -154,6 +158,7 @@ def test_critics_reach_neighbours_and_never_anyone_else(bus: Bus) -> None:
     assert not any(e["key"].endswith("/critic") for e in bus.dso.samples())
 
 
+@pytest.mark.integration
 def test_liveliness_dso_sees_agents_agents_see_dso_and_only_neighbours(bus: Bus) -> None:
     alive_agents = {keys.alive_agent_key(RUN, a) for a in AGENTS}
     for k in alive_agents:
@@ -176,6 +181,7 @@ def test_liveliness_dso_sees_agents_agents_see_dso_and_only_neighbours(bus: Bus)
 # -- forbidden flows (each with a positive control) -----------------------------------------
 
 
+@pytest.mark.integration
 def test_agent_cannot_publish_under_another_agents_bid_key(bus: Bus) -> None:
     a12 = bus.agents["12"]
     a12.call("pub", key=keys.bid_key(RUN, "17"), payload="forged 17 by 12", wait=0.0)
@@ -188,6 +194,7 @@ def test_agent_cannot_publish_under_another_agents_bid_key(bus: Bus) -> None:
             assert not c.samples(payload="forged 17 by 12"), c.config.name
 
 
+@pytest.mark.integration
 def test_recorder_cannot_publish(bus: Bus) -> None:
     forbidden = [
         (keys.signal_key(RUN), "recorder signal"),
@@ -220,6 +227,7 @@ def _variant(bus: Bus, tmp_path: Path, name: str, usrpwd: dict[str, str] | None)
     return path
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize(
     "usrpwd",
     [
@@ -242,6 +250,7 @@ def test_bad_credentials_cannot_connect(
         assert bad.close() == 3
 
 
+@pytest.mark.integration
 def test_sigterm_closes_the_session_and_exits(bus: Bus) -> None:
     c = Client(bus.config("agent-12"))
     assert c.opened()

@@ -1,1 +1,2 @@
-"""Packaged data files of the DSO (profiles.npz; see README.md)."""
+"""Packaged data of the DSO (``profiles.npz``, read by ``dso_service.profiles``; sources and
+licences in README.md here); data only, no code and no imports."""

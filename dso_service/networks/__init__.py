@@ -1,1 +1,2 @@
-"""Network data shipped with the DSO: pandapower JSON files, see README.md here."""
+"""Network data shipped with the DSO (pandapower JSON, read by ``dso_service.grid``; the
+conversion and its choices in README.md here); data only, no code and no imports."""
