@@ -1,4 +1,4 @@
-"""The episode protocol's deadlines (DESIGN section 4): one model for every process.
+"""The episode protocol's deadlines (docs/design.md#deadlines): one model for every process.
 
 The scenario's ``[timing]`` table fills it; the launcher hands the same values to the DSO and
 to every agent, so who waits how long for whom is defined here once.
