@@ -1,6 +1,7 @@
 """Thin helpers every bus process uses to talk to the router (docs/design.md#session-rules).
 
-Zenoh rules these helpers encode (measured on eclipse-zenoh 1.10):
+Zenoh rules these helpers encode (measured on eclipse-zenoh 1.10, see
+docs/experiments.md#zenoh-behaviour):
 
 - open the session from the client config written by ``lcdm router`` (client mode, scouting
   off, the process's own credentials); never fork after a session is open (spawn instead);
@@ -8,10 +9,10 @@ Zenoh rules these helpers encode (measured on eclipse-zenoh 1.10):
   also turns SIGTERM into a clean close (a main thread blocked in ``Subscriber.recv()`` is
   interrupted); join any thread reading a subscriber after the close, since a daemon thread
   still printing at interpreter shutdown aborts the process;
-- publish reliably with congestion control BLOCK (DROP, the default, lost a third of a burst
-  of 1 MiB messages on loopback);
+- publish reliably with congestion control BLOCK (DROP, the default, loses large messages in
+  a burst);
 - a put right after a remote subscriber appears can be lost: ``wait_for_subscriber`` first;
-- if the router restarts, clients reconnect and re-declare on their own (about 2 s).
+- if the router restarts, clients reconnect and re-declare on their own.
 """
 
 from __future__ import annotations

@@ -110,7 +110,7 @@ class _Block:
         self.qg = cp.Variable(n_envs * G, name="qg")
         # renewable output and shedding as fractions of their parametric bounds, so a zero
         # availability or load never makes a box degenerate (0 <= x <= 0), where an IPM loses
-        # accuracy (ieee123, real profiles: 4 of 72 batches short of full accuracy, 25 without)
+        # accuracy (docs/experiments.md#opf-conditioning)
         self.res_frac = cp.Variable(n_envs * R, name="res_frac")
         self.pre = cp.multiply(self.res_avail, self.res_frac)
         self.p_grid = cp.Variable(n_envs, name="p_grid")
@@ -134,8 +134,8 @@ class _Block:
         )
         # (16) is imposed on (b P, b Q, b^2 i_sq, tau v) with b = base_mva, i.e. with powers in
         # MW/Mvar instead of per unit: the same set. In per unit i_sq ~ 1e-2 v leaves the cone's
-        # points by its boundary ray and stalls Clarabel's last iterations (ieee33: 312 of 480
-        # test hours short of full accuracy, none with the scaling).
+        # points by its boundary ray and stalls Clarabel's last iterations
+        # (docs/experiments.md#opf-conditioning).
         soc = cp.SOC(
             base**2 * i_sq + u_from,
             cp.vstack([2 * base * P, 2 * base * Q, base**2 * i_sq - u_from]),
