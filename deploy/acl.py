@@ -34,6 +34,7 @@ from bus_schema import keys
 
 DSO = "dso"
 RECORDER = "recorder"
+REPLAY = "replay"
 
 
 def neighbours(agent_ids: Sequence[str], edges: Sequence[tuple[str, str]]) -> dict[str, set[str]]:
@@ -69,6 +70,7 @@ def roles(
     speakers: Mapping[str, Sequence[str]],
     edges: Sequence[tuple[str, str]],
     run: str = keys.ANY_RUN,
+    replay_run: str | None = None,
 ) -> dict[str, Role]:
     """The role of every process: ``dso``, ``recorder`` and each key of ``speakers``.
 
@@ -81,12 +83,14 @@ def roles(
     - an agent process puts only its own agents' bid/ready/critic, announces their liveliness,
       receives ``dso/**`` and the critic of its graph neighbours only, watches the DSO's and
       its neighbours' liveliness;
-    - ``recorder`` receives (and watches) everything of the run and may publish nothing.
+    - ``recorder`` receives (and watches) everything of the run and may publish nothing;
+    - ``replay`` (only if ``replay_run`` is given: ``lcdm replay``) may put and announce
+      anything under ``lcdm/<replay_run>/`` and nothing else, and receives nothing.
     """
     keys.check_run(run)
     owner: dict[str, str] = {}
     for proc, ids in speakers.items():
-        if proc in (DSO, RECORDER):
+        if proc in (DSO, RECORDER, REPLAY):
             raise ValueError(f"speaker {proc!r}: reserved process name")
         for a in ids:
             keys.check_agent(a)
@@ -108,6 +112,13 @@ def roles(
             watches=[keys.everything_alive(run)],
         ),
     }
+    if replay_run is not None:
+        out[REPLAY] = Role(
+            publishes=[keys.everything(replay_run)],
+            tokens=[keys.everything_alive(replay_run)],
+            subscribes=[],
+            watches=[],
+        )
     for proc, ids in speakers.items():
         heard = sorted(set().union(*(adj[a] for a in ids)) - set(ids))
         out[proc] = Role(
@@ -166,10 +177,11 @@ def access_control(
     speakers: Mapping[str, Sequence[str]],
     edges: Sequence[tuple[str, str]],
     run: str = keys.ANY_RUN,
+    replay_run: str | None = None,
 ) -> dict[str, Any]:
     """The router's ``access_control`` config section (Zenoh 1.x schema): default deny, one
     subject per process (its username) allowed exactly what its ``roles`` entry says."""
-    by_name = roles(speakers, edges, run)
+    by_name = roles(speakers, edges, run, replay_run)
     role_rules = {
         name: _role_rules(name, role, [r for n, r in by_name.items() if n != name])
         for name, role in by_name.items()
@@ -183,4 +195,19 @@ def access_control(
             {"id": p, "subjects": [p], "rules": [r["id"] for r in rs]}
             for p, rs in role_rules.items()
         ],
+    }
+
+
+def put_rights(policy: Mapping[str, Any]) -> dict[str, list[str]]:
+    """Subject -> the key expressions it may put under, read back from an ``access_control``
+    section (what the router enforced: the audit checks a recording against it)."""
+    rules = {r["id"]: r for r in policy["rules"]}
+    return {
+        p["subjects"][0]: sorted(
+            k
+            for rid in p["rules"]
+            if "put" in rules[rid]["messages"] and "ingress" in rules[rid]["flows"]
+            for k in rules[rid]["key_exprs"]
+        )
+        for p in policy["policies"]
     }

@@ -127,7 +127,12 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     scn = load_scenario(args.scenario)
     run_router(
-        scn.agent_ids, scn.edges, args.port, Path(args.run_dir), speakers=speakers(scn, args.algo)
+        scn.agent_ids,
+        scn.edges,
+        args.port,
+        Path(args.run_dir),
+        speakers=speakers(scn, args.algo),
+        replay_run=args.replay_run,
     )
     return 0
 
@@ -168,6 +173,98 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from deploy.bench import bench_train
 
     return bench_train(args.n_envs, args.episodes)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from deploy.recording import export_json, recover
+
+    src, dst = Path(args.file), Path(args.out)
+    if src.resolve() == dst.resolve():
+        raise ValueError(f"{dst}: the output must be another file than the input")
+    if args.action == "recover":
+        n = recover(src, dst)
+        print(f"{dst}: {n} messages saved (indexed)")
+    else:
+        n = export_json(src, dst)
+        print(f"{dst}: {n} messages as JSON")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    import os
+    import tempfile
+
+    from bus_schema.jsonlog import setup_logging
+    from bus_schema.session import Bus
+    from deploy.launcher import speakers
+    from deploy.recording import RecordingReader
+    from deploy.replay import ReplayOptions, replay
+    from deploy.router import start_router_process
+    from deploy.scenario import load_scenario
+
+    opts = ReplayOptions(
+        rate=args.rate,
+        max_speed=args.max,
+        keys=args.keys or [],
+        start_offset_s=args.start_offset,
+        loop=args.loop,
+        run=args.run,
+        wait_s=args.wait,
+    )
+    meta = RecordingReader(args.file).read_meta()
+    target = args.run or meta.run
+    logger = setup_logging("replay", args.log)
+    router = None
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.connect is not None:
+            if args.run_dir is None:
+                raise ValueError("--connect needs --run-dir: the router's DIR/zenoh/replay.json5")
+            own = Path(args.run_dir) / "zenoh" / "replay.json5"
+            if not own.exists():
+                raise ValueError(
+                    f"--run-dir {args.run_dir}: no zenoh/replay.json5 (start the "
+                    "router with a replay role: lcdm router --replay-run RUN)"
+                )
+            cfg = json.loads(own.read_text())
+            cfg["connect"]["endpoints"] = [args.connect]
+            config = Path(tmp) / "replay.json5"
+            fd = os.open(config, os.O_WRONLY | os.O_CREAT, 0o600)
+            os.write(fd, json.dumps(cfg).encode())
+            os.close(fd)
+        else:
+            scn = load_scenario(args.scenario or meta.scenario or "ieee33")
+            run_dir = Path(
+                args.run_dir or Path("runs") / f"replay-{time.strftime('%Y%m%d-%H%M%S')}"
+            )
+            router, endpoint = start_router_process(
+                scn.agent_ids,
+                scn.edges,
+                run_dir,
+                speakers=speakers(scn, meta.algo or "cmacpo"),
+                run=target,
+                replay_run=target,
+            )
+            print(
+                f"router listening on {endpoint}; client configs in {run_dir / 'zenoh'}",
+                file=sys.stderr,
+                flush=True,
+            )
+            config = run_dir / "zenoh" / "replay.json5"
+        try:
+            with Bus(config) as bus:
+                n = replay(
+                    args.file,
+                    bus.session,
+                    opts,
+                    logger,
+                    lambda m: print(m, file=sys.stderr, flush=True),
+                )
+        finally:
+            if router is not None:
+                router.terminate()
+                router.wait(20)
+    print(f"replayed {n} messages under run {target}", file=sys.stderr)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -241,6 +338,12 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--port", type=int, default=None, help="TCP port (default: a free one)")
     rt.add_argument("--run-dir", required=True, type=Path, help="where zenoh/ is written")
     rt.add_argument("--algo", default="cmacpo", choices=algos, help="decides the process set")
+    rt.add_argument(
+        "--replay-run",
+        default=None,
+        metavar="RUN",
+        help="also write zenoh/replay.json5 for lcdm replay, allowed to publish under RUN only",
+    )
     rt.set_defaults(func=cmd_router)
 
     rp = sub.add_parser(
@@ -273,6 +376,84 @@ def build_parser() -> argparse.ArgumentParser:
     bn.add_argument("--envs", dest="n_envs", type=int, default=4, help="train: E (default 4)")
     bn.add_argument("--episodes", type=int, default=3, help="train: episodes (default 3)")
     bn.set_defaults(func=cmd_bench)
+    rc = sub.add_parser(
+        "record",
+        help="MCAP recordings: recover a cut file, export to JSON",
+        description="recover IN OUT: rewrite a recording cut mid-write (e.g. a killed recorder) "
+        "into an indexed MCAP file, keeping every complete chunk, and say how many messages were "
+        "saved. export FILE --json OUT: the same recording with every payload decoded to JSON "
+        "(message encoding json), for plotting DLMP, intensity and bids in Foxglove or Lichtblick.",
+    )
+    rsub = rc.add_subparsers(dest="action", required=True, metavar="ACTION")
+    rv = rsub.add_parser("recover", help="rewrite a cut recording into an indexed one")
+    rv.add_argument("file", type=Path, help="the cut recording (IN)")
+    rv.add_argument("out", type=Path, help="the indexed recording to write (OUT)")
+    ex = rsub.add_parser("export", help="the recording with payloads decoded to JSON")
+    ex.add_argument("file", type=Path, help="a recording")
+    ex.add_argument("--json", dest="out", type=Path, required=True, help="OUT.mcap to write")
+    rc.set_defaults(func=cmd_record)
+
+    pl = sub.add_parser(
+        "replay",
+        help="re-publish a recording through a router with its recorded timing",
+        description="Re-publish the messages of a recording, byte for byte and in order, with "
+        "their recorded timing (like ros2 bag play), through the router at --connect or through "
+        "a router of its own (its client configs go to --run-dir, so a fresh DSO or agent can "
+        "join). Liveliness tokens are replayed too. The replay has its own access-control role: "
+        "it may publish only under the run id it replays to.",
+    )
+    pl.add_argument("file", type=Path, help="the recording")
+    pl.add_argument(
+        "--rate", type=float, default=1.0, help="time scale (default 1; 2 = twice as fast)"
+    )
+    pl.add_argument("--max", action="store_true", help="as fast as possible, order kept")
+    pl.add_argument(
+        "--keys",
+        action="append",
+        metavar="KEYEXPR",
+        help="only keys matching this key expression under the run, e.g. 'agent/*/bid', "
+        "'alive/agent/*', 'dso/**' (repeatable; default everything)",
+    )
+    pl.add_argument(
+        "--start-offset",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="skip the first S seconds of the recording",
+    )
+    pl.add_argument("--loop", action="store_true", help="play again and again until stopped")
+    pl.add_argument(
+        "--run",
+        default=None,
+        metavar="NEW",
+        help="publish under run id NEW (keys and the payloads' run field)",
+    )
+    pl.add_argument(
+        "--connect",
+        default=None,
+        metavar="ENDPOINT",
+        help="a running router (tcp/HOST:PORT); needs --run-dir of its configs",
+    )
+    pl.add_argument(
+        "--run-dir",
+        type=Path,
+        default=None,
+        help="the router's run directory (default runs/replay-<time> for its own)",
+    )
+    pl.add_argument(
+        "--scenario",
+        default=None,
+        help="for its own router: the scenario (default: the recording's)",
+    )
+    pl.add_argument(
+        "--wait",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="wait up to S seconds for subscribers before starting (default 5)",
+    )
+    pl.add_argument("--log", type=Path, default=None, help="JSON-lines log file")
+    pl.set_defaults(func=cmd_replay)
     return parser
 
 

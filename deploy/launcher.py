@@ -303,6 +303,10 @@ def run_phase(
             run,
             "--out",
             str(record),
+            "--scenario",
+            spec.scenario,
+            "--algo",
+            spec.algo,
             "--log",
             str(phase.logs / "recorder.jsonl"),
         )

@@ -1,366 +1,174 @@
-"""The recording format: a framed, versioned, append-only log of bus samples.
+"""The recording format: bus traffic of one run in an MCAP file (docs/design.md#recording-and-replay).
 
-See docs/design.md#recording-and-replay.
+MCAP is the field's container for recorded pub/sub traffic (ROS 2 bags; Foxglove, Lichtblick
+and the ``mcap`` CLI open it). One recording holds:
 
-Layout (all integers little-endian)::
+- a metadata record ``lcdm`` (:class:`RecordingMeta`: run id, scenario, algorithm, bus schema
+  version, lcdm version, who recorded it);
+- one channel per key expression, message encoding ``msgpack``, carrying the exact payload
+  bytes that crossed the bus, valid or not (the recording is evidence: decoding is the
+  reader's business). Log time is the receive time, publish time the Zenoh timestamp of the
+  sample when it has one (else the receive time), sequence a per-channel counter;
+- liveliness tokens on channels of their key with message encoding ``json`` and channel
+  metadata ``sample=liveliness``: ``{"alive": true}`` when the token appears, ``false`` when it
+  goes; a DELETE sample on a data key goes to a channel with metadata ``sample=delete``;
+- zstd-compressed chunks. The writer's ``flush`` closes the chunk in progress, so a process
+  that flushes once a second and is then killed leaves every flushed chunk readable.
 
-    header  = MAGIC b"LCDMREC" | u16 FORMAT_VERSION | u32 n | n bytes of JSON | u32 crc32
-              JSON: {"run": str, "created_ns": int, "metadata": {...}}; the CRC covers
-              version, n and the JSON.
-    record  = SYNC b"\\xa5\\x5aRC" | u32 n | body (n bytes) | u32 crc32 over (n, body)
-    body    = u64 time_ns | u8 kind (0 put, 1 delete) | u16 len + key (UTF-8)
-              | u16 len + encoding (UTF-8) | u32 len + attachment | payload (the rest)
-
-The writer emits each record with one unbuffered ``write`` call, so a crash loses at most the
-record being written. The reader:
-
-- skips a truncated tail (an incomplete last frame, the mark of a crash mid-write) and reports
-  its size in ``tail_bytes``;
-- on a frame that fails its checks in the middle (CRC mismatch, impossible lengths), counts it
-  in ``bad_crc`` and *resyncs*: it scans forward for the next SYNC marker that starts a frame
-  with a valid CRC and continues there; every byte passed over is added to ``skipped_bytes``
-  (which includes ``tail_bytes``). A damaged frame at the very end whose length field points
-  past the end of the file is indistinguishable from a truncated one and reported as a tail.
+``iter_recording`` reads a complete (indexed) file or one cut mid-write, returning every
+complete chunk; ``recover`` rewrites a cut file into an indexed one; ``export_json`` writes
+the same recording with every payload decoded to JSON, for plotting in Foxglove/Lichtblick.
 """
 
 from __future__ import annotations
 
+import io
 import json
-import mmap
 import os
 import struct
 import threading
 import time
-import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from types import TracebackType
-from typing import Any, BinaryIO, Literal
+from typing import IO, Literal
 
+import zstandard
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+from mcap.records import Channel, Message, Metadata
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel, ConfigDict, Field
 
-from bus_schema import keys
+from bus_schema import SCHEMA_VERSION, SchemaError, decode, keys
 
-MAGIC = b"LCDMREC"
-FORMAT_VERSION = 1
-SYNC = b"\xa5\x5aRC"
-MAX_HEADER_JSON_BYTES = 1 << 20
-"""Largest header JSON (1 MiB)."""
-MAX_RECORD_BYTES = 256 << 20
-"""Largest record body (256 MiB): far above bus_schema.MAX_PAYLOAD_BYTES, so an oversized
-(rejected) bus message is still recorded as evidence."""
+META_NAME = "lcdm"
+"""Name of the metadata record that holds :class:`RecordingMeta`."""
+PROFILE = "lcdm"
+MSGPACK, JSON = "msgpack", "json"
+CHUNK_BYTES = 1 << 20
+"""Largest uncompressed chunk (1 MiB); the recorder's flush once a second closes smaller ones."""
 
-_VERSION_LEN = struct.Struct("<HI")
-_FRAME = struct.Struct("<4sI")  # sync, body length
-_FIXED = struct.Struct("<QBH")  # time_ns, kind, key length
-_U16 = struct.Struct("<H")
-_U32 = struct.Struct("<I")
-_KINDS: tuple[Literal["put"], Literal["delete"]] = ("put", "delete")
-_MIN_BODY = _FIXED.size + _U16.size + _U32.size
+_CUT = (EndOfFile, struct.error, zstandard.ZstdError, ValueError)
+"""What the streaming reader raises where a file was cut mid-write (a torn record or chunk)."""
 
 
-class RecordingFormatError(ValueError):
-    """The file is not a readable recording (wrong magic, unknown version, damaged header)."""
+class RecordingError(McapError, ValueError):
+    """The file is not an lcdm recording (not MCAP at all, or no lcdm metadata)."""
 
 
-class RecordingHeader(BaseModel):
-    """The header of a recording: format version, run id, creation time and free metadata."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    format_version: int = FORMAT_VERSION
-    run: str
-    created_ns: int = Field(description="creation time, ns since the Unix epoch (UTC)")
-    metadata: dict[str, Any] = Field(default_factory=dict)
+SampleKind = Literal["put", "delete", "liveliness"]
 
 
-class Record(BaseModel):
-    """One recorded bus sample."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    time_ns: int = Field(ge=0, description="receive time, ns since the Unix epoch (UTC)")
-    key: str
-    kind: Literal["put", "delete"] = "put"
-    encoding: str = ""
-    attachment: bytes = b""
-    payload: bytes = b""
-
-
-class Recording(BaseModel):
-    """A whole recording read back, with what the reader had to skip."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    header: RecordingHeader
-    records: list[Record]
-    skipped_bytes: int = Field(description="bytes passed over: damaged frames and the tail")
-    bad_crc: int = Field(description="damaged frames in the middle, each followed by a resync")
-    tail_bytes: int = Field(description="bytes of an incomplete last frame (crash mid-write)")
-
-
-def encode_header(header: RecordingHeader) -> bytes:
-    """The header bytes of a recording."""
-    doc = json.dumps(header.model_dump(exclude={"format_version"}), sort_keys=True).encode()
-    if len(doc) > MAX_HEADER_JSON_BYTES:
-        raise ValueError(f"header JSON of {len(doc)} bytes exceeds {MAX_HEADER_JSON_BYTES}")
-    body = _VERSION_LEN.pack(header.format_version, len(doc)) + doc
-    return MAGIC + body + _U32.pack(zlib.crc32(body))
-
-
-def encode_record(record: Record) -> bytes:
-    """The frame bytes of one record."""
-    key, enc = record.key.encode(), record.encoding.encode()
-    if not key or len(key) > 0xFFFF or len(enc) > 0xFFFF:
-        raise ValueError(f"key ({len(key)} B) must be 1..65535 B, encoding ({len(enc)} B) <= 65535")
-    body = b"".join(
-        (
-            _FIXED.pack(record.time_ns, _KINDS.index(record.kind), len(key)),
-            key,
-            _U16.pack(len(enc)),
-            enc,
-            _U32.pack(len(record.attachment)),
-            record.attachment,
-            record.payload,
-        )
-    )
-    if len(body) > MAX_RECORD_BYTES:
-        raise ValueError(f"record of {len(body)} bytes exceeds MAX_RECORD_BYTES={MAX_RECORD_BYTES}")
-    n = _U32.pack(len(body))
-    return SYNC + n + body + _U32.pack(zlib.crc32(body, zlib.crc32(n)))
-
-
-def _decode_body(body: bytes) -> Record | None:
-    """The record a CRC-checked body holds, or None if its inner lengths are impossible."""
-    if len(body) < _MIN_BODY:
-        return None
-    time_ns, kind, key_len = _FIXED.unpack_from(body)
-    p = _FIXED.size
-    key, p = body[p : p + key_len], p + key_len
-    if kind >= len(_KINDS) or p + _U16.size > len(body):
-        return None
-    (enc_len,) = _U16.unpack_from(body, p)
-    p += _U16.size
-    enc, p = body[p : p + enc_len], p + enc_len
-    if p + _U32.size > len(body):
-        return None
-    (att_len,) = _U32.unpack_from(body, p)
-    p += _U32.size
-    if p + att_len > len(body) or not key:
-        return None
+def lcdm_version() -> str:
     try:
-        return Record(
-            time_ns=time_ns,
-            key=key.decode(),
-            kind=_KINDS[kind],
-            encoding=enc.decode(),
-            attachment=body[p : p + att_len],
-            payload=body[p + att_len :],
-        )
-    except UnicodeDecodeError:
-        return None
+        return version("lcdm")
+    except PackageNotFoundError:  # pragma: no cover - running from a bare checkout
+        return "unknown"
 
 
-class RecordingReader:
-    """Iterate the records of a recording; the skip counters are final once iteration ends.
+class RecordingMeta(BaseModel):
+    """What a recording is of: stored as the MCAP metadata record ``lcdm`` (all strings)."""
 
-    ``header`` is read (and checked) on construction; RecordingFormatError if it is not a
-    recording of a known format version. ``valid_end`` is the offset just past the last good
-    record seen (where an appending writer continues).
-    """
+    model_config = ConfigDict(extra="allow", frozen=True)
 
-    def __init__(self, path: Path) -> None:
-        self.path = Path(path)
-        self.skipped_bytes = 0
-        self.bad_crc = 0
-        self.tail_bytes = 0
-        with open(self.path, "rb") as f:
-            self._size = os.fstat(f.fileno()).st_size
-            self.header = self._read_header(f)
-            self._start = f.tell()
-        self.valid_end = self._start
-
-    def _read_header(self, f: BinaryIO) -> RecordingHeader:
-        """Read and check the header at the start of ``f``, leaving ``f`` just past it."""
-        magic = f.read(len(MAGIC))
-        if magic != MAGIC:
-            raise RecordingFormatError(
-                f"{self.path}: not an lcdm recording (starts {magic!r}, expected magic {MAGIC!r})"
-            )
-        fixed = f.read(_VERSION_LEN.size)
-        if len(fixed) < _VERSION_LEN.size:
-            raise RecordingFormatError(f"{self.path}: header truncated ({self._size} bytes)")
-        version, n = _VERSION_LEN.unpack(fixed)
-        if version != FORMAT_VERSION:
-            raise RecordingFormatError(
-                f"{self.path}: recording format version {version}, this reader reads "
-                f"version {FORMAT_VERSION}"
-            )
-        if n > MAX_HEADER_JSON_BYTES:
-            raise RecordingFormatError(f"{self.path}: header length {n} is damaged")
-        doc, crc = f.read(n), f.read(_U32.size)
-        if len(doc) < n or len(crc) < _U32.size:
-            raise RecordingFormatError(f"{self.path}: header truncated ({self._size} bytes)")
-        if zlib.crc32(fixed + doc) != _U32.unpack(crc)[0]:
-            raise RecordingFormatError(f"{self.path}: header CRC mismatch")
-        try:
-            return RecordingHeader(format_version=version, **json.loads(doc))
-        except (ValueError, TypeError) as exc:
-            raise RecordingFormatError(f"{self.path}: header JSON invalid ({exc})") from None
-
-    def __iter__(self) -> Iterator[Record]:
-        if self._size <= self._start:
-            return
-        with (
-            open(self.path, "rb") as f,
-            mmap.mmap(f.fileno(), self._size, access=mmap.ACCESS_READ) as mm,
-        ):
-            p = self._start
-            while p < self._size:
-                status, record, end = self._frame_at(mm, p)
-                if record is not None:
-                    self.valid_end = end
-                    p = end
-                    yield record
-                    continue
-                q = self._resync(mm, p + 1)
-                if q is None:
-                    gap = self._size - p
-                    self.skipped_bytes += gap
-                    if status == "short":
-                        self.tail_bytes = gap
-                    else:
-                        self.bad_crc += 1
-                    return
-                self.bad_crc += 1
-                self.skipped_bytes += q - p
-                p = q
-
-    def _frame_at(self, mm: mmap.mmap, p: int) -> tuple[str, Record | None, int]:
-        """("ok", record, end) for a good frame at p; ("short" | "bad", None, p) otherwise."""
-        if p + _FRAME.size > self._size:
-            return ("short" if mm[p:].startswith(SYNC[: self._size - p]) else "bad"), None, p
-        sync, n = _FRAME.unpack_from(mm, p)
-        if sync != SYNC or n > MAX_RECORD_BYTES or n < _MIN_BODY:
-            return "bad", None, p
-        end = p + _FRAME.size + n + _U32.size
-        if end > self._size:
-            return "short", None, p
-        body = mm[p + _FRAME.size : end - _U32.size]
-        (crc,) = _U32.unpack_from(mm, end - _U32.size)
-        if zlib.crc32(body, zlib.crc32(mm[p + 4 : p + 8])) != crc:
-            return "bad", None, p
-        record = _decode_body(body)
-        return ("ok", record, end) if record is not None else ("bad", None, p)
-
-    def _resync(self, mm: mmap.mmap, start: int) -> int | None:
-        """Offset of the next good frame at or after ``start``, or None."""
-        q = mm.find(SYNC, start)
-        while q != -1:
-            if self._frame_at(mm, q)[1] is not None:
-                return q
-            q = mm.find(SYNC, q + 1)
-        return None
+    run: str
+    scenario: str = ""
+    algo: str = ""
+    bus_schema_version: str = str(SCHEMA_VERSION)
+    lcdm_version: str = Field(default_factory=lcdm_version)
+    created_ns: str = Field(default_factory=lambda: str(time.time_ns()))
 
 
-def read_recording(path: Path) -> Recording:
-    """Read a whole recording into memory (see RecordingReader to stream a large one)."""
-    reader = RecordingReader(path)
-    records = list(reader)
-    return Recording(
-        header=reader.header,
-        records=records,
-        skipped_bytes=reader.skipped_bytes,
-        bad_crc=reader.bad_crc,
-        tail_bytes=reader.tail_bytes,
-    )
+@dataclass(frozen=True)
+class Recorded:
+    """One recorded sample. ``payload`` is the bus payload for ``put``/``delete`` samples;
+    a liveliness sample has ``alive`` instead."""
+
+    key: str
+    kind: SampleKind
+    log_time_ns: int
+    publish_time_ns: int
+    payload: bytes = b""
+    alive: bool = False
+    sequence: int = 0
 
 
 class RecordingWriter:
-    """Append records to a recording, each flushed to the OS as one ``write`` (thread-safe).
+    """Append samples to a new MCAP recording (thread-safe); ``close`` writes the index.
 
-    A new file gets a fresh header; ``append=True`` continues an existing recording of the same
-    run (a restarted recorder): it cuts off any incomplete tail first, so the file stays clean.
-    ``fsync=True`` also fsyncs every record (survives a power loss, not only a process crash).
+    ``flush`` closes the chunk in progress and hands it to the OS; everything flushed survives
+    a SIGKILL of the writing process (``fsync=True`` also makes it survive a power loss).
     """
 
     def __init__(
-        self,
-        path: Path,
-        run: str,
-        metadata: dict[str, Any] | None = None,
-        *,
-        append: bool = False,
-        fsync: bool = False,
+        self, path: Path, meta: RecordingMeta, *, encoding: str = MSGPACK, fsync: bool = False
     ) -> None:
+        keys.check_run(meta.run)
         self.path = Path(path)
+        self.meta = meta
+        self.encoding = encoding
         self._fsync = fsync
         self._lock = threading.Lock()
-        keys.check_run(run)
+        self._channels: dict[tuple[str, SampleKind], int] = {}
+        self._sequence: dict[int, int] = {}
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        if append and self.path.exists() and self.path.stat().st_size > 0:
-            reader = RecordingReader(self.path)
-            for _ in reader:
-                pass
-            if reader.header.run != run:
-                raise ValueError(
-                    f"{self.path}: a recording of run {reader.header.run!r}, not {run!r}"
-                )
-            self.header = reader.header
-            self._fd: int | None = os.open(self.path, os.O_WRONLY)
-            os.ftruncate(self._fd, reader.valid_end)
-            os.lseek(self._fd, 0, os.SEEK_END)
-        else:
-            self.header = RecordingHeader(
-                run=run, created_ns=time.time_ns(), metadata=metadata or {}
-            )
-            flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if append else os.O_EXCL)
-            self._fd = os.open(self.path, flags, 0o644)
-            self._write(encode_header(self.header))
-            os.fsync(self._fd)
+        self._file: IO[bytes] | None = open(self.path, "xb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library=f"lcdm {meta.lcdm_version}")
+        self._writer.add_metadata(META_NAME, {k: str(v) for k, v in meta.model_dump().items()})
+        self.messages = 0
+        self.flush()
 
-    def _write(self, data: bytes) -> None:
-        assert self._fd is not None
-        view = memoryview(data)
-        while view:
-            view = view[os.write(self._fd, view) :]
+    def _channel(self, key: str, kind: SampleKind) -> int:
+        cid = self._channels.get((key, kind))
+        if cid is None:
+            encoding = JSON if kind == "liveliness" else self.encoding
+            metadata = {} if kind == "put" else {"sample": kind}
+            cid = self._writer.register_channel(key, encoding, 0, metadata)
+            self._channels[(key, kind)] = cid
+            self._sequence[cid] = 0
+        return cid
 
-    def write(
-        self,
-        key: str,
-        payload: bytes,
-        kind: Literal["put", "delete"] = "put",
-        encoding: str = "",
-        attachment: bytes = b"",
-        time_ns: int | None = None,
-    ) -> int:
-        """Append one record (time defaults to now) and return its size in bytes."""
+    def write(self, sample: Recorded) -> None:
+        """Add one sample (its sequence is assigned here, per channel)."""
+        data = json.dumps({"alive": sample.alive}).encode() if sample.kind == "liveliness" else None
         with self._lock:
-            if self._fd is None:
+            if self._file is None:
                 raise ValueError(f"{self.path}: recording is closed")
-            record = Record(
-                time_ns=time.time_ns() if time_ns is None else time_ns,
-                key=key,
-                kind=kind,
-                encoding=encoding,
-                attachment=bytes(attachment),
-                payload=bytes(payload),
+            cid = self._channel(sample.key, sample.kind)
+            self._sequence[cid] += 1
+            self._writer.add_message(
+                cid,
+                log_time=sample.log_time_ns,
+                data=sample.payload if data is None else data,
+                publish_time=sample.publish_time_ns,
+                sequence=self._sequence[cid],
             )
-            frame = encode_record(record)
-            self._write(frame)
-            if self._fsync:
-                os.fsync(self._fd)
-            return len(frame)
+            self.messages += 1
+
+    def flush(self) -> None:
+        """Close the chunk in progress and write it out (fsync too if asked)."""
+        with self._lock:
+            if self._file is not None:
+                self._writer.flush()
+                if self._fsync:
+                    os.fsync(self._file.fileno())
 
     def close(self) -> None:
-        """fsync and close (idempotent)."""
+        """Write the summary and index, fsync and close (idempotent)."""
         with self._lock:
-            if self._fd is not None:
-                fd, self._fd = self._fd, None
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
+            if self._file is None:
+                return
+            f, self._file = self._file, None
+            try:
+                self._writer.finish()
+                f.flush()
+                os.fsync(f.fileno())
+            finally:
+                f.close()
 
     def __enter__(self) -> RecordingWriter:
         return self
@@ -372,3 +180,134 @@ class RecordingWriter:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+class RecordingReader:
+    """Stream the samples of a recording in file order (the receive order).
+
+    Reads complete and cut files alike: a file cut mid-write ends at the last complete chunk
+    (``complete`` is then False). ``meta`` is known once the first sample has been read (or
+    after ``read_meta``). Raises McapError for a file that is not MCAP at all.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.meta: RecordingMeta | None = None
+        self.complete = False
+        self.channels: dict[int, Channel] = {}
+
+    def __iter__(self) -> Iterator[Recorded]:
+        self.complete = False
+        with open(self.path, "rb") as f:
+            try:
+                for record in StreamReader(f, validate_crcs=True).records:
+                    sample = self._take(record)
+                    if sample is not None:
+                        yield sample
+                self.complete = True
+            except InvalidMagic as exc:
+                raise RecordingError(f"{self.path}: not an MCAP file ({exc})") from None
+            except _CUT:
+                pass  # the end of a file cut mid-write: every complete chunk has been read
+
+    def _take(self, record: object) -> Recorded | None:
+        if isinstance(record, Metadata) and record.name == META_NAME:
+            self.meta = RecordingMeta(**record.metadata)
+        elif isinstance(record, Channel):
+            self.channels[record.id] = record
+        elif isinstance(record, Message):
+            channel = self.channels[record.channel_id]
+            kind: SampleKind = channel.metadata.get("sample", "put")  # type: ignore[assignment]
+            if kind == "liveliness":
+                alive = bool(json.loads(record.data)["alive"])
+                return Recorded(
+                    channel.topic, kind, record.log_time, record.publish_time, b"", alive,
+                    record.sequence,
+                )  # fmt: skip
+            return Recorded(
+                channel.topic, kind, record.log_time, record.publish_time, bytes(record.data),
+                sequence=record.sequence,
+            )  # fmt: skip
+        return None
+
+    def read_meta(self) -> RecordingMeta:
+        """The recording's metadata (read from the start of the file)."""
+        if self.meta is None:
+            with open(self.path, "rb") as f:
+                try:
+                    for record in StreamReader(f).records:
+                        self._take(record)
+                        if self.meta is not None or isinstance(record, Message):
+                            break
+                except _CUT:
+                    pass
+        if self.meta is None:
+            raise RecordingError(f"{self.path}: no lcdm metadata record (not an lcdm recording)")
+        return self.meta
+
+
+def read_recording(path: Path) -> tuple[RecordingMeta, list[Recorded]]:
+    """The metadata and every sample of a recording, in memory."""
+    reader = RecordingReader(path)
+    samples = list(reader)
+    return reader.read_meta(), samples
+
+
+def rewrite(
+    src: Path,
+    dst: Path,
+    encoding: str = MSGPACK,
+    transform: Callable[[Recorded], bytes] | None = None,
+) -> int:
+    """Copy every readable sample of ``src`` into a new indexed recording ``dst``.
+
+    ``transform(sample) -> bytes``, when given, replaces each put/delete payload (used by
+    ``export_json``). Returns the number of samples written.
+    """
+    reader = RecordingReader(src)
+    meta = reader.read_meta()
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    with RecordingWriter(tmp, meta, encoding=encoding) as writer:
+        for sample in reader:
+            if transform is not None and sample.kind != "liveliness":
+                sample = Recorded(
+                    sample.key, sample.kind, sample.log_time_ns, sample.publish_time_ns,
+                    transform(sample),
+                )  # fmt: skip
+            writer.write(sample)
+        n = writer.messages
+    os.replace(tmp, dst)
+    return n
+
+
+def recover(src: Path, dst: Path) -> int:
+    """Rewrite a recording cut mid-write into an indexed one; returns the samples saved."""
+    return rewrite(src, dst)
+
+
+def to_json(sample: Recorded) -> bytes:
+    """A recorded payload as JSON: the decoded message (arrays as lists), or for a payload the
+    codec rejects ``{"rejected": reason, "payload_hex": ...}``."""
+    try:
+        doc = decode(sample.key, sample.payload).model_dump(mode="json", by_alias=True)
+    except SchemaError as err:
+        doc = {"rejected": str(err), "payload_hex": sample.payload.hex()}
+    return json.dumps(doc).encode()
+
+
+def export_json(src: Path, dst: Path) -> int:
+    """``lcdm record export --json``: the recording with every payload decoded to JSON."""
+    return rewrite(src, dst, encoding=JSON, transform=to_json)
+
+
+def is_indexed(path: Path) -> bool:
+    """Whether ``path`` ends with a footer and summary (a cleanly closed MCAP file)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        try:
+            summary = make_reader(f).get_summary()
+        except (McapError, EOFError, struct.error, OSError, io.UnsupportedOperation):
+            return False
+        return summary is not None and bool(summary.chunk_indexes)

@@ -115,22 +115,24 @@ def write_router_files(
     port: int | None = None,
     connect: str | None = None,
     host: str = LOCALHOST,
+    replay_run: str | None = None,
 ) -> RouterFiles:
     """Generate fresh credentials, the router config and one client config per process.
 
     The router listens on ``tcp/<host>:<port>`` (a free port if ``port`` is None; ``host``
     ``0.0.0.0`` to serve other machines); clients connect there, or to ``connect`` (e.g.
     ``tcp/HOST:PORT`` as seen from the clients' machine).
-    Processes: ``dso``, ``recorder`` and every key of ``speakers`` (see ``deploy.acl``).
+    Processes: ``dso``, ``recorder``, every key of ``speakers`` and, if ``replay_run`` is
+    given, ``replay`` (see ``deploy.acl``).
     """
-    policy = acl.access_control(speakers, edges, run)
+    policy = acl.access_control(speakers, edges, run, replay_run)
     listen = f"tcp/{host}:{port if port is not None else free_port(host)}"
     endpoint = connect or listen
     zdir = Path(run_dir) / "zenoh"
     zdir.mkdir(parents=True, exist_ok=True)
     os.chmod(zdir, 0o700)
 
-    processes = [acl.DSO, acl.RECORDER, *speakers]
+    processes = [acl.DSO, acl.RECORDER, *speakers, *([acl.REPLAY] if replay_run else [])]
     passwords = {p: secrets.token_urlsafe(24) for p in [_ROUTER_USER, *processes]}
     credentials = zdir / "credentials.txt"
     _write_private(credentials, "".join(f"{p}:{passwords[p]}\n" for p in processes))
@@ -172,11 +174,19 @@ def run_router(
     run: str = keys.ANY_RUN,
     connect: str | None = None,
     host: str = LOCALHOST,
+    replay_run: str | None = None,
 ) -> None:
     """``lcdm router``: write the client configs under ``run_dir/zenoh`` and serve until
-    SIGTERM/SIGINT. See ``write_router_files`` for ``port``, ``connect`` and ``host``."""
+    SIGTERM/SIGINT. See ``write_router_files`` for the other arguments."""
     files = write_router_files(
-        run_dir, speakers or acl.default_speakers(agent_ids), edges, run, port, connect, host
+        run_dir,
+        speakers or acl.default_speakers(agent_ids),
+        edges,
+        run,
+        port,
+        connect,
+        host,
+        replay_run,
     )
     print(
         f"router listening on {files.listen}; client configs in {files.router_config.parent}",
@@ -215,6 +225,7 @@ def start_router_process(
     connect: str | None = None,
     host: str = LOCALHOST,
     timeout_s: float = 20.0,
+    replay_run: str | None = None,
 ) -> tuple[subprocess.Popen, str]:
     """Write the router files, spawn the router as its own OS process, wait until it listens.
 
@@ -222,7 +233,14 @@ def start_router_process(
     (SIGTERM: the router closes its session and exits 0).
     """
     files = write_router_files(
-        run_dir, speakers or acl.default_speakers(agent_ids), edges, run, port, connect, host
+        run_dir,
+        speakers or acl.default_speakers(agent_ids),
+        edges,
+        run,
+        port,
+        connect,
+        host,
+        replay_run,
     )
     proc = subprocess.Popen(
         [sys.executable, "-m", "deploy.router", "--config", str(files.router_config)]

@@ -17,10 +17,20 @@ import time
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
-from bus_schema import Critic, SchemaError, critic_key, decode, parse_key
+from bus_schema import (
+    Bid,
+    Critic,
+    SchemaError,
+    Signal,
+    bid_key,
+    critic_key,
+    decode,
+    parse_key,
+    signal_key,
+)
 from bus_schema.jsonlog import read_log
-from deploy.recording import read_recording
 from deploy.scenario import load_scenario
 from dso_service.config import DSOConfig
 from load_agent.config import AgentConfig
@@ -47,7 +57,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     run_dir = tmp_path_factory.mktemp("e2e") / "run"
     up = _lcdm(
         "up", "--episodes", str(EPISODES), "--envs", str(ENVS), "--seed", "3",
-        "--run-dir", str(run_dir), "--record", str(run_dir / "bus.lcdmrec"), "--no-eval",
+        "--run-dir", str(run_dir), "--record", str(run_dir / "bus.mcap"), "--no-eval",
     )  # fmt: skip
     assert up.returncode == 0, up.stderr[-4000:]
     ev = _lcdm("eval", "--run-dir", str(run_dir), "--split", "test")
@@ -151,31 +161,39 @@ def _keys(obj: object) -> set[str]:
     return set()
 
 
-def test_recording_holds_only_schema_messages(trained: Path) -> None:
-    rec = read_recording(trained / "bus.lcdmrec")
-    assert rec.bad_crc == 0
+def test_recording_opens_with_mcap_and_holds_every_signal_and_bid(trained: Path) -> None:
     seen: dict[str, int] = {}
     critics: set[tuple[str, int]] = set()
-    for record in rec.records:
-        parsed = parse_key(record.key)
-        if parsed is not None and parsed.is_liveliness:
-            assert record.payload == b""
-            continue
-        try:
-            msg = decode(record.key, record.payload)
-        except SchemaError as err:  # pragma: no cover - the assertion message is the point
-            pytest.fail(f"recorded payload outside the schema: {err}")
-        seen[type(msg).__name__] = seen.get(type(msg).__name__, 0) + 1
-        if isinstance(msg, Critic):
-            critics.add((record.key, msg.episode))
+    hours: dict[str, set[tuple[int, int]]] = {}
+    with (trained / "bus.mcap").open("rb") as f:
+        reader = make_reader(f)
+        (meta,) = [m.metadata for m in reader.iter_metadata() if m.name == "lcdm"]
+        assert meta["scenario"] == "ieee33" and meta["algo"] == "cmacpo"
+        for _, channel, message in reader.iter_messages():
+            parsed = parse_key(channel.topic)
+            if parsed is not None and parsed.is_liveliness:
+                assert channel.message_encoding == "json"
+                continue
+            assert channel.message_encoding == "msgpack"
+            try:
+                msg = decode(channel.topic, message.data)
+            except SchemaError as err:  # pragma: no cover - the assertion message is the point
+                pytest.fail(f"recorded payload outside the schema: {err}")
+            seen[type(msg).__name__] = seen.get(type(msg).__name__, 0) + 1
+            if isinstance(msg, Critic):
+                critics.add((channel.topic, msg.episode))
+            if isinstance(msg, (Signal, Bid)):
+                hours.setdefault(channel.topic, set()).add((msg.episode, msg.t))
+    run = meta["run"]
     assert set(seen) == {"EpisodeStart", "Signal", "Bid", "Ready", "Critic"}
     assert seen["EpisodeStart"] == EPISODES
     assert seen["Signal"] == EPISODES * 25
+    assert hours[signal_key(run)] == {(e, t) for e in range(EPISODES) for t in range(25)}
     assert seen["Bid"] == EPISODES * 24 * len(AGENTS)
+    for a in SCENARIO.agent_ids:
+        assert hours[bid_key(run, a)] == {(e, t) for e in range(EPISODES) for t in range(24)}
     # every agent's critic of every episode (re-sent while neighbours may still wait)
-    assert critics == {
-        (critic_key(rec.header.run, a), e) for a in SCENARIO.agent_ids for e in range(EPISODES)
-    }
+    assert critics == {(critic_key(run, a), e) for a in SCENARIO.agent_ids for e in range(EPISODES)}
 
 
 def test_agent_killed_between_episodes_resumes_from_its_checkpoint(tmp_path: Path) -> None:

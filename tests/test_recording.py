@@ -1,198 +1,151 @@
-"""The recording format (round trip, torn tails, CRC damage, bad headers, append) and the
-recorder process over a real router."""
+"""The MCAP recording (round trip, metadata, cut files, recover, JSON export) and the recorder
+process over a real router (everything recorded, SIGTERM, SIGKILL loses about a second)."""
 
 from __future__ import annotations
 
 import json
+import os
 import signal
-import struct
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
 
 from bus_schema import Bid, bid_key, decode, encode, episode_key, everything, signal_key
 from bus_schema.keys import alive_agent_key
 from deploy.recording import (
-    FORMAT_VERSION,
-    MAGIC,
-    Record,
-    RecordingFormatError,
+    Recorded,
+    RecordingMeta,
     RecordingReader,
     RecordingWriter,
-    encode_record,
+    export_json,
+    is_indexed,
     read_recording,
+    recover,
 )
 
 RUN = "rec-1"
 
 
-def sample_records(n: int = 6) -> list[Record]:
-    return [
-        Record(
-            time_ns=1_700_000_000_000_000_000 + i,
-            key=bid_key(RUN, str(12 + i)),
-            kind="delete" if i % 3 == 2 else "put",
-            encoding="zenoh/bytes" if i % 2 else "",
-            attachment=b"att" * (i % 2),
-            payload=bytes(range(i * 7 % 256)) * (i + 1),
-        )
-        for i in range(n)
-    ]
+def sample_messages(n: int = 300) -> list[Recorded]:
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(n):
+        key = bid_key(RUN, str(12 + i % 5)) if i % 7 else signal_key(RUN)
+        payload = rng.bytes(int(rng.integers(0, 400)))
+        out.append(Recorded(key, "put", 1_700_000_000_000_000_000 + i, 1_699_999_999 + i, payload))
+    out.append(
+        Recorded(alive_agent_key(RUN, "12"), "liveliness", 1_800_000_000_000_000_000, 5, alive=True)
+    )
+    out.append(Recorded(episode_key(RUN), "delete", 1_800_000_000_000_000_001, 6))
+    return out
 
 
-def write_all(path: Path, records: list[Record], metadata: dict | None = None) -> list[int]:
-    """Write ``records``; return the offset where each frame starts (plus the end offset)."""
-    with RecordingWriter(path, RUN, metadata or {"scenario": "ieee33"}) as w:
-        offsets = []
-        for r in records:
-            offsets.append(path.stat().st_size)
-            w.write(r.key, r.payload, r.kind, r.encoding, r.attachment, r.time_ns)
-        offsets.append(path.stat().st_size)
-    return offsets
+def write_all(path: Path, messages: list[Recorded], flush_every: int = 40) -> None:
+    with RecordingWriter(path, RecordingMeta(run=RUN, scenario="ieee33", algo="cmacpo")) as w:
+        for i, m in enumerate(messages):
+            w.write(m)
+            if i % flush_every == flush_every - 1:
+                w.flush()
 
 
-def test_round_trip(tmp_path: Path) -> None:
-    path = tmp_path / "a.rec"
-    records = sample_records()
-    write_all(path, records, {"scenario": "ieee33", "n_envs": 4})
-    rec = read_recording(path)
-    assert rec.records == records
-    assert (rec.skipped_bytes, rec.bad_crc, rec.tail_bytes) == (0, 0, 0)
-    assert rec.header.run == RUN and rec.header.format_version == FORMAT_VERSION
-    assert rec.header.metadata == {"scenario": "ieee33", "n_envs": 4}
-    assert abs(rec.header.created_ns - time.time_ns()) < 60e9
+def _strip_seq(ms: list[Recorded]) -> list[tuple]:
+    return [(m.key, m.kind, m.log_time_ns, m.publish_time_ns, m.payload, m.alive) for m in ms]
 
 
-def test_writer_frames_match_encode_record(tmp_path: Path) -> None:
-    path = tmp_path / "a.rec"
-    records = sample_records(3)
-    offsets = write_all(path, records)
-    data = path.read_bytes()
-    for r, a, b in zip(records, offsets, offsets[1:], strict=False):
-        assert data[a:b] == encode_record(r)
+def test_round_trip_and_metadata(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    messages = sample_messages()
+    write_all(path, messages)
+    meta, got = read_recording(path)
+    assert _strip_seq(got) == _strip_seq(messages)
+    assert (meta.run, meta.scenario, meta.algo, meta.bus_schema_version) == (
+        RUN, "ieee33", "cmacpo", "1"
+    )  # fmt: skip
+    assert meta.lcdm_version and abs(int(meta.created_ns) - time.time_ns()) < 60e9
+    # per-channel sequence numbers count from 1
+    first = {m.key: m.sequence for m in reversed(got)}
+    assert set(first.values()) == {1}
+    assert is_indexed(path)
 
 
-def test_empty_recording_has_a_header_and_no_records(tmp_path: Path) -> None:
-    path = tmp_path / "a.rec"
-    with RecordingWriter(path, RUN):
-        pass
-    rec = read_recording(path)
-    assert rec.records == [] and rec.skipped_bytes == 0 and rec.header.metadata == {}
+def test_the_mcap_library_reads_it_with_one_channel_per_key(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    messages = sample_messages()
+    write_all(path, messages)
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == len(messages)
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == {m.key for m in messages}
+        assert topics[signal_key(RUN)].message_encoding == "msgpack"
+        assert topics[alive_agent_key(RUN, "12")].message_encoding == "json"
+        assert all(c.compression == "zstd" for c in summary.chunk_indexes)
+        assert len(summary.chunk_indexes) > 3  # one per flush
+        payloads = [m.data for _, _, m in reader.iter_messages(log_time_order=False)]
+        assert payloads[: len(messages) - 2] == [m.payload for m in messages[:-2]]
+        (meta,) = list(reader.iter_metadata())
+        assert meta.name == "lcdm" and meta.metadata["run"] == RUN
 
 
-def test_truncated_tail_at_every_offset_is_skipped(tmp_path: Path) -> None:
-    src = tmp_path / "a.rec"
-    records = sample_records()
-    offsets = write_all(src, records)
+def test_a_cut_file_returns_every_complete_chunk_and_recovers(tmp_path: Path) -> None:
+    src = tmp_path / "a.mcap"
+    messages = sample_messages()
+    write_all(src, messages, flush_every=40)
     data = src.read_bytes()
-    last_start, end = offsets[-2], offsets[-1]
-    cut_path = tmp_path / "cut.rec"
-    for cut in range(last_start, end):
-        cut_path.write_bytes(data[:cut])
-        rec = read_recording(cut_path)
-        assert rec.records == records[:-1], cut
-        assert rec.tail_bytes == cut - last_start
-        assert rec.skipped_bytes == cut - last_start
-        assert rec.bad_crc == 0
+    cut = tmp_path / "cut.mcap"
+    seen = []
+    for size in range(0, len(data), max(1, len(data) // 200)):
+        cut.write_bytes(data[:size])
+        reader = RecordingReader(cut)
+        got = list(reader)
+        assert not reader.complete
+        # a prefix of what was written, in whole chunks of 40
+        assert _strip_seq(got) == _strip_seq(messages[: len(got)])
+        assert len(got) % 40 == 0 or len(got) == len(messages), (size, len(got))
+        seen.append(len(got))
+    assert seen == sorted(seen) and seen[-1] >= len(messages) - 40
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    n = len(list(RecordingReader(cut)))
+    assert n > 0 and not is_indexed(cut)
+    out = tmp_path / "recovered.mcap"
+    assert recover(cut, out) == n
+    assert is_indexed(out)
+    meta, got = read_recording(out)
+    assert meta.run == RUN and _strip_seq(got) == _strip_seq(messages[:n])
 
 
-@pytest.mark.parametrize("which", [1, 3])
-def test_corrupted_byte_is_detected_and_the_reader_resyncs(tmp_path: Path, which: int) -> None:
-    src = tmp_path / "a.rec"
-    records = sample_records()
-    offsets = write_all(src, records)
-    data = src.read_bytes()
-    bad = tmp_path / "bad.rec"
-    start, stop = offsets[which], offsets[which + 1]
-    for i in range(start, stop):
-        damaged = bytearray(data)
-        damaged[i] ^= 0x40
-        bad.write_bytes(bytes(damaged))
-        rec = read_recording(bad)
-        assert rec.records == records[:which] + records[which + 1 :], i
-        assert rec.bad_crc == 1
-        assert rec.skipped_bytes == stop - start
-        assert rec.tail_bytes == 0
+def test_not_an_mcap_file_is_a_clear_error(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    path.write_bytes(b"LCDMREC and more bytes than a magic")
+    with pytest.raises(McapError, match="not an MCAP file"):
+        list(RecordingReader(path))
 
 
-def test_corrupted_last_record_counts_as_bad_crc(tmp_path: Path) -> None:
-    path = tmp_path / "a.rec"
-    records = sample_records()
-    write_all(path, records)
-    damaged = bytearray(path.read_bytes())
-    damaged[-1] ^= 0xFF  # the last record's CRC
-    path.write_bytes(bytes(damaged))
-    rec = read_recording(path)
-    assert rec.records == records[:-1]
-    assert (rec.bad_crc, rec.tail_bytes) == (1, 0)
-
-
-def test_wrong_magic_is_a_clear_error(tmp_path: Path) -> None:
-    path = tmp_path / "a.rec"
-    write_all(path, sample_records(1))
-    path.write_bytes(b"NOTAREC" + path.read_bytes()[len(MAGIC) :])
-    with pytest.raises(RecordingFormatError, match="not an lcdm recording.*magic"):
-        read_recording(path)
-
-
-def test_unknown_format_version_is_a_clear_error(tmp_path: Path) -> None:
-    path = tmp_path / "a.rec"
-    write_all(path, sample_records(1))
-    data = bytearray(path.read_bytes())
-    struct.pack_into("<H", data, len(MAGIC), FORMAT_VERSION + 1)
-    path.write_bytes(bytes(data))
-    with pytest.raises(RecordingFormatError, match=f"version {FORMAT_VERSION + 1}"):
-        read_recording(path)
-
-
-def test_damaged_header_is_a_clear_error(tmp_path: Path) -> None:
-    path = tmp_path / "a.rec"
-    write_all(path, sample_records(1))
-    data = bytearray(path.read_bytes())
-    data[len(MAGIC) + 8] ^= 0x01  # a byte of the header JSON
-    path.write_bytes(bytes(data))
-    with pytest.raises(RecordingFormatError, match="header CRC"):
-        read_recording(path)
-    path.write_bytes(b"")
-    with pytest.raises(RecordingFormatError, match="not an lcdm recording"):
-        read_recording(path)
-
-
-def test_append_cuts_the_torn_tail_and_continues(tmp_path: Path) -> None:
-    path = tmp_path / "a.rec"
-    records = sample_records()
-    offsets = write_all(path, records)
-    path.write_bytes(path.read_bytes()[: offsets[-1] - 3])
-    with RecordingWriter(path, RUN, append=True) as w:
-        w.write(signal_key(RUN), b"after restart", time_ns=5)
-    rec = read_recording(path)
-    assert rec.records[:-1] == records[:-1]
-    assert rec.records[-1].payload == b"after restart"
-    assert (rec.skipped_bytes, rec.bad_crc) == (0, 0)
-    assert rec.header.metadata == {"scenario": "ieee33"}  # the original header is kept
-
-
-def test_append_refuses_another_run_and_create_refuses_to_clobber(tmp_path: Path) -> None:
-    path = tmp_path / "a.rec"
-    write_all(path, sample_records(1))
-    with pytest.raises(ValueError, match="rec-1"):
-        RecordingWriter(path, "other-run", append=True)
-    with pytest.raises(FileExistsError):
-        RecordingWriter(path, RUN)
-
-
-def test_reader_streams_and_writer_rejects_bad_records(tmp_path: Path) -> None:
-    path = tmp_path / "a.rec"
-    records = sample_records()
-    write_all(path, records)
-    reader = RecordingReader(path)
-    assert next(iter(reader)) == records[0]
-    with RecordingWriter(tmp_path / "b.rec", RUN) as w, pytest.raises(ValueError):
-        w.write("k", b"", kind="patch")  # type: ignore[arg-type]
+def test_export_json_decodes_every_payload(tmp_path: Path) -> None:
+    src, dst = tmp_path / "a.mcap", tmp_path / "a.json.mcap"
+    bid = Bid(run=RUN, episode=2, t=5, demand_mw=np.array([0.5, 0.25]))
+    with RecordingWriter(src, RecordingMeta(run=RUN)) as w:
+        w.write(Recorded(bid_key(RUN, "12"), "put", 10, 10, encode(bid)))
+        w.write(Recorded(bid_key(RUN, "17"), "put", 11, 11, b"\xc1 not msgpack"))
+        w.write(Recorded(alive_agent_key(RUN, "12"), "liveliness", 12, 12, alive=True))
+    assert export_json(src, dst) == 3
+    with dst.open("rb") as f:
+        reader = make_reader(f)
+        got = {
+            c.topic: (c.message_encoding, json.loads(m.data)) for _, c, m in reader.iter_messages()
+        }
+    enc, doc = got[bid_key(RUN, "12")]
+    assert enc == "json" and doc["demand_mw"] == [0.5, 0.25] and doc["t"] == 5
+    assert "not valid msgpack" in got[bid_key(RUN, "17")][1]["rejected"]
+    assert got[alive_agent_key(RUN, "12")] == ("json", {"alive": True})
 
 
 # ------------------------------------------------------- the recorder over a real router
@@ -206,55 +159,58 @@ def _wait_for(pred, timeout_s: float = 15.0) -> None:  # noqa: ANN001
         time.sleep(0.05)
 
 
+def _start_recorder(zdir: Path, out: Path, log: Path) -> subprocess.Popen:
+    return subprocess.Popen(
+        [
+            sys.executable, "-m", "deploy.recorder", "--zenoh-config", str(zdir / "recorder.json5"),
+            "--run", RUN, "--out", str(out), "--log", str(log), "--scenario", "ieee33",
+        ],
+        stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+
+
+def _logged(log: Path, event: str) -> bool:
+    return log.exists() and any(
+        json.loads(x)["event"] == event for x in log.read_text().split("\n") if x
+    )
+
+
+@pytest.fixture
+def router(tmp_path: Path):  # noqa: ANN201
+    from deploy.router import start_router_process
+
+    proc, _ = start_router_process(["12", "17"], [("12", "17")], tmp_path, run=RUN)
+    yield tmp_path / "zenoh"
+    proc.terminate()
+    proc.wait(timeout=15)
+
+
 @pytest.mark.integration
-def test_recorder_process_records_everything_and_closes_on_sigterm(tmp_path: Path) -> None:
+def test_recorder_records_everything_and_closes_on_sigterm(tmp_path: Path, router: Path) -> None:
     from bus_schema.session import (
         declare_publisher,
         declare_token,
         open_session,
         wait_for_subscriber,
     )
-    from deploy.router import start_router_process
 
-    router, _ = start_router_process(["12", "17"], [("12", "17")], tmp_path, run=RUN)
-    zdir = tmp_path / "zenoh"
-    out, log = tmp_path / "run.rec", tmp_path / "recorder.log"
-    recorder = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "deploy.recorder",
-            "--zenoh-config",
-            str(zdir / "recorder.json5"),
-            "--run",
-            RUN,
-            "--out",
-            str(out),
-            "--log",
-            str(log),
-        ],
-        stderr=subprocess.DEVNULL,
-    )
+    out, log = tmp_path / "run.mcap", tmp_path / "recorder.log"
+    recorder = _start_recorder(router, out, log)
     sessions = []
     try:
-        _wait_for(lambda: log.exists() and '"recording"' in log.read_text())
-        dso = open_session(zdir / "dso.json5")
-        agent = open_session(zdir / "agent-12.json5")
+        _wait_for(lambda: _logged(log, "recording"))
+        dso, agent = open_session(router / "dso.json5"), open_session(router / "agent-12.json5")
         sessions += [dso, agent]
         bid = Bid(run=RUN, episode=0, t=3, demand_mw=np.array([0.5, 0.25]))
         pub_bid = declare_publisher(agent, bid_key(RUN, "12"))
         pub_ep = declare_publisher(dso, episode_key(RUN))
         assert wait_for_subscriber(pub_bid, 10.0) and wait_for_subscriber(pub_ep, 10.0)
-        pub_bid.put(encode(bid), attachment=b"seq=1")
+        pub_bid.put(encode(bid))
         pub_ep.put(b"\xc1 not msgpack")  # recorded as is: decoding is the reader's business
         token = declare_token(agent, alive_agent_key(RUN, "12"))
-
-        def has(n: int) -> bool:
-            return out.exists() and len(read_recording(out).records) >= n
-
-        _wait_for(lambda: has(3))
+        _wait_for(lambda: len(list(RecordingReader(out))) >= 3)  # flushed within a second
         token.undeclare()
-        _wait_for(lambda: has(4))
+        _wait_for(lambda: len(list(RecordingReader(out))) >= 4)
         recorder.send_signal(signal.SIGTERM)
         assert recorder.wait(timeout=15) == 0
     finally:
@@ -262,19 +218,88 @@ def test_recorder_process_records_everything_and_closes_on_sigterm(tmp_path: Pat
             s.close()
         if recorder.poll() is None:
             recorder.kill()
-        router.terminate()
-        router.wait(timeout=15)
 
-    rec = read_recording(out)
-    assert (rec.skipped_bytes, rec.bad_crc) == (0, 0)
-    assert rec.header.run == RUN and rec.header.metadata["subscribed"] == everything(RUN)
-    by_key = {(r.key, r.kind): r for r in rec.records}
-    got = by_key[(bid_key(RUN, "12"), "put")]
-    assert decode(got.key, got.payload) == bid and got.attachment == b"seq=1"
-    assert by_key[(episode_key(RUN), "put")].payload == b"\xc1 not msgpack"
-    alive = alive_agent_key(RUN, "12")
-    assert [r.kind for r in rec.records if r.key == alive] == ["put", "delete"]
-    times = [r.time_ns for r in rec.records]
+    assert is_indexed(out)
+    meta, got = read_recording(out)
+    assert meta.run == RUN and meta.scenario == "ieee33" and meta.subscribed == everything(RUN)
+    by_key = {m.key: m for m in got if m.kind == "put"}
+    rec_bid = by_key[bid_key(RUN, "12")]
+    assert decode(rec_bid.key, rec_bid.payload) == bid
+    assert rec_bid.publish_time_ns <= rec_bid.log_time_ns  # the Zenoh timestamp, when set
+    assert by_key[episode_key(RUN)].payload == b"\xc1 not msgpack"
+    alive = [m.alive for m in got if m.key == alive_agent_key(RUN, "12")]
+    assert alive == [True, False]
+    times = [m.log_time_ns for m in got]
     assert times == sorted(times)
     closed = [json.loads(line) for line in log.read_text().splitlines()][-1]
     assert closed["event"] == "recorder closed" and closed["records"] == 4
+
+
+@pytest.mark.integration
+def test_sigkill_loses_at_most_about_a_second_and_a_restart_continues(
+    tmp_path: Path, router: Path
+) -> None:
+    """A publisher sends a numbered message every 10 ms; the recorder is SIGKILLed mid-stream.
+    What the file holds is compared with what had been sent by the moment of the kill."""
+    from bus_schema.session import declare_publisher, open_session, wait_for_subscriber
+
+    out, log = tmp_path / "run.mcap", tmp_path / "recorder.log"
+    recorder = _start_recorder(router, out, log)
+    period = 0.01
+    sent: list[float] = []  # send time of message i
+    stop = threading.Event()
+    with open_session(router / "dso.json5") as dso:
+        pub = declare_publisher(dso, signal_key(RUN))
+        try:
+            _wait_for(lambda: _logged(log, "recording"))
+            assert wait_for_subscriber(pub, 10.0)
+
+            def send() -> None:
+                i = 0
+                while not stop.is_set():
+                    pub.put(i.to_bytes(8, "little"))
+                    sent.append(time.monotonic())
+                    i += 1
+                    time.sleep(period)
+
+            sender = threading.Thread(target=send)
+            sender.start()
+            time.sleep(3.5)
+            recorder.send_signal(signal.SIGKILL)
+            killed_at = time.monotonic()
+            recorder.wait(timeout=10)
+            stop.set()
+            sender.join()
+        finally:
+            stop.set()
+            if recorder.poll() is None:
+                recorder.kill()
+        reader = RecordingReader(out)
+        got = [int.from_bytes(m.payload, "little") for m in reader]
+        assert not reader.complete and not is_indexed(out)
+        assert got == list(range(len(got)))  # a prefix, in order
+        n_sent = sum(1 for t in sent if t < killed_at)
+        lost_s = sent[n_sent - 1] - sent[len(got) - 1] if len(got) < n_sent else 0.0
+        print(f"SIGKILL: {n_sent} sent, {len(got)} in the file, {lost_s:.3f} s of traffic lost")
+        assert len(got) > 100
+        assert lost_s <= 1.5  # flushed once a second (+ scheduling under load)
+
+        # a restarted recorder keeps what the killed one saved and goes on recording
+        recorder = _start_recorder(router, out, log)
+        try:
+            _wait_for(
+                lambda: sum(1 for x in log.read_text().split("\n") if '"recording"' in x) == 2
+            )
+            assert wait_for_subscriber(pub, 10.0)
+            time.sleep(0.5)
+            pub.put(b"after restart")
+            _wait_for(lambda: any(m.payload == b"after restart" for m in RecordingReader(out)))
+            recorder.send_signal(signal.SIGTERM)
+            assert recorder.wait(timeout=15) == 0
+        finally:
+            if recorder.poll() is None:
+                recorder.kill()
+    _, after = read_recording(out)
+    assert [int.from_bytes(m.payload, "little") for m in after[: len(got)]] == got
+    assert after[-1].payload == b"after restart" and is_indexed(out)
+    assert not os.path.exists(f"{out}.prev")
