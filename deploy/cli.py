@@ -267,6 +267,29 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_verify(args: argparse.Namespace) -> int:
+    from deploy.verify import verify
+
+    report = verify(
+        Path(args.file),
+        args.scenario,
+        args.tolerance,
+        lambda m: print(m, file=sys.stderr, flush=True),
+    )
+    if args.json is not None:
+        atomic_write_text(args.json, report.model_dump_json(indent=1))
+    print(f"{'episode':>7} {'hour':>4} {'DLMP rel':>9} {'CI rel':>9} {'demand MW':>9}")
+    for h in report.hours:
+        print(f"{h.episode:7d} {h.t:4d} {h.dlmp_rel:9.1e} {h.ci_rel:9.1e} {h.demand_abs_mw:9.1e}")
+    verdict = "ok" if report.ok else "FAILED"
+    print(
+        f"{len(report.hours)} hours re-cleared ({report.unmatched_hours} without their next "
+        f"signal): worst DLMP {report.worst_dlmp_rel:.2e}, worst carbon intensity "
+        f"{report.worst_ci_rel:.2e} relative (tolerance {report.tolerance:g}): {verdict}"
+    )
+    return 0 if report.ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     from typing import get_args
 
@@ -454,6 +477,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pl.add_argument("--log", type=Path, default=None, help="JSON-lines log file")
     pl.set_defaults(func=cmd_replay)
+
+    vf = sub.add_parser(
+        "verify",
+        help="re-clear every recorded hour and compare with the published prices",
+        description="Re-clear every hour of a recording from its recorded bids with the DSO's "
+        "own bid book (the imputation of missing bids) and clearing function, and report the "
+        "largest difference of DLMP and carbon intensity from the recorded signals, per hour and "
+        "overall. Exit code 1 past --tolerance (relative). It needs the DSO's private data "
+        "(network, background load, renewable output, prices: the dso_service package), so it is "
+        "run by whoever holds the DSO's data: the DSO itself or its regulator.",
+    )
+    vf.add_argument("file", type=Path, help="the recording")
+    vf.add_argument("--scenario", required=True, help="the run's scenario (name or .toml)")
+    vf.add_argument(
+        "--tolerance", type=float, default=1e-6, help="largest relative difference (1e-6)"
+    )
+    vf.add_argument("--json", type=Path, default=None, help="also write the report here")
+    vf.set_defaults(func=cmd_verify)
     return parser
 
 
