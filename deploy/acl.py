@@ -198,15 +198,16 @@ def access_control(
     }
 
 
-def put_rights(policy: Mapping[str, Any]) -> dict[str, list[str]]:
-    """Subject -> the key expressions it may put under, read back from an ``access_control``
-    section (what the router enforced: the audit checks a recording against it)."""
+def put_rights(policy: Mapping[str, Any], message: str = "put") -> dict[str, list[str]]:
+    """Subject -> the key expressions it may put under (``message="liveliness_token"``: announce
+    a token under), read back from an ``access_control`` section: what the router enforced,
+    which the audit checks a recording against."""
     rules = {r["id"]: r for r in policy["rules"]}
     return {
         p["subjects"][0]: sorted(
             k
             for rid in p["rules"]
-            if "put" in rules[rid]["messages"] and "ingress" in rules[rid]["flows"]
+            if message in rules[rid]["messages"] and "ingress" in rules[rid]["flows"]
             for k in rules[rid]["key_exprs"]
         )
         for p in policy["policies"]

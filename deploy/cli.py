@@ -290,6 +290,29 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
+def cmd_audit(args: argparse.Namespace) -> int:
+    from deploy.audit import audit
+
+    report = audit(Path(args.file), Path(args.run_dir))
+    if args.json is not None:
+        atomic_write_text(args.json, report.model_dump_json(indent=1))
+    print(f"run {report.run}: {report.duration_s:.1f} s of traffic")
+    print(f"{'sender':<16} {'messages':>8} {'msg/s':>8} {'bytes':>11} {'B/s':>9}  keys / types")
+    for name, st in report.senders.items():
+        print(
+            f"{name:<16} {st.messages:8d} {st.messages_per_s:8.2f} {st.bytes:11d} "
+            f"{st.bytes_per_s:9.0f}  {len(st.keys)} keys: {', '.join(st.keys[:4])}"
+            f"{' ...' if len(st.keys) > 4 else ''}"
+        )
+        print(f"{'':<16} {'':>8}  types: {st.types}")
+    for v in report.violations[: args.show]:
+        print(f"VIOLATION {v}")
+    if len(report.violations) > args.show:
+        print(f"... and {len(report.violations) - args.show} more violations")
+    print(f"audit: {'ok' if report.ok else f'FAILED ({len(report.violations)} violations)'}")
+    return 0 if report.ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     from typing import get_args
 
@@ -495,6 +518,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     vf.add_argument("--json", type=Path, default=None, help="also write the report here")
     vf.set_defaults(func=cmd_verify)
+
+    au = sub.add_parser(
+        "audit",
+        help="per-sender traffic of a recording; fails on ACL, critic or privacy violations",
+        description="Per sender: the keys, message types, counts, bytes and rates of a "
+        "recording. Fails (exit 1) if a message is on a key no process of the run may publish "
+        "under (by the run's generated access control, DIR/zenoh/router.json5), if a critic "
+        "comes from anything but an agent, or if any private value of an agent (utility "
+        "coefficients, allowance, load parameters, meter series, episode reward and cost) "
+        "appears in any payload as the encoded number itself (msgpack float64/float32, numpy "
+        "array bytes). Needs the run directory's private files: run it where the run was made.",
+    )
+    au.add_argument("file", type=Path, help="the recording")
+    au.add_argument("--run-dir", required=True, type=Path, help="the run directory")
+    au.add_argument("--json", type=Path, default=None, help="also write the report here")
+    au.add_argument("--show", type=int, default=20, help="violations to print (default 20)")
+    au.set_defaults(func=cmd_audit)
     return parser
 
 

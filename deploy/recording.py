@@ -1,4 +1,4 @@
-"""The recording format: bus traffic of one run in an MCAP file (docs/design.md#recording-and-replay).
+"""The recording format: bus traffic of one run in an MCAP file.
 
 MCAP is the field's container for recorded pub/sub traffic (ROS 2 bags; Foxglove, Lichtblick
 and the ``mcap`` CLI open it). One recording holds:
@@ -18,6 +18,7 @@ and the ``mcap`` CLI open it). One recording holds:
 ``iter_recording`` reads a complete (indexed) file or one cut mid-write, returning every
 complete chunk; ``recover`` rewrites a cut file into an indexed one; ``export_json`` writes
 the same recording with every payload decoded to JSON, for plotting in Foxglove/Lichtblick.
+See docs/design.md#recording-and-replay.
 """
 
 from __future__ import annotations

@@ -196,6 +196,119 @@ def test_recording_opens_with_mcap_and_holds_every_signal_and_bid(trained: Path)
     assert critics == {(critic_key(run, a), e) for a in SCENARIO.agent_ids for e in range(EPISODES)}
 
 
+def _tampered(src: Path, dst: Path, change, extra: list | None = None) -> Path:  # noqa: ANN001
+    """A copy of recording ``src`` with the first sample ``change`` rewrites (it returns the new
+    sample, or None to keep the old one) and ``extra`` samples at the end."""
+    from deploy.recording import RecordingReader, RecordingWriter
+
+    reader = RecordingReader(src)
+    changed = False
+    with RecordingWriter(dst, reader.read_meta()) as w:
+        for sample in reader:
+            new = None if changed else change(sample)
+            changed = changed or new is not None
+            w.write(new or sample)
+        for sample in extra or []:
+            w.write(sample)
+    assert changed or extra
+    return dst
+
+
+def _msgpack_edit(sample, edit):  # noqa: ANN001, ANN202
+    import dataclasses
+
+    import msgpack
+
+    doc = msgpack.unpackb(sample.payload, raw=False)
+    edit(doc)
+    return dataclasses.replace(sample, payload=msgpack.packb(doc, use_bin_type=True))
+
+
+def test_verify_passes_on_the_recording_and_fails_on_one_changed_dlmp(
+    trained: Path, tmp_path: Path
+) -> None:
+    import numpy as np
+
+    ok = _lcdm("verify", str(trained / "bus.mcap"), "--scenario", "ieee33")
+    assert ok.returncode == 0, ok.stdout[-2000:] + ok.stderr[-2000:]
+    assert f"{EPISODES * 24} hours re-cleared (0 without" in ok.stdout and ": ok" in ok.stdout
+
+    def bump(doc: dict) -> None:
+        dlmp = doc["cleared"]["dlmp_usd_per_mwh"]
+        arr = np.frombuffer(dlmp["data"], "<f8").copy()
+        arr[1] *= 1 + 1e-5  # one DLMP of one agent bus, one day, one hour
+        dlmp["data"] = arr.tobytes()
+
+    def change(sample):  # noqa: ANN001, ANN202
+        parsed = parse_key(sample.key)
+        if parsed is not None and parsed.kind == "signal":
+            msg = decode(sample.key, sample.payload)
+            if (msg.episode, msg.t) == (0, 5):
+                return _msgpack_edit(sample, bump)
+        return None
+
+    bad = _tampered(trained / "bus.mcap", tmp_path / "bad.mcap", change)
+    failed = _lcdm("verify", str(bad), "--scenario", "ieee33")
+    assert failed.returncode == 1, failed.stdout[-2000:]
+    assert "FAILED" in failed.stdout
+    rows = [line.split() for line in failed.stdout.splitlines() if line[:7].strip().isdigit()]
+    bad_rows = [r for r in rows if float(r[2]) > 1e-6]
+    assert [(r[0], r[1]) for r in bad_rows] == [("0", "4")]  # Signal(t=5) carries hour 4
+
+
+def test_audit_passes_on_the_run_and_fails_on_a_leaked_utility_or_a_non_agent_critic(
+    trained: Path, tmp_path: Path
+) -> None:
+    import numpy as np
+
+    from bus_schema import Critic, encode, run_prefix
+    from deploy.recording import Recorded
+
+    rec = trained / "bus.mcap"
+    ok = _lcdm("audit", str(rec), "--run-dir", str(trained))
+    assert ok.returncode == 0, ok.stdout[-3000:]
+    assert "audit: ok" in ok.stdout and "agent-12" in ok.stdout and "Critic" in ok.stdout
+    own = AgentConfig.model_validate_json((trained / "private" / "agent-12.json").read_text())
+    util_a, util_b = own.loads[0].util_a, own.loads[0].util_b
+
+    def is_bid_of_12(sample) -> bool:  # noqa: ANN001
+        return sample.key.endswith("/agent/12/bid")
+
+    def extra_field(doc: dict) -> None:  # a msgpack float64 under an innocent name
+        doc["note"] = util_a
+
+    def in_array(doc: dict) -> None:  # numpy little-endian bytes inside the demand array
+        arr = np.frombuffer(doc["demand_mw"]["data"], "<f8").copy()
+        arr[0] = util_b
+        doc["demand_mw"]["data"] = arr.tobytes()
+
+    for name, edit in (("field", extra_field), ("array", in_array)):
+        bad = _tampered(
+            rec,
+            tmp_path / f"{name}.mcap",
+            lambda s, e=edit: _msgpack_edit(s, e) if is_bid_of_12(s) else None,
+        )
+        out = _lcdm("audit", str(bad), "--run-dir", str(trained))
+        assert out.returncode == 1, out.stdout[-3000:]
+        assert "carries a private value of agent-12 util_" in out.stdout, out.stdout[-3000:]
+
+    run = own.run
+    critic = Critic(run=run, episode=0, round=0, params=np.full(4, 0.125, dtype=np.float32))
+    t = time.time_ns()
+    wrong_key = f"{run_prefix(run)}/dso/critic"
+    bad = _tampered(
+        rec,
+        tmp_path / "critic.mcap",
+        lambda s: None,
+        [Recorded(wrong_key, "put", t, t, encode(critic))],
+    )
+    out = _lcdm("audit", str(bad), "--run-dir", str(trained))
+    assert out.returncode == 1, out.stdout[-3000:]
+    assert (
+        f"VIOLATION {wrong_key} (message 1 of its channel): a critic published by dso" in out.stdout
+    )
+
+
 def test_agent_killed_between_episodes_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     episodes = 4
