@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -63,3 +64,39 @@ def read_log(path: Path) -> list[dict[str, Any]]:
         except json.JSONDecodeError:
             continue
     return entries
+
+
+class LogTail:
+    """Reads a JSON-lines log as it grows: ``new()`` returns the entries written since the
+    last call (a line still being written is left for the next call)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._offset = 0
+
+    def new(self) -> list[dict[str, Any]]:
+        try:
+            with self.path.open("rb") as f:
+                f.seek(self._offset)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        end = data.rfind(b"\n") + 1
+        self._offset += end
+        entries = []
+        for line in data[:end].splitlines():
+            try:
+                entries.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        return entries
+
+
+def append_event(path: Path, process: str, event: str, level: str = "info", **fields: Any) -> None:
+    """Append one entry in the format of ``setup_logging`` (for a writer that is not a
+    ``logging`` user, such as the supervisor)."""
+    entry = {"time": round(time.time(), 6), "process": process, "level": level, "event": event}
+    entry.update(fields)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with Path(path).open("a", encoding="utf-8") as f:
+        f.write(json.dumps(entry, default=str) + "\n")

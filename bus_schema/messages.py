@@ -28,8 +28,9 @@ from pydantic import (
 
 from bus_schema.keys import check_agent, check_run
 
-SCHEMA_VERSION = 1
-"""Version of this contract; a message with any other ``schema`` is rejected."""
+SCHEMA_VERSION = 2
+"""Version of this contract; a message with any other ``schema`` is rejected (2: a cleared
+hour says which days the OPF did not clear, ``not_cleared``)."""
 
 MAX_DEMAND_MW = 50.0
 """Upper bound of one agent's demand in one day-hour, MW (the ieee33 agents peak near 1 MW,
@@ -222,6 +223,10 @@ class SignalCleared(_Model):
     imputed: ndarray("bool", 2, min_len=1) = Field(
         description="[E, A] True where this hour's bid of that agent was imputed"
     )
+    not_cleared: ndarray("bool", 1, min_len=1) = Field(
+        description="[E] True where the OPF did not clear that day's hour (infeasible or "
+        "failed): its prices, intensities, shed and voltage are not values; leave it out"
+    )
     shed_mw: ndarray("float64", 2, min_len=1) = Field(
         description="[E, A] load shed at each agent bus, MW"
     )
@@ -235,6 +240,7 @@ class SignalCleared(_Model):
         for name in ("ci_t_per_mwh", "demand_mw", "imputed", "shed_mw"):
             _check_shape(name, getattr(self, name), shape, "(E, A) of dlmp_usd_per_mwh")
         _check_shape("v_pu_min", self.v_pu_min, shape[:1], "(E,)")
+        _check_shape("not_cleared", self.not_cleared, shape[:1], "(E,)")
         return self
 
 

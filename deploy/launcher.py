@@ -23,11 +23,12 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from bus_schema.faults import MessageFaults
 from bus_schema.files import atomic_write_text
-from bus_schema.jsonlog import read_log
+from bus_schema.jsonlog import LogTail, read_log
 from deploy import acl
 from deploy.faults.evidence import fault_counts
 from deploy.faults.plan import FaultPlan, message_faults
-from deploy.router import start_router_process
+from deploy.faults.supervisor import FaultSchedule
+from deploy.router import router_argv, wait_until_listening, write_router_files
 from deploy.scenario import Scenario, load_scenario
 from deploy.usage import ProcessUsage, UsageMeter
 from dso_service.config import DSOConfig
@@ -150,6 +151,7 @@ def write_private_files(
                 state_dir=phase.dso_state,
                 results_file=phase.dso_results,
                 log_file=phase.logs / "dso.jsonl",
+                connection_limit_mw={a.agent_id: a.connection_limit_mw for a in scn.agents},
                 faults=faults("dso"),
             ),
         )
@@ -169,7 +171,7 @@ def write_private_files(
                 process=process,
                 zenoh_config=zenoh / f"{process}.json5",
                 agent_ids=scn.agent_ids,
-                loads=[s.model_dump(exclude={"profile"}) for s in specs],
+                loads=[s.model_dump(exclude={"profile", "connection_mw"}) for s in specs],
                 uc_mw=[
                     (profiles.agent_load[:, s.profile].reshape(-1, 24) * s.p_uc_mw).tolist()
                     for s in specs
@@ -204,6 +206,7 @@ class Supervised:
     restart_at: float | None = None
     stopping: bool = False
     exit_codes: list[int] = field(default_factory=list)
+    next_delay_s: float | None = None  # a planned kill's restart delay instead of the backoff
 
     def start(self) -> None:
         self.stderr_path.parent.mkdir(parents=True, exist_ok=True)
@@ -233,9 +236,23 @@ class Supervised:
             return code
         self.restarts += 1
         delay = min(30.0, 2.0 ** (self.restarts - 1))
+        if self.next_delay_s is not None:
+            delay, self.next_delay_s = self.next_delay_s, None
         self.restart_at = time.monotonic() + delay
         log(f"{self.name}: exited with {code}; restarting in {delay:.0f} s")
         return None
+
+    def send(self, signum: int) -> bool:
+        """Send a signal (a fault: SIGSTOP, SIGCONT); False if the process is not running."""
+        if self.proc is None or self.proc.poll() is not None:
+            return False
+        self.proc.send_signal(signum)
+        return True
+
+    def kill(self, restart_in_s: float | None = None) -> bool:
+        """SIGKILL (a fault); restarted like any crash, after ``restart_in_s`` if given."""
+        self.next_delay_s = restart_in_s
+        return self.send(signal.SIGKILL)
 
     def stop(self, timeout_s: float = 20.0) -> int | None:
         self.stopping = True
@@ -271,6 +288,13 @@ class PhaseResult(BaseModel):
     )
 
 
+def _stamped(message: str) -> None:
+    """The launcher's own lines on stderr, each with its UTC time."""
+    now = time.time()
+    stamp = time.strftime("%H:%M:%S", time.gmtime(now)) + f".{int(now % 1 * 1000):03d}"
+    print(f"{stamp} {message}", file=sys.stderr, flush=True)
+
+
 def run_phase(
     spec: RunSpec,
     phase: Phase,
@@ -278,19 +302,20 @@ def run_phase(
     n_envs: int,
     record: Path | None = None,
     progress: Callable[[], str | None] | None = None,
-    log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True),
+    log: Callable[[str], None] = _stamped,
     plan: FaultPlan | None = None,
 ) -> PhaseResult:
     """Run one phase to the end of the DSO's episodes; stop everything on return or signal.
 
-    With a fault ``plan``, the phase directory gets ``faults.json``: what was injected."""
+    The router is supervised like every other process: restarted on the same endpoint with
+    the same credentials. With a fault ``plan``, the supervisor fires its process faults on
+    the DSO's clock and the phase directory gets ``faults.json``: what was injected."""
     scn = load_scenario(spec.scenario)
     run = spec.run if phase.split == "train" else f"{spec.run}-eval"
     procs_of = speakers(scn, spec.algo)
     files = write_private_files(spec, scn, phase, episodes, n_envs, run, plan)
-    router, endpoint = start_router_process(
-        scn.agent_ids, scn.edges, phase.dir, speakers=procs_of, run=run
-    )
+    rfiles = write_router_files(phase.dir, procs_of, scn.edges, run)
+    router = Supervised("router", router_argv(rfiles.router_config), phase.logs / "router.stderr")
     zdir = phase.dir / "zenoh"
     argv: dict[str, list[str]] = {}
     if record is not None:
@@ -316,71 +341,81 @@ def run_phase(
     sup = {
         name: Supervised(name, args, phase.logs / f"{name}.stderr") for name, args in argv.items()
     }
+    everyone = {"router": router, **sup}
+    schedule = FaultSchedule(plan, phase.logs / "supervisor.jsonl") if plan else None
+    dso_log = LogTail(phase.logs / "dso.jsonl")
 
     stop_requested: list[int] = []
     previous = {
         s: signal.signal(s, lambda signum, _f: stop_requested.append(signum))
         for s in (signal.SIGINT, signal.SIGTERM)
     }
-    wrote_deployment = False
+    live_seen = False  # the DSO has said who is live: deployment.json can be written
+    deployed: dict[str, int | None] | None = None  # pids as last written to deployment.json
+    clock: tuple[int, int] | None = None  # the DSO's (episode, hour)
     last_progress = ""
     dso_code: int | None = None
     meter = UsageMeter()
     next_sample = 0.0
-    started: dict[str, int | None] = {}  # pids as in deployment.json (an ended process keeps its)
 
     def pids() -> dict[str, int | None]:
-        return {"router": router.pid, **{name: s.pid for name, s in sup.items()}}
+        return {name: s.pid for name, s in everyone.items()}
 
     try:
+        router.start()
+        assert router.proc is not None
+        wait_until_listening(router.proc, rfiles.listen, 20.0)
         for name, s in sup.items():
             s.start()
             if name == "recorder":
                 _wait_for_event(phase.logs / "recorder.jsonl", "recording", 20.0)
         while dso_code is None and not stop_requested:
-            for name, s in sup.items():
+            for name, s in everyone.items():
                 code = s.poll(log)
                 if name == "dso" and code is not None:
                     dso_code = code
             if time.monotonic() >= next_sample:
                 meter.sample(pids())
                 next_sample = time.monotonic() + USAGE_EVERY_S
-            if not wrote_deployment and _logged(phase.logs / "dso.jsonl", "agents live"):
-                started = pids()
-                meter.sample(started)
-                _write_deployment(phase, endpoint, started, scn, meter)
-                wrote_deployment = True
+            for e in dso_log.new():
+                if e.get("event") == "hour open":
+                    clock = (int(e["episode"]), int(e["t"]))
+                live_seen = live_seen or e.get("event") == "agents live"
+            if schedule is not None:
+                schedule.tick(clock, everyone)
+            now = pids()
+            if live_seen and now != deployed and None not in now.values():
+                meter.sample(now)  # written at first and after every restart: pids current
+                _write_deployment(phase, rfiles.endpoint, now, scn, meter)
+                deployed = now
             if progress is not None and (line := progress()) and line != last_progress:
                 log(line)
                 last_progress = line
-            time.sleep(0.2)
+            time.sleep(0.05 if schedule is not None and schedule.pending else 0.2)
         if stop_requested:
             log(f"stopping on signal {stop_requested[0]}")
         meter.sample(pids())  # the DSO has ended: the others, at their peak, before they stop
-        if wrote_deployment:
+        if deployed is not None:
             live = {name: pid for name, pid in pids().items() if pid is not None}
-            _write_deployment(phase, endpoint, {**started, **live}, scn, meter)
+            _write_deployment(phase, rfiles.endpoint, {**deployed, **live}, scn, meter)
     finally:
+        if schedule is not None:
+            schedule.finish()
         # the clock first, so no episode runs on without its agents; the router last
         sup["dso"].stop()
         for name, s in sup.items():
             if name != "dso":
                 s.stop()
-        router.send_signal(signal.SIGTERM)
-        try:
-            router.wait(20.0)
-        except subprocess.TimeoutExpired:
-            router.kill()
+        router.stop()
         for s, handler in previous.items():
             signal.signal(s, handler)
         if plan is not None:
             counts = fault_counts(phase.logs)
             atomic_write_text(phase.dir / "faults.json", json.dumps(counts, indent=1))
-    codes = {name: s.exit_codes for name, s in sup.items()}
     return PhaseResult(
         ok=dso_code == 0 and not stop_requested,
-        exit_codes=codes,
-        restarts={name: s.restarts for name, s in sup.items()},
+        exit_codes={name: s.exit_codes for name, s in everyone.items()},
+        restarts={name: s.restarts for name, s in everyone.items()},
         usage=meter.usage,
     )
 

@@ -196,7 +196,13 @@ def run_router(
     serve(files.router_config)
 
 
-def _wait_for_port(proc: subprocess.Popen, listen: str, timeout_s: float) -> None:
+def router_argv(config_path: Path) -> list[str]:
+    """The command line of the router process serving ``config_path``."""
+    return [sys.executable, "-m", "deploy.router", "--config", str(config_path)]
+
+
+def wait_until_listening(proc: subprocess.Popen, listen: str, timeout_s: float) -> None:
+    """Wait until ``proc`` accepts TCP connections on ``listen``; kill it if it never does."""
     host, port = listen.removeprefix("tcp/").rsplit(":", 1)
     deadline = time.monotonic() + timeout_s
     while True:
@@ -242,10 +248,8 @@ def start_router_process(
         host,
         replay_run,
     )
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "deploy.router", "--config", str(files.router_config)]
-    )
-    _wait_for_port(proc, files.listen, timeout_s)
+    proc = subprocess.Popen(router_argv(files.router_config))
+    wait_until_listening(proc, files.listen, timeout_s)
     return proc, files.endpoint
 
 

@@ -17,11 +17,25 @@ from bus_schema.timing import Timing
 from dso_service.grid import NetworkName
 from load_agent.loads import LoadParams
 
+CONNECTION_MARGIN = 1.5
+"""Default connection limit over the most a load can draw (a bid above it is cut to it)."""
+
 
 class AgentSpec(LoadParams):
     """An agent's private load parameters plus where its meter data comes from."""
 
     profile: int = Field(ge=0, lt=10, description="column of the profile set's agent_load")
+    connection_mw: float | None = Field(
+        None,
+        gt=0,
+        description="the connection limit the DSO holds for this customer, MW; default "
+        "CONNECTION_MARGIN x the most the load can draw (p_uc_mw + p_a_max_mw + p_tr_mw)",
+    )
+
+    @property
+    def connection_limit_mw(self) -> float:
+        peak = self.p_uc_mw + self.p_a_max_mw + self.p_tr_mw  # the meter data peak at 1.0 p.u.
+        return self.connection_mw if self.connection_mw is not None else CONNECTION_MARGIN * peak
 
 
 class Scenario(BaseModel):

@@ -33,6 +33,11 @@ class DSOConfig(BaseModel):
         gt=0.0, le=1.0, default=0.95, description="power factor of agent demand (Q = P tan phi)"
     )
     timing: Timing = Timing()
+    connection_limit_mw: dict[str, float] = Field(
+        default_factory=dict,
+        description="each agent's connection limit, MW: a bid above it is cut to it "
+        "(MAX_DEMAND_MW for an agent not listed)",
+    )
     state_dir: Path = Field(description="checkpoints of the DSO's own state")
     results_file: Path = Field(description="JSON-lines file of network results per hour")
     log_file: Path | None = None

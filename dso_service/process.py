@@ -22,6 +22,7 @@ from pydantic import BaseModel
 
 from bus_schema import (
     ANY_AGENT,
+    MAX_DEMAND_MW,
     Bid,
     EpisodeStart,
     Forecast,
@@ -48,6 +49,9 @@ from dso_service.grid import load_grid
 from dso_service.market import BidBook, clear_hour, hour_inputs
 from dso_service.opf import OPF
 from dso_service.profiles import load_profiles
+
+MAX_VOID_EPISODES = 3
+"""The DSO gives up (exit 1) after this many episodes in a row in which no agent took part."""
 
 
 class DSOState(BaseModel):
@@ -100,6 +104,13 @@ class DSOService:
         if self.state.bid_book is not None:
             self.book.load_state(self.state.bid_book)
         self.live: set[str] = set()
+        # agents that already cost a full wait (a bid deadline or a rejoin wait) during their
+        # current absence: not waited for again until they are back
+        self.waited: set[str] = set()
+        self.late: set[str] = set()  # missed a bid deadline this episode and has not bid since
+        self.limit_mw = np.array(
+            [cfg.connection_limit_mw.get(a, MAX_DEMAND_MW) for a in cfg.agent_ids]
+        )
         self.announced = False
 
     # --- bus plumbing -------------------------------------------------------------------
@@ -109,20 +120,24 @@ class DSOService:
             agent_id = alive_agent_of(item.key)
             if agent_id in self.cfg.agent_ids:
                 (self.live.add if item.alive else self.live.discard)(agent_id)
+                if item.alive:
+                    self.waited.discard(agent_id)
                 log_event(self.logger, "agent liveliness", agent=agent_id, alive=item.alive)
             return None
         return item
 
     def _wait_for_agents(self, inbox: Inbox, timeout_s: float) -> None:
         """Wait until every agent is live (its token is up), at most ``timeout_s``; say who is
-        live the first time and whenever someone was missing."""
+        live the first time and whenever someone was missing. An agent that already cost a
+        full wait in its current absence is not waited for again."""
         if self.announced and set(self.cfg.agent_ids) <= self.live:
             return
         self.announced = True
         deadline = time.monotonic() + timeout_s
-        while set(self.cfg.agent_ids) - self.live and time.monotonic() < deadline:
+        while set(self.cfg.agent_ids) - self.live - self.waited and time.monotonic() < deadline:
             self._handle(inbox.next(min(0.5, max(0.0, deadline - time.monotonic()))))
         missing = sorted(set(self.cfg.agent_ids) - self.live)
+        self.waited |= set(missing)
         log_event(
             self.logger,
             "agents live",
@@ -132,31 +147,67 @@ class DSOService:
         )
 
     def _collect_bids(self, inbox: Inbox, episode: int, t: int) -> None:
-        """Take bids for (episode, t) until every live agent has bid or the deadline passes."""
+        """Take bids for (episode, t) until every live agent has bid or the deadline passes.
+
+        An agent that lets the deadline pass is not waited for again this episode (its bids
+        are still taken while others are awaited): a stopped agent costs one deadline, not one
+        per hour. A bid above the agent's connection limit is cut to it (the excess logged).
+        """
         self.book.open_hour()
         deadline = time.monotonic() + self.cfg.timing.bid_deadline_s
-        while any(not self.book.has(a) for a in self.live):
+        while any(not self.book.has(a) for a in self.live - self.late):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
+                missed = sorted(a for a in self.live - self.late if not self.book.has(a))
+                self.late |= set(missed)
+                self.waited |= set(missed)
+                log_event(
+                    self.logger,
+                    "bid deadline passed",
+                    logging.WARNING,
+                    episode=episode,
+                    t=t,
+                    missing=missed,
+                )
                 break
             item = self._handle(inbox.next(remaining))
             if item is None or not isinstance(item.message, Bid):
                 continue
-            bid = item.message
-            agent_id = agent_of(item.key)
-            if bid.episode != episode or bid.t != t:
-                log_event(
-                    self.logger,
-                    "stale bid ignored",
-                    agent=agent_id,
-                    bid_episode=bid.episode,
-                    bid_t=bid.t,
-                    episode=episode,
-                    t=t,
-                )
-                continue
-            if agent_id is not None:
-                self.book.offer(agent_id, bid.demand_mw)
+            self._take_bid(item.message, agent_of(item.key), episode, t)
+
+    def _take_bid(self, bid: Bid, agent_id: str | None, episode: int, t: int) -> None:
+        if agent_id is None or agent_id not in self.cfg.agent_ids:
+            return
+        if (bid.episode, bid.t) != (episode, t):
+            why = "late: its hour has closed" if (bid.episode, bid.t) < (episode, t) else "early"
+            log_event(
+                self.logger,
+                f"bid ignored ({why})",
+                agent=agent_id,
+                bid_episode=bid.episode,
+                bid_t=bid.t,
+                episode=episode,
+                t=t,
+            )
+            return
+        limit = float(self.limit_mw[self.cfg.agent_ids.index(agent_id)])
+        demand = bid.demand_mw
+        if demand.max() > limit:
+            log_event(
+                self.logger,
+                "bid over the connection limit: excess rejected",
+                logging.WARNING,
+                agent=agent_id,
+                episode=episode,
+                t=t,
+                bid_mw=float(demand.max()),
+                limit_mw=limit,
+            )
+            demand = np.minimum(demand, limit)
+        if not self.book.offer(agent_id, demand):
+            log_event(self.logger, "bid ignored (duplicate)", agent=agent_id, episode=episode, t=t)
+            return
+        self.late.discard(agent_id)
 
     def _wait_ready(self, inbox: Inbox, episode: int) -> set[str]:
         """Ready from every agent live when the episode's last signal went out.
@@ -216,10 +267,27 @@ class DSOService:
                 for pub in (pub_episode, pub_signal):
                     wait_for_subscriber(pub, cfg.timing.start_deadline_s)
                 with cfg.results_file.open("a", encoding="utf-8") as results:
+                    void = 0
                     while self.state.episode < cfg.episodes:
                         # a crashed agent being restarted joins at the next episode start
                         self._wait_for_agents(inbox, cfg.timing.rejoin_deadline_s)
-                        self._run_episode(inbox, pub_episode, pub_signal, results)
+                        if not self._run_episode(inbox, pub_episode, pub_signal, results):
+                            # the same days and seed again, as if it had not happened
+                            self.rng.bit_generator.state = self.state.rng
+                            if self.state.bid_book is not None:
+                                self.book.load_state(self.state.bid_book)
+                            void += 1
+                            if void >= MAX_VOID_EPISODES:
+                                log_event(
+                                    self.logger,
+                                    "no agent took part in the last episodes: giving up",
+                                    logging.ERROR,
+                                    episode=self.state.episode,
+                                    void_episodes=void,
+                                )
+                                return 1
+                            continue
+                        void = 0
                         self.state.episode += 1
                         self.state.rng = self.rng.bit_generator.state
                         self.state.bid_book = self.book.state()
@@ -241,7 +309,8 @@ class DSOService:
         pub_episode: zenoh.Publisher,
         pub_signal: zenoh.Publisher,
         results: TextIO,
-    ) -> None:
+    ) -> bool:
+        """One episode; False (void: to be run again) when no agent bid in every hour."""
         cfg = self.cfg
         episode = self.state.episode
         days = episode_days(cfg, episode, self.rng)
@@ -261,6 +330,8 @@ class DSOService:
         )
         cleared: SignalCleared | None = None
         n_imputed = 0
+        self.late = set()
+        took_part = np.ones(len(cfg.agent_ids), dtype=bool)
         opf_s = 0.0
         for t in range(cfg.horizon + 1):
             inputs = hour_inputs(self.grid, self.profiles, days, t) if t < cfg.horizon else None
@@ -286,9 +357,11 @@ class DSOService:
             pub_signal.put(encode(signal))
             if inputs is None:
                 break
+            log_event(self.logger, "hour open", episode=episode, t=t)
             self._collect_bids(inbox, episode, t)
             demand, imputed = self.book.close_hour(t)
             n_imputed += int(imputed[0].sum())
+            took_part &= ~imputed[0]
             tic = time.perf_counter()
             hour = clear_hour(
                 self.opf, self.grid, inputs, self.agent_bus, demand, cfg.agent_power_factor
@@ -299,6 +372,7 @@ class DSOService:
                 ci_t_per_mwh=hour.ci_t_per_mwh,
                 demand_mw=demand,
                 imputed=imputed,
+                not_cleared=np.array([r.status != "optimal" for r in hour.results]),
                 shed_mw=hour.shed_mw,
                 v_pu_min=hour.v_pu_min,
             )
@@ -332,9 +406,11 @@ class DSOService:
                 )
         results.flush()
         ready = self._wait_ready(inbox, episode)
+        counted = bool(took_part.any())
         log_event(
             self.logger,
-            "episode done",
+            "episode done" if counted else "episode void: no agent took part in every hour",
+            logging.INFO if counted else logging.WARNING,
             episode=episode,
             split=cfg.split,
             days=days.tolist(),
@@ -343,3 +419,4 @@ class DSOService:
             opf_s=round(opf_s, 3),
             wall_s=round(time.monotonic() - started, 3),
         )
+        return counted

@@ -184,7 +184,8 @@ class Learner:
             [cfg.seed, zlib.crc32(ids.encode())]
         ).generate_state(2)
         gen = torch.Generator().manual_seed(int(torch_seed))
-        self.rng = np.random.default_rng(int(np_seed))
+        self._sampling_seed = int(np_seed)
+        self.rng = np.random.default_rng(self._sampling_seed)
         self.actor = HybridPolicy(d_obs, self.n_loads, cfg.hidden, gen)
         critic_in = d_obs if self.centralised else self.d_pub
         self.value = ValueNet(critic_in, cfg.hidden, cfg.value_norm_beta, gen)
@@ -213,8 +214,14 @@ class Learner:
 
     # ----------------------------------------------------------------- episode protocol
 
-    def begin_episode(self, uc_mw: np.ndarray, train: bool) -> None:
-        """Start an episode of E days with own meter data ``uc_mw`` [E, T, n_loads] (MW)."""
+    def begin_episode(self, uc_mw: np.ndarray, train: bool, seed: int | None = None) -> None:
+        """Start an episode of E days with own meter data ``uc_mw`` [E, T, n_loads] (MW).
+
+        ``seed`` (the episode's ``EpisodeStart.seed``) re-seeds the sampling from this
+        learner's seed and it, so an episode run again after a fault draws what it drew the
+        first time and changes nothing that follows; None continues the learner's generator."""
+        if seed is not None:
+            self.rng = np.random.default_rng([self._sampling_seed, seed])
         uc = np.asarray(uc_mw, dtype=float)
         if uc.ndim != 3 or uc.shape[1:] != (self.horizon, self.n_loads):
             raise ValueError(f"uc_mw must be [E, {self.horizon}, {self.n_loads}], got {uc.shape}")

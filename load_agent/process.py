@@ -159,6 +159,8 @@ class AgentProcess:
         self.costs: list[np.ndarray] = []
         self.imputed_hours = 0
         self.dso_gone_since: float | None = None
+        self.dso_epoch = 0  # times the DSO's token went away: a re-run episode follows
+        self.started: tuple[int, int] | None = None  # (episode, dso_epoch) last begun
         self.pending: dict[tuple[int, int], Signal] = {}
         self.outgoing_critic: OutgoingCritic | None = None
         # neighbours whose token is up: consensus waits for these only (a dead one is skipped)
@@ -167,8 +169,11 @@ class AgentProcess:
     # --- episode steps ------------------------------------------------------------------
     def _begin(self, start: EpisodeStart) -> None:
         uc = self.uc_mw[:, start.days, : start.horizon]  # [n_loads, E, T]
-        self.learner.begin_episode(np.transpose(uc, (1, 2, 0)), train=start.split == "train")
+        self.learner.begin_episode(
+            np.transpose(uc, (1, 2, 0)), train=start.split == "train", seed=start.seed
+        )
         self.episode, self.next_t = start, 0
+        self.started = (start.episode, self.dso_epoch)
         self.outgoing_critic = None  # a new episode: the last one's critic is of no use now
         self.rewards, self.costs, self.imputed_hours = [], [], 0
         log_event(
@@ -182,7 +187,8 @@ class AgentProcess:
     def _settle(self, signal: Signal) -> None:
         cleared = signal.cleared
         assert cleared is not None
-        valid = ~cleared.imputed[:, self.cols]
+        # an imputed bid, or a day the OPF did not clear, stays out of learning
+        valid = ~cleared.imputed[:, self.cols] & ~cleared.not_cleared[:, None]
         reward, cost = self.learner.settle(
             cleared.dlmp_usd_per_mwh[:, self.cols],
             cleared.ci_t_per_mwh[:, self.cols],
@@ -407,20 +413,61 @@ class AgentProcess:
             item = inbox.next(CRITIC_REPEAT_S / 2)
             if isinstance(item, Liveliness):
                 if item.key == dso_key:
-                    self.dso_gone_since = None if item.alive else time.monotonic()
+                    self._dso_liveliness(item.alive)
                 continue
             if item is None:
                 gone = self.dso_gone_since
                 if gone is not None and time.monotonic() - gone > self.cfg.timing.dso_grace_s:
-                    log_event(self.logger, "dso gone, exiting", episodes_done=self.episodes_done)
-                    return 0
+                    log_event(
+                        self.logger,
+                        "dso gone too long, exiting",
+                        logging.ERROR,
+                        episodes_done=self.episodes_done,
+                        gone_s=round(time.monotonic() - gone, 1),
+                    )
+                    return 1  # not a clean end: the supervisor restarts this process
                 continue
             msg = item.message
             if isinstance(msg, EpisodeStart):
+                if self._seen(msg):
+                    log_event(
+                        self.logger, "episode start ignored (already begun)", episode=msg.episode
+                    )
+                    continue
                 self._begin(msg)
             elif isinstance(msg, Signal):
                 self.pending[(msg.episode, msg.t)] = msg
             self._drain(pubs, critics)
+
+    def _dso_liveliness(self, alive: bool) -> None:
+        """The DSO's token: when it goes, the episode in progress is abandoned (the DSO runs
+        it again, from its start, when it is back), so no half episode is learnt from."""
+        if alive:
+            if self.dso_gone_since is not None:
+                gone_s = round(time.monotonic() - self.dso_gone_since, 3)
+                log_event(self.logger, "dso back", gone_s=gone_s)
+            self.dso_gone_since = None
+            return
+        self.dso_gone_since = time.monotonic()
+        self.dso_epoch += 1
+        log_event(self.logger, "dso gone", logging.WARNING, episodes_done=self.episodes_done)
+        if self.episode is not None:
+            log_event(
+                self.logger,
+                "episode abandoned: the DSO went away",
+                logging.WARNING,
+                episode=self.episode.episode,
+                t=self.next_t,
+            )
+            self.episode = None
+
+    def _seen(self, start: EpisodeStart) -> bool:
+        """An EpisodeStart already begun (a duplicate) or older than that; the same episode
+        after the DSO went away and came back is a re-run, not a duplicate."""
+        if self.started is None:
+            return False
+        episode, epoch = self.started
+        return start.episode < episode or (start.episode == episode and self.dso_epoch == epoch)
 
     def _drain(self, pubs: dict[str, dict], critics: Inbox) -> None:
         """Step through buffered signals in hour order.
@@ -448,6 +495,13 @@ class AgentProcess:
                     expected_t=self.next_t,
                 )
                 self.episode = None
+            elif self.started is None or episode > self.started[0]:
+                log_event(
+                    self.logger,
+                    "episode skipped: its start was not seen",
+                    logging.WARNING,
+                    episode=episode,
+                )
             self._say_ready(episode, pubs)
             self.pending = {k: v for k, v in self.pending.items() if k[0] > episode}
         if current is not None:

@@ -56,6 +56,7 @@ def signals(draw: st.DrawFn) -> Signal:
             "ci_t_per_mwh": draw(finite("float64", (n_envs, A), 0.0, 2.0)),
             "demand_mw": draw(finite("float64", (n_envs, A), 0.0, MAX_DEMAND_MW)),
             "imputed": draw(hnp.arrays("bool", (n_envs, A))),
+            "not_cleared": draw(hnp.arrays("bool", (n_envs,))),
             "shed_mw": draw(finite("float64", (n_envs, A), 0.0, 10.0)),
             "v_pu_min": draw(finite("float64", (n_envs,), 0.8, 1.1)),
         }
@@ -171,6 +172,7 @@ def good_signal(n_envs: int = 2, A: int = 3, R: int = 2, t: int = 4) -> Signal:
             "ci_t_per_mwh": rng.uniform(0, 1, (n_envs, A)),
             "demand_mw": rng.uniform(0, 1, (n_envs, A)),
             "imputed": np.zeros((n_envs, A), bool),
+            "not_cleared": np.zeros(n_envs, bool),
             "shed_mw": np.zeros((n_envs, A)),
             "v_pu_min": np.full(n_envs, 0.95),
         },

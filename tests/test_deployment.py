@@ -68,7 +68,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_every_process_exits_zero(trained: Path) -> None:
     result = json.loads((trained / "train_result.json").read_text())
-    assert set(result["exit_codes"]) == {"dso", "recorder", *AGENTS}
+    assert set(result["exit_codes"]) == {"router", "dso", "recorder", *AGENTS}
     for name, codes in result["exit_codes"].items():
         assert codes == [0], f"{name} exited with {codes}"
     assert all(n == 0 for n in result["restarts"].values())
@@ -138,7 +138,7 @@ def test_dso_and_agents_get_only_their_own_private_files(trained: Path) -> None:
     text = json.dumps(dso)
     for field in (*load_fields, "uc_mw", "learner"):
         assert f'"{field}"' not in text, f"the DSO's file holds agent field {field}"
-    shared = {"run", "zenoh_config", "agent_ids", "log_file", "seed"}
+    shared = {"run", "zenoh_config", "agent_ids", "log_file", "seed", "faults", "timing"}
     dso_only = set(DSOConfig.model_fields) - shared
     dso_only |= {"gen", "res", "voll", "p_grid_max_mw", "line_max_i_ka"}  # grid asset names
     for process, agent_id in zip(AGENTS, SCENARIO.agent_ids, strict=True):
@@ -397,7 +397,7 @@ def test_a_centralised_learner_runs_as_one_process_holding_every_load(tmp_path: 
     up = _lcdm("up", "--algo", "cpo", "--episodes", "1", "--envs", "1", "--run-dir", str(run_dir))
     assert up.returncode == 0, up.stderr[-4000:]
     result = json.loads((run_dir / "train_result.json").read_text())
-    assert set(result["exit_codes"]) == {"dso", "agent-central"}
+    assert set(result["exit_codes"]) == {"router", "dso", "agent-central"}
     with (run_dir / "metrics" / "agent-central.csv").open() as f:
         assert sorted(r["agent"] for r in csv.DictReader(f)) == sorted(SCENARIO.agent_ids)
     private = AgentConfig.model_validate_json(

@@ -1,0 +1,111 @@
+"""The supervisor's side of a fault plan: process and link faults, fired on the DSO's clock.
+
+``kill`` is SIGKILL (the supervisor then restarts the process as after any crash); ``stop`` is
+SIGSTOP, then SIGCONT after ``duration_s``; ``restart-router`` kills the router and starts it
+again on the same endpoint, with the same credentials, after ``duration_s``; ``partition``
+takes the target's network link down for ``duration_s`` with ``--hosts netns`` (without it,
+the processes cut the traffic themselves, see ``deploy.faults.plan.message_faults``). A fault
+fires once, when the DSO opens hour ``at_hour`` of episode ``at_episode`` or anything later.
+Every fault is a ``fault injected`` line in ``logs/supervisor.jsonl`` (kind, target, episode,
+hour), and its end a ``fault ended`` line.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Protocol
+
+from bus_schema.jsonlog import append_event
+from deploy.faults.evidence import INJECTED
+from deploy.faults.plan import ROUTER, FaultPlan, ProcessFault
+
+SUPERVISOR = "supervisor"
+
+
+class Target(Protocol):
+    """What the supervisor can do to a supervised process."""
+
+    def send(self, signum: int) -> bool: ...
+
+    def kill(self, restart_in_s: float | None = None) -> bool: ...
+
+
+class Links(Protocol):
+    """Network links of the processes (``deploy.netns.Hosts``)."""
+
+    def link(self, name: str, up: bool) -> None: ...
+
+
+class FaultSchedule:
+    """The plan's process and link faults still to fire, and the undo steps still due."""
+
+    def __init__(self, plan: FaultPlan, log_file: Path, links: Links | None = None) -> None:
+        self.pending = plan.process_faults
+        self.log_file = log_file
+        self.links = links
+        self._undo: list[tuple[float, str, str, Callable[[], object]]] = []
+
+    def _log(self, event: str, **fields: object) -> None:
+        append_event(self.log_file, SUPERVISOR, event, "warning", **fields)
+
+    def tick(self, clock: tuple[int, int] | None, procs: Mapping[str, Target]) -> None:
+        """Fire every fault due at the DSO's (episode, hour) ``clock``; undo what is over."""
+        now = time.monotonic()
+        while clock is not None and self.pending:
+            index, fault = self.pending[0]
+            if clock < (fault.at_episode, fault.at_hour):
+                break
+            self.pending.pop(0)
+            for target in fault.targets:
+                self._fire(index, fault, target, procs, clock, now)
+        for due, kind, target, undo in [u for u in self._undo if u[0] <= now]:
+            self._undo.remove((due, kind, target, undo))
+            undo()
+            self._log("fault ended", kind=kind, target=target)
+
+    def finish(self) -> None:
+        """Undo at once what is still in force (continue stopped processes, links up)."""
+        for _, kind, target, undo in self._undo:
+            undo()
+            self._log("fault ended", kind=kind, target=target, early=True)
+        self._undo.clear()
+
+    def _fire(
+        self,
+        index: int,
+        fault: ProcessFault,
+        target: str,
+        procs: Mapping[str, Target],
+        clock: tuple[int, int],
+        now: float,
+    ) -> None:
+        proc = procs[target]
+        done = True
+        if fault.kind == "kill":
+            done = proc.kill()
+        elif fault.kind == "restart-router":
+            done = procs[ROUTER].kill(restart_in_s=fault.duration_s)
+        elif fault.kind == "stop":
+            done = proc.send(signal.SIGSTOP)
+            self._later(now + fault.duration_s, fault, target, lambda: proc.send(signal.SIGCONT))
+        elif fault.kind == "partition" and self.links is not None:
+            links = self.links
+            links.link(target, up=False)
+            self._later(now + fault.duration_s, fault, target, lambda: links.link(target, up=True))
+        self._log(
+            INJECTED if done else "fault missed: process not running",
+            kind=fault.kind,
+            target=target,
+            episode=clock[0],
+            hour=clock[1],
+            plan_entry=index,
+            duration_s=fault.duration_s,
+        )
+
+    def _later(
+        self, due: float, fault: ProcessFault, target: str, undo: Callable[[], object]
+    ) -> None:
+        self._undo.append((due, fault.kind, target, undo))
