@@ -83,13 +83,51 @@ Item = tuple[str, str, bytes]
 """(kind, key, payload) as an inbox queues it; kind is always "msg" here."""
 
 
+class Hold:
+    """One inbox's payloads held back by delay and reorder faults (each inbox has its own,
+    so a held payload comes back out of the inbox it went into)."""
+
+    def __init__(self) -> None:
+        self.held: list[tuple[float, int, Item]] = []  # (release time, order, item) heap
+        self.reordered: deque[Item] = deque()
+        self._order = 0
+
+    def put(self, until: float, item: Item) -> None:
+        self._order += 1
+        heapq.heappush(self.held, (until, self._order, item))
+
+    def overtaken(self) -> list[Item]:
+        """The reordered payloads, now that another one has passed them."""
+        out = list(self.reordered)
+        ids = {id(x) for x in out}
+        self.held = [h for h in self.held if id(h[2]) not in ids]
+        heapq.heapify(self.held)
+        self.reordered.clear()
+        return out
+
+    def next_due(self) -> float:
+        """Monotonic time the next held payload is due (inf when none is held)."""
+        return self.held[0][0] if self.held else math.inf
+
+    def release(self) -> list[Item]:
+        """Held payloads whose time has come, in due order."""
+        now = time.monotonic()
+        out = []
+        while self.held and self.held[0][0] <= now:
+            item = heapq.heappop(self.held)[2]
+            if any(x is item for x in self.reordered):
+                self.reordered = deque(x for x in self.reordered if x is not item)
+            out.append(item)
+        return out
+
+
 class Injector:
     """Applies one process's rules to the payloads its inboxes receive (main thread only).
 
-    ``admit`` takes a payload as it leaves the subscriber queue and returns what is delivered
-    now (nothing, it, or it twice, possibly damaged); held payloads (delayed, reordered) come
-    back from ``release`` when due. ``observe`` tells it the episode and hour of each decoded
-    message, which place the episode windows and the evidence.
+    ``admit`` takes a payload as it leaves an inbox's subscriber queue and returns what is
+    delivered now (nothing, it, or it twice, possibly damaged); held payloads (delayed,
+    reordered) go to that inbox's :class:`Hold`. ``observe`` tells it the episode and hour
+    of each decoded message, which place the episode windows and the evidence.
     """
 
     def __init__(self, faults: MessageFaults, logger: logging.Logger) -> None:
@@ -101,9 +139,6 @@ class Injector:
         self._exprs = [[zenoh.KeyExpr(k) for k in r.keys] for r in self.rules]
         self._matches: dict[str, list[int]] = {}
         self._cut_started: dict[int, float] = {}
-        self._held: list[tuple[float, int, Item]] = []  # (release time, order, item) heap
-        self._reordered: deque[Item] = deque()
-        self._order = 0
 
     def observe(self, episode: int | None, hour: int | None) -> None:
         if episode is not None and episode >= self.episode:
@@ -142,14 +177,10 @@ class Injector:
             self.logger, event, logging.WARNING, episode=self.episode, hour=self.hour, **fields
         )
 
-    def _hold(self, until: float, item: Item) -> None:
-        self._order += 1
-        heapq.heappush(self._held, (until, self._order, item))
-
-    def admit(self, item: Item) -> list[Item]:
+    def admit(self, item: Item, hold: Hold) -> list[Item]:
         """What is delivered now of a payload just received (and any reordered before it)."""
         now = time.monotonic()
-        _, key, payload = item
+        key = item[1]
         out = [item]
         for i in self._rules_for(key):
             if not self._active(i, now):
@@ -162,42 +193,22 @@ class Injector:
             if rule.kind == "duplicate":
                 out = [item, item]
             elif rule.kind == "corrupt":
-                out = [(item[0], key, self._corrupt(payload))]
+                out = [(kind, key, self._corrupt(body)) for kind, _, body in out]
             elif rule.kind == "delay":
                 jitter = rule.jitter_ms * (2.0 * self.rng.random() - 1.0)
-                self._hold(now + max(0.0, rule.delay_ms + jitter) / 1000.0, item)
+                hold.put(now + max(0.0, rule.delay_ms + jitter) / 1000.0, item)
                 out = []
                 break
             elif rule.kind == "reorder":
-                self._hold(now + REORDER_HOLD_S, item)
-                self._reordered.append(item)
+                hold.put(now + REORDER_HOLD_S, item)
+                hold.reordered.append(item)
                 out = []
                 break
-        if out and self._reordered:
-            # a held-back payload arrives after the one that overtook it
-            out.extend(self._reordered)
-            held = {id(x) for x in self._reordered}
-            self._held = [h for h in self._held if id(h[2]) not in held]
-            heapq.heapify(self._held)
-            self._reordered.clear()
+        if out and hold.reordered:
+            out.extend(hold.overtaken())  # held back: arrives after the one that overtook it
         return out
 
     def _corrupt(self, payload: bytes) -> bytes:
         if payload and self.rng.random() < 0.5:
             return payload[: int(self.rng.integers(0, len(payload)))]
         return payload + self.rng.bytes(int(self.rng.integers(1, 9)))
-
-    def next_due(self) -> float:
-        """Monotonic time the next held payload is due (inf when none is held)."""
-        return self._held[0][0] if self._held else math.inf
-
-    def release(self) -> list[Item]:
-        """Held payloads whose time has come, in due order."""
-        now = time.monotonic()
-        out = []
-        while self._held and self._held[0][0] <= now:
-            item = heapq.heappop(self._held)[2]
-            if any(x is item for x in self._reordered):
-                self._reordered = deque(x for x in self._reordered if x is not item)
-            out.append(item)
-        return out

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import zenoh
 
 from bus_schema.codec import SchemaError, decode
-from bus_schema.faults import Injector
+from bus_schema.faults import Hold, Injector
 from bus_schema.jsonlog import log_event
 from bus_schema.messages import Message
 
@@ -55,6 +55,7 @@ class Inbox:
         self.rejected: Counter[str] = Counter()
         self._queue: queue.Queue[tuple[str, str, bytes | bool]] = queue.Queue()
         self._delivered: deque[tuple[str, str, bytes]] = deque()  # faults: admitted, not read
+        self._hold = Hold()  # faults: what they hold back in this inbox
         self._handles: list[zenoh.Subscriber] = []
 
     def subscribe(self, key: str) -> None:
@@ -116,19 +117,19 @@ class Inbox:
         if self.faults is None:
             return self._get(deadline)
         while True:
-            self._delivered.extend(self.faults.release())
+            self._delivered.extend(self._hold.release())
             if self._delivered:
                 return self._delivered.popleft()
-            item = self._get(min(deadline, self.faults.next_due()))
+            item = self._get(min(deadline, self._hold.next_due()))
             if item is None:
                 if time.monotonic() >= deadline:
-                    self._delivered.extend(self.faults.release())
+                    self._delivered.extend(self._hold.release())
                     return self._delivered.popleft() if self._delivered else None
                 continue
             if item[0] != "msg":
                 return item
             assert isinstance(item[2], bytes)
-            self._delivered.extend(self.faults.admit((item[0], item[1], item[2])))
+            self._delivered.extend(self.faults.admit((item[0], item[1], item[2]), self._hold))
 
     def close(self) -> None:
         for handle in self._handles:

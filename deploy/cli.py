@@ -138,6 +138,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from deploy.faults.evidence import fault_report
     from deploy.metrics import episode_totals, eval_table
 
     run_dir = Path(args.run_dir)
@@ -151,6 +152,8 @@ def cmd_report(args: argparse.Namespace) -> int:
             f"{t['episode']:7d} {t['return']:13.2f} {t['emission_t']:15.3f} "
             f"{100 * t['violation']:9.1f}%"
         )
+    for line in fault_report(run_dir):
+        print(line)
     if (run_dir / "eval.json").exists():
         print(eval_table(json.loads((run_dir / "eval.json").read_text())))
     return 0

@@ -107,7 +107,7 @@ class DSOService:
         # agents that already cost a full wait (a bid deadline or a rejoin wait) during their
         # current absence: not waited for again until they are back
         self.waited: set[str] = set()
-        self.late: set[str] = set()  # missed a bid deadline this episode and has not bid since
+        self.late: set[str] = set()  # let a bid deadline pass and has not bid in time since
         self.limit_mw = np.array(
             [cfg.connection_limit_mw.get(a, MAX_DEMAND_MW) for a in cfg.agent_ids]
         )
@@ -120,8 +120,9 @@ class DSOService:
             agent_id = alive_agent_of(item.key)
             if agent_id in self.cfg.agent_ids:
                 (self.live.add if item.alive else self.live.discard)(agent_id)
-                if item.alive:
+                if item.alive:  # back: waited for again
                     self.waited.discard(agent_id)
+                    self.late.discard(agent_id)
                 log_event(self.logger, "agent liveliness", agent=agent_id, alive=item.alive)
             return None
         return item
@@ -149,9 +150,10 @@ class DSOService:
     def _collect_bids(self, inbox: Inbox, episode: int, t: int) -> None:
         """Take bids for (episode, t) until every live agent has bid or the deadline passes.
 
-        An agent that lets the deadline pass is not waited for again this episode (its bids
-        are still taken while others are awaited): a stopped agent costs one deadline, not one
-        per hour. A bid above the agent's connection limit is cut to it (the excess logged).
+        An agent that lets the deadline pass is not waited for again (for bids or Ready) until
+        it bids in time or rejoins (its bids are still taken while others are awaited): a
+        stopped agent costs one deadline, not one per hour. A bid above the agent's connection
+        limit is cut to it (the excess logged).
         """
         self.book.open_hour()
         deadline = time.monotonic() + self.cfg.timing.bid_deadline_s
@@ -210,12 +212,12 @@ class DSOService:
         self.late.discard(agent_id)
 
     def _wait_ready(self, inbox: Inbox, episode: int) -> set[str]:
-        """Ready from every agent live when the episode's last signal went out.
+        """Ready from every agent live when the episode's last signal went out and not late.
 
         An agent that (re)joins after that never saw the episode end and is not waited for;
         one whose token disappears is dropped at once.
         """
-        expected = set(self.live)
+        expected = self.live - self.late
         ready: set[str] = set()
         deadline = time.monotonic() + self.cfg.timing.ready_deadline_s
         while (expected & self.live) - ready:
@@ -330,7 +332,6 @@ class DSOService:
         )
         cleared: SignalCleared | None = None
         n_imputed = 0
-        self.late = set()
         took_part = np.ones(len(cfg.agent_ids), dtype=bool)
         opf_s = 0.0
         for t in range(cfg.horizon + 1):

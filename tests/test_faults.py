@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from bus_schema import Bid, SchemaError, decode, encode, keys
-from bus_schema.faults import Injector, MessageFaults, MessageRule
+from bus_schema.faults import Hold, Injector, MessageFaults, MessageRule
 from bus_schema.inbox import Inbox, Received
 from bus_schema.jsonlog import read_log, setup_logging
 from bus_schema.session import Bus
@@ -127,8 +127,9 @@ def _injector(tmp_path: Path, *rules: MessageRule, seed: int = 1) -> Injector:
 def test_corrupted_payloads_never_decode(tmp_path: Path) -> None:
     key = keys.bid_key(RUN, "12")
     inj = _injector(tmp_path, MessageRule(kind="corrupt", keys=[key], probability=1.0))
+    hold = Hold()
     for t in range(200):
-        [(_, _, damaged)] = inj.admit(("msg", key, _bid(t % 24)))
+        [(_, _, damaged)] = inj.admit(("msg", key, _bid(t % 24)), hold)
         with pytest.raises(SchemaError) as err:
             decode(key, damaged)
         assert err.value.field == "payload" and err.value.reason
@@ -142,17 +143,18 @@ def test_duplicate_reorder_and_delay(tmp_path: Path) -> None:
         MessageRule(kind="reorder", keys=[k17]),
         MessageRule(kind="delay", keys=[k19], delay_ms=200.0),
     )
+    hold = Hold()
     a, b, c = (("msg", k, _bid(0)) for k in (k12, k17, k19))
-    assert inj.admit(a) == [a, a]
-    assert inj.admit(b) == []  # held back ...
-    assert inj.admit(a) == [a, a, b]  # ... and delivered after the next payload
+    assert inj.admit(a, hold) == [a, a]
+    assert inj.admit(b, hold) == []  # held back ...
+    assert inj.admit(a, hold) == [a, a, b]  # ... and delivered after the next payload
     sent = time.monotonic()
-    assert inj.admit(c) == []
-    while not (out := inj.release()):
+    assert inj.admit(c, hold) == []
+    while not (out := hold.release()):
         time.sleep(0.01)
     assert out == [c] and time.monotonic() - sent >= 0.2
     # a reordered payload with nothing after it still arrives, late
-    assert inj.admit(b) == [] and inj.next_due() <= time.monotonic() + 1.0
+    assert inj.admit(b, hold) == [] and hold.next_due() <= time.monotonic() + 1.0
     events = [e for e in read_log(tmp_path / "test.jsonl") if e["event"] == "fault injected"]
     assert [e["kind"] for e in events] == ["duplicate", "reorder", "duplicate", "delay", "reorder"]
     counts = fault_counts(tmp_path)["by_target"]
@@ -169,16 +171,17 @@ def test_episode_window_and_cut(tmp_path: Path) -> None:
             kind="cut", keys=[keys.everything(RUN)], at_episode=5, at_hour=3, duration_s=0.3
         ),
     )
+    hold = Hold()
     delivered = []
     for episode in range(7):
         inj.observe(episode, 0)
         if episode == 5:
-            assert inj.admit(item) == [item]  # hour 0 of episode 5: the cut starts at hour 3
+            assert inj.admit(item, hold) == [item]  # hour 0 of episode 5: the cut is at hour 3
             inj.observe(5, 3)
-        delivered.append(bool(inj.admit(item)))
+        delivered.append(bool(inj.admit(item, hold)))
         if episode == 5:
             time.sleep(0.35)
-            assert inj.admit(item) == [item]  # the cut is over
+            assert inj.admit(item, hold) == [item]  # the cut is over
     assert delivered == [True, True, False, False, True, False, True]
 
 
