@@ -317,11 +317,9 @@ def cmd_audit(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from typing import get_args
+    from load_agent.algos import ALGOS
 
-    from load_agent.learners import Algo
-
-    algos = list(get_args(Algo))
+    algos = list(ALGOS)
     parser = argparse.ArgumentParser(
         prog="lcdm",
         description="Low-carbon demand management: a DSO and flexible-load agents that learn "

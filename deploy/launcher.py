@@ -34,9 +34,10 @@ from deploy.usage import ProcessUsage, UsageMeter
 from dso_service.config import DSOConfig
 from dso_service.grid import load_grid
 from dso_service.profiles import load_profiles
+from load_agent.algos import ALGOS, Algo
 from load_agent.config import AgentConfig
 from load_agent.consensus import weights_row
-from load_agent.learners import CENTRALISED, SHARES_CRITIC, Algo, LearnerConfig
+from load_agent.learners import LearnerConfig
 
 CENTRAL_PROCESS = "agent-central"
 USAGE_EVERY_S = 5.0  # how often the supervisor samples every process's PSS and CPU time
@@ -58,7 +59,7 @@ class RunSpec(BaseModel):
 
 def speakers(scn: Scenario, algo: str) -> dict[str, list[str]]:
     """Process name -> the agent ids it holds (all of them for a centralised learner)."""
-    if algo in CENTRALISED:
+    if ALGOS[algo].centralised:
         return {CENTRAL_PROCESS: scn.agent_ids}
     return {f"agent-{a}": [a] for a in scn.agent_ids}
 
@@ -160,7 +161,7 @@ def write_private_files(
     n_res = len(load_grid(scn.network).res_capacity_mw)
     by_id = {a.agent_id: a for a in scn.agents}
     graph = acl.neighbours(scn.agent_ids, scn.edges)
-    shares = spec.algo in SHARES_CRITIC  # networked learners only: one load per process
+    shares = ALGOS[spec.algo].shares_critic  # networked learners only: one load per process
     for k, (process, ids) in enumerate(procs_of.items()):
         specs = [by_id[a] for a in ids]
         own = ids[0]

@@ -41,6 +41,12 @@ from torch import Tensor
 COST_GRAD_EPS = 1e-8
 """b'b at or below this counts as a zero cost gradient (case 4)."""
 
+CG_TOL = 1e-8
+"""Default relative residual |g - Hx| / |g| at which conjugate gradient stops. With iterations
+to spare (in floating point CG needs a few more than the dimension) the step then meets the
+exact solution of (50)-(52) to 1e-6 relative (tests/test_cpo.py: worst 1.6e-8 over its
+instances); a residual of 1e-5 left errors up to 3.4e-5, 1e-6 up to 2.2e-6."""
+
 _TINY = 1e-12
 
 
@@ -96,19 +102,19 @@ class LineSearchResult:
 
 
 def conjugate_gradient(
-    hvp: Callable[[Tensor], Tensor], g: Tensor, iters: int = 10, tol: float = 1e-10
+    hvp: Callable[[Tensor], Tensor], g: Tensor, iters: int = 10, tol: float = CG_TOL
 ) -> Tensor:
     """Solve H x = g for symmetric positive definite H given only v -> Hv.
 
-    Stops after ``iters`` iterations or once the squared residual |g - Hx|^2 is at most
-    ``tol * |g|^2`` (relative, so the accuracy does not depend on the scale of g).
+    Stops after ``iters`` iterations or once the residual |g - Hx| is at most ``tol * |g|``
+    (relative, so the accuracy does not depend on the scale of g).
     Exact in at most dim(g) iterations in exact arithmetic.
     """
     x = torch.zeros_like(g)
     r = g.clone()
     p = g.clone()
     rr = torch.dot(r, r)
-    stop = tol * rr
+    stop = tol**2 * rr
     for _ in range(iters):
         if rr <= stop:
             break
@@ -134,7 +140,7 @@ def solve_cpo_step(
     hvp: Callable[[Tensor], Tensor],
     cg_iters: int = 10,
     *,
-    cg_tol: float = 1e-10,
+    cg_tol: float = CG_TOL,
     cost_grad_eps: float = COST_GRAD_EPS,
 ) -> tuple[Tensor, CPOInfo]:
     """The full CPO step of (50)-(52), before the line search.

@@ -1,44 +1,25 @@
-"""CMACPO and its baselines behind one ``Learner`` (one code path, strategy by ``algo``).
+"""CMACPO and its baselines behind one ``Learner`` (one code path, branching on ``AlgoSpec``).
 
 A learner holds n loads (n = 1 for the networked algorithms, all loads for the centralised
 ones) and runs the episode protocol (docs/design.md#episode-protocol) through
-``begin_episode`` / ``act`` / ``settle`` / ``update``. What differs by algorithm:
-
-| algo         | loads | actor reward r_t             | critic input | cost constraint     | step |
-|--------------|-------|------------------------------|--------------|---------------------|------|
-| cmacpo       | own   | own r_i, consensus V (43)    | public       | own allowance (7)   | CPO  |
-| macpo        | own   | own r_i, local V             | public       | own allowance       | CPO  |
-| case2        | own   | own r_i, consensus V         | public       | none                | TRPO |
-| cpo          | all   | team reward (sum)            | public+all   | total allowance     | CPO  |
-| ppo-penalty  | all   | team reward - penalty        | public+all   | penalty in reward   | PPO  |
-| ppo-lag      | all   | team reward                  | public+all   | Lagrange multiplier | PPO  |
-| case1        | own   | -                            | -            | -                   | none |
+``begin_episode`` / ``act`` / ``settle`` / ``update``. What differs by algorithm is the table
+``load_agent.algos.ALGOS``.
 
 The reward critic V(s_pub) of a networked learner sees public inputs only and is TD(lambda)-
 trained on the learner's own reward; ``critic_vector`` is what consensus (53) averages, so every
-V_i tracks the value of the team-average reward (Zhang et al. 2018). With
-``actor_reward="team_estimate"`` a reward head r_hat(s_pub+) on the post-decision public
-observation of hour t (its forecast with its cleared results at every agent bus) is regressed on
-the own reward, shared with V, and the actor's TD error becomes r_hat + gamma V(s') - V(s)
-(their Algorithm 2). That is not the default: the public cleared demand cannot tell the
-adjustable from the transferable part of a bid, so r_hat misattributes the utility: on the test
-harness the team return fell over 60 episodes with it (about 650 -> 550 $/day), while with the
-own reward r_i and the consensus V (the paper's (43)) it rises by half within 10.
-The cost critic is local (public + private input). The constraint value is
-c = J_C - (1 - cost_margin) x allowance, undiscounted over the day, and cost advantages
-(cost_gamma = 1 by default, matching c) are centred but not scaled.
+V_i tracks the value of the team-average reward (Zhang et al. 2018). The actor's TD error uses
+the own reward r_i (43) by default; ``actor_reward="team_estimate"`` regresses a reward head
+r_hat(s_pub+) on the post-decision public observation (their Algorithm 2), which misattributes
+the utility here because the public cleared demand cannot tell adjustable from transferable
+load. The cost critic is local (public + private input). The constraint value is
+c = J_C - (1 - cost_margin) x allowance, undiscounted over the day; cost advantages are
+centred, not scaled.
 
-Exogenous split (``split_exogenous``, default on): a load's uncontrollable part P_uc is not an
-action, so its payment DLMP x P_uc and emission ci x P_uc (up to the agents' small effect on the
-nodal DLMP and intensity) have zero expected advantage; they are left out of the reward and
-cost the advantages and critics see, and J_C is the E-day mean of the controlled emission plus
-the mean uncontrolled emission over every training day so far. On ieee33 (SimBench single-
-customer meter data) the uncontrolled emission's spread made the plain 8-day mean of c
-scatter by ~0.13 t per agent, more than the 5% margin and more than one trust-region step
-can change: CPO alternated between recovery and unconstrained steps and stayed above the
-allowance (scripts/simulate.py, seed 0, 100 episodes: eval 4.49 t/day, 30 $/day). With the
-split the scatter is ~0.03 t, case 1 (dual step) is the commonest case and the eval is
-4.21 t/day at 50 $/day, where a constant alpha meeting the allowance earns about -70 $/day.
+``split_exogenous`` (default on) leaves the uncontrollable load's payment and emission out of
+the advantages (they are not actions) and estimates their share of J_C over every past
+training day: the single-customer meter data otherwise make an E-day mean of c scatter more
+than the margin and than one trust-region step can change. The measurements behind both
+choices are in docs/experiments.md ("Learner design choices").
 """
 
 from __future__ import annotations
@@ -55,8 +36,10 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
-from load_agent import cpo
+from load_agent import cpo, ppo
 from load_agent.adam import Adam
+from load_agent.algos import ALGOS, Algo
+from load_agent.batch import ActorBatch, weighted_mean
 from load_agent.critics import ValueNet, from_vector, to_vector
 from load_agent.gae import gae
 from load_agent.loads import LoadParams, LoadState, settle
@@ -70,11 +53,6 @@ from load_agent.observation import (
     public_obs,
 )
 from load_agent.policy import HybridAction, HybridDist, HybridPolicy
-
-Algo = Literal["cmacpo", "macpo", "cpo", "ppo-penalty", "ppo-lag", "case1", "case2"]
-CENTRALISED: frozenset[str] = frozenset({"cpo", "ppo-penalty", "ppo-lag"})
-SHARES_CRITIC: frozenset[str] = frozenset({"cmacpo", "case2"})
-TRUST_REGION: frozenset[str] = frozenset({"cmacpo", "macpo", "case2", "cpo"})
 
 
 class LearnerConfig(BaseModel):
@@ -93,7 +71,10 @@ class LearnerConfig(BaseModel):
     huber_delta: float = Field(10.0, gt=0, description="Huber threshold on normalised targets")
     value_norm_beta: float = Field(0.99, gt=0, lt=1, description="EMA factor of ValueNorm")
     kl_delta: float = Field(0.02, gt=0, description="trust region (Table II says 0.2)")
-    cg_iters: int = Field(10, ge=1)
+    cg_iters: int = Field(10, ge=1, description="conjugate-gradient iterations of the CPO step")
+    cg_tol: float = Field(
+        cpo.CG_TOL, gt=0, lt=1, description="CG stops at this relative residual |g - Hx| / |g|"
+    )
     damping: float = Field(0.1, ge=0, description="added to the KL Hessian-vector product")
     max_backtracks: int = Field(10, ge=0)
     backtrack_ratio: float = Field(0.8, gt=0, lt=1)
@@ -143,10 +124,6 @@ class _Hour:
     post: np.ndarray | None = None
 
 
-def _wmean(x: Tensor, w: Tensor) -> Tensor:
-    return (x * w).sum() / w.sum().clamp(min=1.0)
-
-
 def _flat(tensors: Sequence[Tensor]) -> Tensor:
     return torch.cat([t.reshape(-1) for t in tensors])
 
@@ -165,15 +142,15 @@ class Learner:
         self.cfg = cfg
         self.loads = list(loads)
         self.horizon = horizon
-        self.centralised = cfg.algo in CENTRALISED
+        self.spec = ALGOS[cfg.algo]
+        self.centralised = self.spec.centralised
         if not self.centralised and len(self.loads) != 1:
             raise ValueError(f"{cfg.algo} is a networked algorithm: one load per learner")
-        self.shares_critic = cfg.algo in SHARES_CRITIC
-        self.learns = cfg.algo != "case1"
+        self.shares_critic = self.spec.shares_critic
+        self.learns = self.spec.learns
         self.uses_reward_head = (
             self.learns and not self.centralised and cfg.actor_reward == "team_estimate"
         )
-        self.constrained = cfg.algo != "case2"
         self.allowance_t = float(sum(p.allowance_t for p in self.loads))
         self.n_loads = len(self.loads)
         self.d_pub = public_dim(n_agents_public, n_res)
@@ -198,9 +175,7 @@ class Learner:
         critic_params = [p for m in self._critics() for p in m.parameters()]
         self.critic_opt = Adam(critic_params, lr=cfg.critic_lr)
         self.actor_opt = (
-            Adam(self.actor.parameters(), lr=cfg.ppo_lr)
-            if cfg.algo in ("ppo-penalty", "ppo-lag")
-            else None
+            Adam(self.actor.parameters(), lr=cfg.ppo_lr) if self.spec.step == "ppo" else None
         )
         self.multiplier = cfg.lagrangian_init
         self._exo_cost_sum = 0.0
@@ -404,7 +379,7 @@ class Learner:
         n_envs = obs.shape[0]
         reward_t = torch.from_numpy(reward).float()
         cost_t = torch.from_numpy(cost).float()
-        if cfg.algo == "ppo-penalty":
+        if self.spec.constraint == "penalty":
             reward_t[:, -1] -= cfg.penalty_coef * (day_cost - self.allowance_t).clamp(min=0.0)
         critic_in = obs if self.centralised else pub
         post = None
@@ -420,15 +395,17 @@ class Learner:
         if post is not None:
             _, ret = gae(reward_t, values, cfg.gamma, cfg.gae_lambda)
         adv_c, ret_c = gae(cost_t, cost_values, cfg.cost_gamma, cfg.cost_gae_lambda)
-        adv = (adv - _wmean(adv, w)) / _wmean((adv - _wmean(adv, w)) ** 2, w).sqrt().clamp(1e-8)
-        adv_c = adv_c - _wmean(adv_c, w)
+        adv = (adv - weighted_mean(adv, w)) / weighted_mean(
+            (adv - weighted_mean(adv, w)) ** 2, w
+        ).sqrt().clamp(1e-8)
+        adv_c = adv_c - weighted_mean(adv_c, w)
         c = j_c - (1.0 - cfg.cost_margin) * self.allowance_t
 
         with torch.no_grad():
             old = self.actor(obs, free).detach()
             old_logp = old.log_prob(action)
-        batch = _Batch(obs, free, action, old, old_logp, adv, adv_c, w, n_envs)
-        step = self._cpo_step if cfg.algo in TRUST_REGION else self._ppo_steps
+        batch = ActorBatch(obs, free, action, old, old_logp, adv, adv_c, w, n_envs)
+        step = self._cpo_step if self.spec.trust_region else self._ppo_step
         diag = step(batch, c)
         diag["c"] = c
         targets = [(self.value, critic_in, ret), (self.cost_value, obs, ret_c)]
@@ -479,26 +456,27 @@ class Learner:
         names = ["loss_v", "loss_c", "loss_r"]
         return {name: float(loss.detach()) for name, loss in zip(names, losses, strict=False)}
 
-    def _cpo_step(self, batch: _Batch, c: float) -> dict[str, float]:
-        """CPO (50)-(52) with the line search; unconstrained (case2) is the zero-cost-surrogate
-        special case, i.e. TRPO."""
+    def _cpo_step(self, batch: ActorBatch, c: float) -> dict[str, float]:
+        """CPO (50)-(52) with the line search; step "trpo" is the zero-cost-surrogate special
+        case."""
         cfg = self.cfg
         params = list(self.actor.parameters())
-        cost_weight = 1.0 if self.constrained else 0.0
-        c_step = c if self.constrained else 0.0
+        constrained = self.spec.step == "cpo"
+        cost_weight = 1.0 if constrained else 0.0
+        c_step = c if constrained else 0.0
 
         def surrogates(dist: HybridDist) -> tuple[Tensor, Tensor, Tensor]:
             ratio = torch.exp(dist.log_prob(batch.action) - batch.old_logp)
-            reward_sur = _wmean(ratio * batch.adv, batch.w)
+            reward_sur = weighted_mean(ratio * batch.adv, batch.w)
             cost_sur = (ratio * batch.adv_c * batch.w).sum() / batch.n_envs * cost_weight
-            return reward_sur, cost_sur, _wmean(batch.old.kl(dist), batch.w)
+            return reward_sur, cost_sur, weighted_mean(batch.old.kl(dist), batch.w)
 
         dist = self.actor(batch.obs, batch.free)
         reward0, cost0, kl0 = surrogates(dist)
         g = _flat(torch.autograd.grad(reward0, params, retain_graph=True))
         b = (
             _flat(torch.autograd.grad(cost0, params, retain_graph=True))
-            if self.constrained
+            if constrained
             else torch.zeros_like(g)
         )
         kl_grad = _flat(torch.autograd.grad(kl0, params, create_graph=True))
@@ -507,7 +485,9 @@ class Learner:
             hv = torch.autograd.grad(kl_grad @ v, params, retain_graph=True)
             return _flat(hv).detach() + cfg.damping * v
 
-        step, info = cpo.solve_cpo_step(g, b, c_step, cfg.kl_delta, hvp, cfg.cg_iters)
+        step, info = cpo.solve_cpo_step(
+            g, b, c_step, cfg.kl_delta, hvp, cfg.cg_iters, cg_tol=cfg.cg_tol
+        )
         theta0 = _flat([p.detach() for p in params]).clone()
 
         @torch.no_grad()
@@ -528,7 +508,7 @@ class Learner:
         )
         with torch.no_grad():
             nn.utils.vector_to_parameters(theta0 + result.fraction * step, params)
-            entropy = _wmean(self.actor(batch.obs, batch.free).entropy(), batch.w)
+            entropy = weighted_mean(self.actor(batch.obs, batch.free).entropy(), batch.w)
         return {
             "kl": result.kl,
             "entropy": float(entropy),
@@ -538,56 +518,25 @@ class Learner:
             "accepted_fraction": result.fraction,
         }
 
-    def _ppo_steps(self, batch: _Batch, c: float) -> dict[str, float]:
-        """PPO-clip epochs; ppo-penalty carries the violation in its reward, ppo-lag mixes the
-        (standardised) cost advantage in with its projected multiplier."""
+    def _ppo_step(self, batch: ActorBatch, c: float) -> dict[str, float]:
+        """PPO-clip (load_agent.ppo); with the lagrange constraint the multiplier steps first."""
         cfg = self.cfg
         adv = batch.adv
-        if cfg.algo == "ppo-lag":
-            self.multiplier = max(0.0, self.multiplier + cfg.lagrangian_lr * c)
-            adv_c = batch.adv_c / _wmean(batch.adv_c**2, batch.w).sqrt().clamp(1e-8)
-            adv = (adv - self.multiplier * adv_c) / (1.0 + self.multiplier)
-        kl = torch.zeros(())
-        for _ in range(cfg.ppo_epochs):
-            dist = self.actor(batch.obs, batch.free)
-            ratio = torch.exp(dist.log_prob(batch.action) - batch.old_logp)
-            clipped = ratio.clamp(1.0 - cfg.ppo_clip, 1.0 + cfg.ppo_clip)
-            surrogate = _wmean(torch.minimum(ratio * adv, clipped * adv), batch.w)
-            entropy = _wmean(dist.entropy(), batch.w)
-            self.actor_opt.zero_grad()
-            (-surrogate - cfg.entropy_coef * entropy).backward()
-            self.actor_opt.step()
-            with torch.no_grad():
-                kl = _wmean(batch.old.kl(self.actor(batch.obs, batch.free)), batch.w)
-            if kl > 1.5 * cfg.ppo_target_kl:
-                break
-        diag = {"kl": float(kl), "entropy": float(entropy.detach())}
-        if cfg.algo == "ppo-lag":
+        lagrange = self.spec.constraint == "lagrange"
+        if lagrange:
+            self.multiplier = ppo.update_multiplier(self.multiplier, cfg.lagrangian_lr, c)
+            adv = ppo.lagrangian_advantage(batch, self.multiplier)
+        kl, entropy = ppo.ppo_update(
+            self.actor,
+            self.actor_opt,
+            batch,
+            adv,
+            cfg.ppo_clip,
+            cfg.ppo_epochs,
+            cfg.ppo_target_kl,
+            cfg.entropy_coef,
+        )
+        diag = {"kl": kl, "entropy": entropy}
+        if lagrange:
             diag["multiplier"] = self.multiplier
         return diag
-
-
-@dataclass(frozen=True)
-class _Batch:
-    """One episode's actor batch, flattened over [E, T] where it matters."""
-
-    obs: Tensor
-    free: Tensor
-    action: HybridAction
-    old: HybridDist
-    old_logp: Tensor
-    adv: Tensor
-    adv_c: Tensor
-    w: Tensor
-    n_envs: int
-
-
-def make_learner(
-    cfg: LearnerConfig,
-    loads: Sequence[LoadParams],
-    n_agents_public: int,
-    n_res: int,
-    horizon: int = 24,
-) -> Learner:
-    """The learner of ``cfg.algo`` over ``loads`` (one load, or all for centralised algos)."""
-    return Learner(cfg, loads, n_agents_public, n_res, horizon)

@@ -48,7 +48,7 @@ from bus_schema.jsonlog import log_event, setup_logging
 from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_subscriber
 from load_agent.config import AgentConfig
 from load_agent.consensus import consensus_distance, mix
-from load_agent.learners import make_learner
+from load_agent.learners import Learner
 from load_agent.observation import ObservedClearing, PublicInputs
 
 METRIC_FIELDS = [
@@ -140,7 +140,7 @@ class AgentProcess:
         self.own = cfg.own_ids
         self.cols = np.array([cfg.agent_ids.index(a) for a in self.own])
         self.uc_mw = np.asarray(cfg.uc_mw, dtype=float)  # [n_loads, 365, 24]
-        self.learner = make_learner(cfg.learner, cfg.loads, len(cfg.agent_ids), cfg.n_res)
+        self.learner = Learner(cfg.learner, cfg.loads, len(cfg.agent_ids), cfg.n_res)
         self.checkpoint_path = cfg.checkpoint_dir / CHECKPOINT
         self.episodes_done = 0
         if (ckpt := load_checkpoint(self.checkpoint_path)) is not None:

@@ -34,7 +34,7 @@ from dso_service.grid import load_grid  # noqa: E402
 from dso_service.market import clear_hour, hour_inputs  # noqa: E402
 from dso_service.opf import OPF  # noqa: E402
 from dso_service.profiles import load_profiles  # noqa: E402
-from load_agent.learners import Learner, LearnerConfig, make_learner  # noqa: E402
+from load_agent.learners import Learner, LearnerConfig  # noqa: E402
 from load_agent.observation import ObservedClearing, PublicInputs  # noqa: E402
 
 
@@ -113,7 +113,7 @@ def make_groups(
     for k, ids in enumerate(speakers(scn, algo).values()):
         cfg = LearnerConfig(algo=algo, seed=seed * 1000 + k, **overrides)
         loads = [by_id[a] for a in ids]
-        learner = make_learner(cfg, loads, len(scn.agents), n_res, scn.horizon)
+        learner = Learner(cfg, loads, len(scn.agents), n_res, scn.horizon)
         groups.append((learner, [index[a] for a in ids]))
     return groups
 

@@ -17,7 +17,14 @@ import numpy as np
 import pytest
 import torch
 
-from load_agent.cpo import CPOCase, CPOInfo, conjugate_gradient, line_search, solve_cpo_step
+from load_agent.cpo import (
+    CG_TOL,
+    CPOCase,
+    CPOInfo,
+    conjugate_gradient,
+    line_search,
+    solve_cpo_step,
+)
 
 SEEDS_PER_CASE = 25
 
@@ -55,7 +62,11 @@ def clarabel_step(H: np.ndarray, g: np.ndarray, b: np.ndarray, c: float, delta: 
     return problem.status, x.value
 
 
-def ours(H: np.ndarray, g: np.ndarray, b: np.ndarray, c: float, delta: float):
+def ours(
+    H: np.ndarray, g: np.ndarray, b: np.ndarray, c: float, delta: float, cg_tol: float = 1e-24
+):
+    """Our step with CG iterations to spare (ten more than the dimension) and ``cg_tol``
+    (default: to round-off, for the KKT checks; the contract's test passes the default)."""
     Ht = torch.from_numpy(H)
     step, info = solve_cpo_step(
         torch.from_numpy(g),
@@ -64,7 +75,7 @@ def ours(H: np.ndarray, g: np.ndarray, b: np.ndarray, c: float, delta: float):
         delta,
         lambda v: Ht @ v,
         cg_iters=len(g) + 10,
-        cg_tol=1e-24,
+        cg_tol=cg_tol,
     )
     return step.numpy(), info
 
@@ -97,9 +108,10 @@ def make_instance(case: CPOCase, seed: int):
 
 @pytest.mark.parametrize("case", list(CPOCase), ids=lambda k: k.name)
 def test_step_matches_independent_solve_in_every_case(case: CPOCase) -> None:
+    """The contract at the default CG tolerance: the exact solution to 1e-6 relative."""
     for seed in range(SEEDS_PER_CASE):
         H, g, b, c, delta = make_instance(case, seed)
-        step, info = ours(H, g, b, c, delta)
+        step, info = ours(H, g, b, c, delta, cg_tol=CG_TOL)
         if case is CPOCase.NO_COST_GRADIENT:
             b = np.zeros_like(b)  # a negligible cost gradient is treated as zero
         expected = reference_step(H, g, b, c, delta)
@@ -107,7 +119,7 @@ def test_step_matches_independent_solve_in_every_case(case: CPOCase) -> None:
         err = np.linalg.norm(step - expected) / np.linalg.norm(expected)
         assert err <= 1e-6, (seed, err)
         assert info.optim_value == pytest.approx(g @ step, rel=1e-12)
-        assert 0.5 * step @ H @ step == pytest.approx(delta, rel=1e-9)  # full trust region
+        assert 0.5 * step @ H @ step == pytest.approx(delta, rel=1e-6)  # full trust region
 
 
 @pytest.mark.parametrize(

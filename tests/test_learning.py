@@ -4,13 +4,15 @@ learning works (cmacpo improves within its allowance; without the constraint it 
 from __future__ import annotations
 
 import time
+from typing import get_args
 
 import numpy as np
 import pytest
 import torch
 
+from load_agent.algos import ALGOS, Algo
 from load_agent.consensus import consensus_distance, mix, weights_row
-from load_agent.learners import CENTRALISED, Learner, LearnerConfig, make_learner
+from load_agent.learners import Learner, LearnerConfig
 from tests.harness import AGENT_IDS, N_RES, RING, EpisodeLog, SyntheticGrid, harness_loads, run
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -22,9 +24,9 @@ ALLOWANCE = np.array([p.allowance_t for p in harness_loads()])
 def _groups(algo: str, seed: int = 0, **kw: object) -> list[tuple[Learner, list[int]]]:
     loads = harness_loads()
     cfg = LearnerConfig(algo=algo, seed=seed, **kw)
-    if algo in CENTRALISED:
-        return [(make_learner(cfg, loads, len(loads), N_RES), list(range(len(loads))))]
-    return [(make_learner(cfg, [p], len(loads), N_RES), [k]) for k, p in enumerate(loads)]
+    if ALGOS[algo].centralised:
+        return [(Learner(cfg, loads, len(loads), N_RES), list(range(len(loads))))]
+    return [(Learner(cfg, [p], len(loads), N_RES), [k]) for k, p in enumerate(loads)]
 
 
 def _team_return(logs: list[EpisodeLog]) -> float:
@@ -185,3 +187,10 @@ def test_critic_vector_round_trip_and_mixing_through_the_learner() -> None:
             received = {j: current[j] for j in row if j != aid}
             lr.load_critic_vector(mix(aid, current[aid], received, row))
     assert consensus_distance([lr.critic_vector() for lr in learners.values()]) < 1e-3 * d0
+
+
+def test_algos_table_lists_every_algorithm_once() -> None:
+    assert tuple(ALGOS) == get_args(Algo)
+    for name, spec in ALGOS.items():
+        assert spec.learns == (name != "case1")
+        assert (spec.step == "ppo") == (spec.constraint in ("penalty", "lagrange")), name
