@@ -20,6 +20,7 @@ import numpy as np
 from bus_schema.jsonlog import read_log
 from deploy.launcher import Phase, PhaseResult, RunSpec, run_phase
 from deploy.scenario import load_scenario
+from dso_service.days import episode_days
 from dso_service.grid import load_grid
 from dso_service.market import clear_hour, hour_inputs
 from dso_service.opf import OPF
@@ -36,7 +37,7 @@ def bare_clearing_steps_per_s(scenario: str, n_envs: int, repeats: int = 3) -> f
     rng = np.random.default_rng(0)
     rates = []
     for _ in range(repeats + 1):  # the first pass warms the cached problem up
-        days = rng.choice(profiles.train_days, size=n_envs, replace=False)
+        days = episode_days("train", n_envs, 0, rng)
         demand = np.full((n_envs, len(agent_bus)), 0.1)
         tic = time.perf_counter()
         for t in range(scn.horizon):

@@ -36,11 +36,13 @@ def _checked_plan(path: Path, scenario: str, algo: str) -> FaultPlan:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from deploy.launcher import Phase, RunSpec, run_phase
+    from deploy.launcher import Phase, RunSpec, check_learner_overrides, parse_settings, run_phase
     from deploy.metrics import progress_line
     from deploy.scenario import load_scenario
 
     n_agents = len(load_scenario(args.scenario).agents)  # fail early, naming the field
+    learner = parse_settings(args.set)
+    check_learner_overrides(args.algo, learner)
     plan = None if args.faults is None else _checked_plan(args.faults, args.scenario, args.algo)
     run_dir = _run_dir(args)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -48,6 +50,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     if spec_path.exists():
         spec = RunSpec.model_validate_json(spec_path.read_text())
         print(f"resuming {run_dir} (run {spec.run})", file=sys.stderr)
+        if args.set and learner != spec.learner:
+            raise ValueError(f"--set: {run_dir} was started with {spec.learner}; keep them")
         spec = spec.model_copy(update={"episodes": args.episodes})
     else:
         spec = RunSpec(
@@ -57,7 +61,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             n_envs=args.n_envs,
             seed=args.seed,
             run=f"r{secrets.token_hex(4)}",
-            kl_delta=args.kl_delta,
+            learner=learner,
         )
     atomic_write_text(spec_path, spec.model_dump_json(indent=1))
     if plan is not None:
@@ -89,7 +93,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 def _evaluate(run_dir: Path, n_envs: int) -> int:
     from deploy.launcher import Phase, RunSpec, run_phase
     from deploy.metrics import eval_table, summarize_eval
-    from dso_service.process import eval_episodes
+    from dso_service.days import eval_episodes
     from dso_service.profiles import load_profiles
 
     spec_path = run_dir / "run.json"
@@ -113,6 +117,38 @@ def _evaluate(run_dir: Path, n_envs: int) -> int:
     summary["algo"], summary["scenario"] = spec.algo, spec.scenario
     atomic_write_text(run_dir / "eval.json", json.dumps(summary, indent=1))
     print(eval_table(summary))
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from deploy.launcher import check_learner_overrides, parse_settings
+    from deploy.simulate import simulate
+
+    overrides = parse_settings(args.set)
+    check_learner_overrides(args.algo, overrides)
+
+    def progress(row: dict) -> None:
+        print(
+            f"ep {row['episode']:4d} return {row['team_return']:8.1f} emission "
+            f"{row['team_emission']:.3f} t violation {row['violation']:.3f} "
+            f"cases {row['cases']} {row['seconds']:.0f}s",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    out = simulate(
+        args.scenario,
+        args.algo,
+        args.episodes,
+        args.n_envs,
+        args.seed,
+        overrides,
+        args.eval_n_envs or None,
+        progress,
+    )
+    print(json.dumps(out["result"]))
+    if args.out is not None:
+        atomic_write_text(args.out, json.dumps(out))
     return 0
 
 
@@ -320,6 +356,14 @@ def build_parser() -> argparse.ArgumentParser:
     from load_agent.algos import ALGOS
 
     algos = list(ALGOS)
+    set_flag = ("--set",)
+    set_kwargs = {
+        "action": "append",
+        "default": [],
+        "metavar": "KEY=VALUE",
+        "help": "override a learner setting (a LearnerConfig field, e.g. kl_delta=0.05); "
+        "repeatable; VALUE is JSON or a plain string",
+    }
     parser = argparse.ArgumentParser(
         prog="lcdm",
         description="Low-carbon demand management: a DSO and flexible-load agents that learn "
@@ -340,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--envs", dest="n_envs", type=int, default=8, help="parallel days per episode E (default 8)"
     )
     up.add_argument("--seed", type=int, default=0, help="seed of the DSO and the learners")
-    up.add_argument("--kl-delta", type=float, default=0.02, help="trust region (default 0.02)")
+    up.add_argument(*set_flag, **set_kwargs)
     up.add_argument(
         "--run-dir", type=Path, default=None, help="default runs/<scenario>-<algo>-<time>"
     )
@@ -361,6 +405,32 @@ def build_parser() -> argparse.ArgumentParser:
         help="inject the faults of a TOML fault plan into training (see lcdm faults check)",
     )
     up.set_defaults(func=cmd_up)
+
+    sm = sub.add_parser(
+        "simulate",
+        help="train and evaluate in one process, without the bus (quick experiments)",
+        description="Train the learners of --algo against the DSO's real OPF in one process "
+        "(no bus, no router), with the same days, meter data and learner seeds as lcdm up, "
+        "then evaluate deterministically on every held-out test day. Prints one line per "
+        "episode on stderr and the result as JSON on stdout.",
+    )
+    sm.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
+    sm.add_argument("--algo", default="cmacpo", choices=algos, help="learner (default cmacpo)")
+    sm.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
+    sm.add_argument(
+        "--envs", dest="n_envs", type=int, default=8, help="parallel days per episode E (default 8)"
+    )
+    sm.add_argument("--seed", type=int, default=0, help="seed of the day draws and the learners")
+    sm.add_argument(*set_flag, **set_kwargs)
+    sm.add_argument(
+        "--eval-envs",
+        dest="eval_n_envs",
+        type=int,
+        default=0,
+        help="E of the evaluation (default: all test days)",
+    )
+    sm.add_argument("--out", type=Path, default=None, help="write result and history as JSON")
+    sm.set_defaults(func=cmd_simulate)
 
     ev = sub.add_parser(
         "eval",

@@ -14,12 +14,12 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from bus_schema.faults import MessageFaults
 from bus_schema.files import atomic_write_text
@@ -33,7 +33,6 @@ from deploy.scenario import Scenario, load_scenario
 from deploy.usage import ProcessUsage, UsageMeter
 from dso_service.config import DSOConfig
 from dso_service.grid import load_grid
-from dso_service.profiles import load_profiles
 from load_agent.algos import ALGOS, Algo
 from load_agent.config import AgentConfig
 from load_agent.consensus import weights_row
@@ -54,7 +53,14 @@ class RunSpec(BaseModel):
     n_envs: int = Field(ge=1, le=365)
     seed: int = Field(ge=0)
     run: str
-    kl_delta: float = Field(0.02, gt=0)
+    learner: dict[str, Any] = Field(
+        default_factory=dict, description="LearnerConfig fields set with --set KEY=VALUE"
+    )
+
+    @model_validator(mode="after")
+    def _learner_fields(self) -> RunSpec:
+        check_learner_overrides(self.algo, self.learner)
+        return self
 
 
 def speakers(scn: Scenario, algo: str) -> dict[str, list[str]]:
@@ -62,6 +68,42 @@ def speakers(scn: Scenario, algo: str) -> dict[str, list[str]]:
     if ALGOS[algo].centralised:
         return {CENTRAL_PROCESS: scn.agent_ids}
     return {f"agent-{a}": [a] for a in scn.agent_ids}
+
+
+def learner_config(algo: Algo, seed: int, k: int, overrides: Mapping[str, Any]) -> LearnerConfig:
+    """The learner settings of the k-th process of ``speakers``: LearnerConfig's defaults with
+    ``overrides``, seeded ``seed * 1000 + k`` (the one seed rule of the launcher and the
+    in-process simulator)."""
+    return LearnerConfig(algo=algo, seed=seed * 1000 + k, **overrides)
+
+
+def parse_settings(items: Sequence[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` strings (``--set``) as a dict; VALUE is read as JSON when it parses
+    (``0.05``, ``false``, ``[64, 64]``), else kept as a string (``team_estimate``)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
+
+
+def check_learner_overrides(algo: Algo, overrides: Mapping[str, Any]) -> None:
+    """Raise ValueError naming the field unless ``overrides`` are valid LearnerConfig fields
+    (``algo`` and ``seed`` come from --algo and --seed, not --set)."""
+    if fixed := sorted({"algo", "seed"} & set(overrides)):
+        raise ValueError(f"--set {fixed[0]}: set by --{fixed[0]}, not --set")
+    try:
+        LearnerConfig(algo=algo, **overrides)
+    except ValidationError as err:
+        first = err.errors()[0]
+        field = ".".join(str(p) for p in first["loc"])
+        reason = "not a LearnerConfig field" if first["type"] == "extra_forbidden" else first["msg"]
+        raise ValueError(f"--set {field}: {reason}") from None
 
 
 @dataclass(frozen=True)
@@ -157,7 +199,6 @@ def write_private_files(
             ),
         )
     }
-    profiles = load_profiles()
     n_res = len(load_grid(scn.network).res_capacity_mw)
     by_id = {a.agent_id: a for a in scn.agents}
     graph = acl.neighbours(scn.agent_ids, scn.edges)
@@ -173,14 +214,9 @@ def write_private_files(
                 zenoh_config=zenoh / f"{process}.json5",
                 agent_ids=scn.agent_ids,
                 loads=[s.model_dump(exclude={"profile", "connection_mw"}) for s in specs],
-                uc_mw=[
-                    (profiles.agent_load[:, s.profile].reshape(-1, 24) * s.p_uc_mw).tolist()
-                    for s in specs
-                ],
+                uc_mw=[s.meter_mw().tolist() for s in specs],
                 n_res=n_res,
-                learner=LearnerConfig(
-                    algo=spec.algo, seed=spec.seed * 1000 + k, kl_delta=spec.kl_delta
-                ),
+                learner=learner_config(spec.algo, spec.seed, k, spec.learner),
                 neighbours=sorted(graph[own]) if shares else [],
                 weights=weights_row(own, scn.agent_ids, scn.edges) if shares else {},
                 timing=scn.timing,

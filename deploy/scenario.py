@@ -1,7 +1,7 @@
 """Scenarios: one TOML file per deployment, validated, then split into private process files.
 
-A scenario names the network, every agent's private load parameters (with the column of the
-profile dataset its meter data comes from), the communication graph and the bus timing.
+A scenario names the network, every agent's private load parameters (with the column of
+deploy's meter data its uncontrollable load comes from), the communication graph and the bus timing.
 ``deploy`` is the only reader of a whole scenario; each process receives only its own part.
 """
 
@@ -11,9 +11,11 @@ import tomllib
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bus_schema.timing import Timing
+from deploy.meters import N_AGENT_SERIES, load_meters
 from dso_service.grid import NetworkName
 from load_agent.loads import LoadParams
 
@@ -24,7 +26,9 @@ CONNECTION_MARGIN = 1.5
 class AgentSpec(LoadParams):
     """An agent's private load parameters plus where its meter data comes from."""
 
-    profile: int = Field(ge=0, lt=10, description="column of the profile set's agent_load")
+    profile: int = Field(
+        ge=0, lt=N_AGENT_SERIES, description="column of deploy/data/meters.npz's agent_load"
+    )
     connection_mw: float | None = Field(
         None,
         gt=0,
@@ -36,6 +40,10 @@ class AgentSpec(LoadParams):
     def connection_limit_mw(self) -> float:
         peak = self.p_uc_mw + self.p_a_max_mw + self.p_tr_mw  # the meter data peak at 1.0 p.u.
         return self.connection_mw if self.connection_mw is not None else CONNECTION_MARGIN * peak
+
+    def meter_mw(self) -> np.ndarray:
+        """This agent's own meter data, [365 days, 24 h] MW (its column x ``p_uc_mw``)."""
+        return load_meters().days_mw(self.profile, self.p_uc_mw)
 
 
 class Scenario(BaseModel):

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import time
 from pathlib import Path
 from typing import TextIO
@@ -45,6 +44,7 @@ from bus_schema.inbox import Inbox, Liveliness, Received
 from bus_schema.jsonlog import log_event, setup_logging
 from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_subscriber
 from dso_service.config import DSOConfig
+from dso_service.days import episode_days
 from dso_service.grid import load_grid
 from dso_service.market import BidBook, clear_hour, hour_inputs
 from dso_service.opf import OPF
@@ -71,22 +71,6 @@ def _load_state(cfg: DSOConfig) -> DSOState:
     if path.exists():
         return DSOState.model_validate_json(path.read_text())
     return DSOState(rng=np.random.default_rng(cfg.seed).bit_generator.state)
-
-
-def episode_days(cfg: DSOConfig, episode: int, rng: np.random.Generator) -> np.ndarray:
-    """Training: E distinct training days drawn by the DSO's RNG; evaluation: the held-out
-    test days in order, E per episode (the last episode wraps around to fill E)."""
-    profiles = load_profiles()
-    if cfg.split == "train":
-        return rng.choice(profiles.train_days, size=cfg.n_envs, replace=False).astype(np.int64)
-    test = np.asarray(profiles.test_days, dtype=np.int64)
-    idx = (episode * cfg.n_envs + np.arange(cfg.n_envs)) % len(test)
-    return test[idx]
-
-
-def eval_episodes(n_envs: int) -> int:
-    """Episodes needed to cover every held-out test day once with E days per episode."""
-    return math.ceil(len(load_profiles().test_days) / n_envs)
 
 
 class DSOService:
@@ -315,7 +299,7 @@ class DSOService:
         """One episode; False (void: to be run again) when no agent bid in every hour."""
         cfg = self.cfg
         episode = self.state.episode
-        days = episode_days(cfg, episode, self.rng)
+        days = episode_days(cfg.split, cfg.n_envs, episode, self.rng)
         seed = int(self.rng.integers(0, 2**31 - 1))
         started = time.monotonic()
         pub_episode.put(

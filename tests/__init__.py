@@ -1,10 +1,10 @@
 """The lcdm test suite, a package so that tests import their helpers by name
 (``from tests.harness import SyntheticGrid``).
 
-Helpers are modules here: ``harness`` (synthetic market for the learners), ``driver`` (the
-in-process episode loop), ``grid_fixtures`` (synthetic operating hours for the OPF) and
-``bus_procs`` (a scripted bus client process). Shared fixtures are in ``conftest.py``. Tests
-marked ``integration`` start OS processes, a router or a long training;
+Helpers are modules here: ``harness`` (synthetic market for the learners, driven by the
+package's ``load_agent.episode_loop``), ``grid_fixtures`` (synthetic operating hours for the
+OPF) and ``bus_procs`` (a scripted bus client process). Shared fixtures are in
+``conftest.py``. Tests marked ``integration`` start OS processes, a router or a long training;
 ``python -m pytest -m "not integration"`` is the fast lane. No package outside ``tests``
 imports from here.
 """

@@ -7,8 +7,9 @@ Neither the OPF nor the bus: each hour the "grid" clears all agents' demands wit
 
 where D_t is the total agent demand (MW). The daily shapes (in ``SyntheticGrid``) have cheap,
 clean midday hours (solar) and an expensive, dirty evening peak; days differ by seeded noise.
-``SyntheticGrid`` is a ``driver.Market``: ``run`` drives learners through it with the episode
-loop of ``tests.driver`` (the agent process's API, consensus (53) after training episodes).
+``SyntheticGrid`` is a ``load_agent.episode_loop.Market``: ``run`` drives learners through it
+with the package's episode loop (the agent process's API, consensus (53) after training
+episodes).
 
 Loads (``harness_loads``): the ieee33 agents at buses 12, 17, 19, 22, 25 with Table I's
 Delta = [4, 3, 5, 3, 4] h and the paper's total allowance of 4.25 t/day split in proportion to
@@ -26,11 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from load_agent.episode_loop import EpisodeLog, public_inputs, run_days
 from load_agent.learners import Learner
 from load_agent.loads import LoadParams
 from load_agent.observation import ObservedClearing, PublicInputs
-from tests import driver
-from tests.driver import EpisodeLog, public_inputs
 
 HORIZON = 24
 N_RES = 2
@@ -139,5 +139,8 @@ def run(
     train: bool = True,
     deterministic: bool = False,
 ) -> list[EpisodeLog]:
-    """``driver.run`` on the synthetic grid, over the ring by default."""
-    return driver.run(groups, grid, episodes, n_envs, seed, edges, train, deterministic)
+    """``run_days`` on ``episodes`` episodes of ``n_envs`` synthetic days drawn with ``seed``,
+    over the ring by default."""
+    rng = np.random.default_rng(seed)
+    days = (grid.sample_days(rng, n_envs) for _ in range(episodes))
+    return run_days(groups, grid, days, edges, train, deterministic)

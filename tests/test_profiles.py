@@ -1,4 +1,5 @@
-"""The packaged profile year: shapes, ranges, the fixed split, the version, a reproducible build."""
+"""The DSO's packaged profile year: shapes, ranges, the fixed split, the version, a reproducible
+build (of both files the build writes; the agents' meter data are tested in test_meters.py)."""
 
 from __future__ import annotations
 
@@ -10,11 +11,11 @@ from types import ModuleType
 import numpy as np
 import pytest
 
+from deploy.meters import METERS_FILE
 from dso_service.profiles import (
     DATA_FILE,
     DATASET_VERSION,
     HOURLY_FIELDS,
-    N_AGENT_SERIES,
     N_DAYS,
     N_HOURS,
     Profiles,
@@ -39,9 +40,14 @@ def build_script() -> ModuleType:
     return module
 
 
-def packaged_arrays() -> dict[str, np.ndarray]:
-    with (files("dso_service.data") / DATA_FILE).open("rb") as fh, np.load(fh) as npz:
-        return {name: npz[name] for name in npz.files}
+PACKAGED = {"profiles": ("dso_service.data", DATA_FILE), "meters": ("deploy.data", METERS_FILE)}
+"""The two files one build writes: name -> (package, file)."""
+
+
+def packaged_arrays(name: str = "profiles") -> dict[str, np.ndarray]:
+    package, filename = PACKAGED[name]
+    with (files(package) / filename).open("rb") as fh, np.load(fh) as npz:
+        return {key: npz[key] for key in npz.files}
 
 
 def test_version_matches_loader(profiles: Profiles) -> None:
@@ -52,29 +58,18 @@ def test_version_matches_loader(profiles: Profiles) -> None:
 def test_shapes_and_no_nan(profiles: Profiles) -> None:
     for name in HOURLY_FIELDS:
         series = getattr(profiles, name)
-        expected = (N_HOURS, N_AGENT_SERIES) if name == "agent_load" else (N_HOURS,)
-        assert series.shape == expected, name
+        assert series.shape == (N_HOURS,), name
         assert np.isfinite(series).all(), name
-    assert len(profiles.agent_profiles) == N_AGENT_SERIES
-    assert len(set(profiles.agent_profiles)) == N_AGENT_SERIES, "agents must differ"
 
 
 def test_per_unit_ranges(profiles: Profiles) -> None:
     assert profiles.load_shape.max() == pytest.approx(1.0)
     assert 0.1 < profiles.load_shape.min() < profiles.load_shape.mean() < 0.8
-    np.testing.assert_allclose(profiles.agent_load.max(axis=0), 1.0)
-    assert profiles.agent_load.min() >= 0.0
     for name in ("pv", "wind"):
         series = getattr(profiles, name)
         assert series.min() >= 0.0 and series.max() <= 1.0, name
     assert profiles.pv.reshape(N_DAYS, 24)[:, [0, 1, 2, 22, 23]].max() == 0.0, "PV at night"
     assert 0.05 < profiles.pv.mean() < 0.15 and 0.15 < profiles.wind.mean() < 0.4
-
-
-def test_agent_shapes_differ(profiles: Profiles) -> None:
-    corr = np.corrcoef(profiles.agent_load.T)
-    off_diagonal = corr[~np.eye(N_AGENT_SERIES, dtype=bool)]
-    assert off_diagonal.max() < 0.95
 
 
 def test_price_and_carbon_magnitudes(profiles: Profiles) -> None:
@@ -101,7 +96,7 @@ def test_split_is_fixed_disjoint_and_covering(profiles: Profiles) -> None:
 
 def test_day_slices_rows(profiles: Profiles) -> None:
     np.testing.assert_array_equal(profiles.day("pv", 180), profiles.pv[180 * 24 : 181 * 24])
-    assert profiles.day("agent_load", 364).shape == (24, N_AGENT_SERIES)
+    assert profiles.day("wind", 364).shape == (24,)
     with pytest.raises(KeyError):
         profiles.day("train_days", 0)
     with pytest.raises(IndexError):
@@ -119,7 +114,7 @@ def test_arrays_are_read_only(profiles: Profiles) -> None:
         ("version", np.array("0.9.0"), "version"),
         ("price_usd_per_mwh", np.full(N_HOURS, np.nan), "non-finite"),
         ("pv", np.full(N_HOURS, 1.5), r"leaves \[0, 1\]"),
-        ("agent_load", np.zeros((N_HOURS, 5)), "shape"),
+        ("wind", np.zeros((N_HOURS, 5)), "shape"),
         ("test_days", np.arange(0, N_DAYS, 7)[1:], "disjoint"),
     ],
 )
@@ -129,11 +124,13 @@ def test_loader_rejects_a_damaged_file(name: str, value: np.ndarray, message: st
         _validated(arrays)
 
 
-def test_writer_is_byte_reproducible(build_script: ModuleType, tmp_path: Path) -> None:
+@pytest.mark.parametrize("name", list(PACKAGED))
+def test_writer_is_byte_reproducible(build_script: ModuleType, tmp_path: Path, name: str) -> None:
     """Rewriting the packaged arrays gives the packaged file byte for byte."""
-    out = tmp_path / "profiles.npz"
-    build_script.write_npz(out, packaged_arrays())
-    assert out.read_bytes() == (files("dso_service.data") / DATA_FILE).read_bytes()
+    out = tmp_path / f"{name}.npz"
+    build_script.write_npz(out, packaged_arrays(name))
+    package, filename = PACKAGED[name]
+    assert out.read_bytes() == (files(package) / filename).read_bytes()
 
 
 def test_build_reproduces_packaged_file(build_script: ModuleType) -> None:
@@ -143,7 +140,9 @@ def test_build_reproduces_packaged_file(build_script: ModuleType) -> None:
     if missing:
         pytest.skip(f"build-time packages {missing} not installed ({build_script.PIP_HINT})")
     rebuilt = build_script.build()
-    packaged = packaged_arrays()
-    assert rebuilt.keys() == packaged.keys()
-    for name, array in packaged.items():
-        np.testing.assert_array_equal(rebuilt[name], array, err_msg=name)
+    assert rebuilt.keys() == PACKAGED.keys()
+    for name in PACKAGED:
+        packaged = packaged_arrays(name)
+        assert list(rebuilt[name]) == list(packaged), name  # same keys, same order
+        for key, array in packaged.items():
+            np.testing.assert_array_equal(rebuilt[name][key], array, err_msg=f"{name}: {key}")

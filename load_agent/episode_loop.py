@@ -1,10 +1,11 @@
-"""The in-process episode loop shared by the test harness and scripts/simulate.py.
+"""The in-process episode loop: learners and a market in one process, without the bus.
 
 It calls the learners through exactly the API the agent process uses (begin_episode / act /
 settle(cleared=...) / update) and runs consensus (53) with ``consensus.mix`` over
 ``critic_vector`` for learners that share their critic, after every training episode, as
-load_agent/process.py does over the bus. What clears an hour is a ``Market``: the synthetic
-linear rule of tests/harness.py, or the DSO's real OPF in scripts/simulate.py.
+load_agent/process.py does over the bus. What clears an hour is a ``Market``, passed in: the
+DSO's real OPF in ``lcdm simulate`` (deploy/simulate.py), or the synthetic linear rule of the
+tests' harness. This module imports only load_agent.
 """
 
 from __future__ import annotations
@@ -32,8 +33,6 @@ class Market(Protocol):
 
     agent_ids: list[str]
     horizon: int
-
-    def sample_days(self, rng: np.random.Generator, n_envs: int) -> Days: ...
 
     def inputs(self, days: Days, t: int, last: ObservedClearing | None) -> PublicInputs: ...
 
@@ -132,19 +131,3 @@ def run_days(
             EpisodeLog(float(rewards.sum(1).mean()), costs.mean(0), distance, diags, costs.sum(1))
         )
     return logs
-
-
-def run(
-    groups: Sequence[tuple[Learner, Sequence[int]]],
-    market: Market,
-    episodes: int,
-    n_envs: int,
-    seed: int,
-    edges: Sequence[tuple[str, str]],
-    train: bool = True,
-    deterministic: bool = False,
-) -> list[EpisodeLog]:
-    """``run_days`` over ``episodes`` episodes of ``n_days`` days drawn with ``seed``."""
-    rng = np.random.default_rng(seed)
-    days = (market.sample_days(rng, n_envs) for _ in range(episodes))
-    return run_days(groups, market, days, edges, train, deterministic)
