@@ -1,1 +1,2 @@
-"""Packaged data files of the launcher (meters.npz, the agents' meter data; see README.md)."""
+"""Packaged data of the launcher (``meters.npz``, the agents' private meter data, read by
+``deploy.meters``; see README.md here); data only, no code and no imports."""
