@@ -38,6 +38,7 @@ from typing import IO, Literal
 
 import zstandard
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -304,8 +305,6 @@ def export_json(src: Path, dst: Path) -> int:
 
 def is_indexed(path: Path) -> bool:
     """Whether ``path`` ends with a footer and summary (a cleanly closed MCAP file)."""
-    from mcap.reader import make_reader
-
     with open(path, "rb") as f:
         try:
             summary = make_reader(f).get_summary()

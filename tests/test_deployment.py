@@ -309,6 +309,101 @@ def test_audit_passes_on_the_run_and_fails_on_a_leaked_utility_or_a_non_agent_cr
     )
 
 
+def _cleared_hours(path: Path) -> dict[tuple[int, int], object]:
+    from deploy.recording import RecordingReader
+
+    out = {}
+    for sample in RecordingReader(path):
+        parsed = parse_key(sample.key)
+        if sample.kind == "put" and parsed is not None and parsed.kind == "signal":
+            msg = decode(sample.key, sample.payload)
+            if msg.cleared is not None:
+                out[(msg.episode, msg.t - 1)] = msg.cleared
+    return out
+
+
+def test_replaying_the_agents_side_into_a_fresh_dso_clears_the_same_bids(
+    trained: Path, tmp_path: Path
+) -> None:
+    """Bids, Ready and agent liveliness replayed at --rate 1 under a new run id into a fresh DSO
+    (same private config and seed) that a recorder watches: every hour clears the same."""
+    import numpy as np
+
+    from deploy.router import start_router_process
+
+    new = "replayed"
+    router, endpoint = start_router_process(
+        SCENARIO.agent_ids, SCENARIO.edges, tmp_path, run=new, replay_run=new
+    )
+    zdir = tmp_path / "zenoh"
+    cfg = DSOConfig.model_validate_json((trained / "private" / "dso.json").read_text())
+    cfg = cfg.model_copy(
+        update={
+            "run": new,
+            "zenoh_config": zdir / "dso.json5",
+            "state_dir": tmp_path / "dso",
+            "results_file": tmp_path / "dso.jsonl",
+            "log_file": tmp_path / "dso.log",
+        }
+    )
+    (tmp_path / "dso.json").write_text(cfg.model_dump_json())
+    procs = []
+    try:
+        dso = subprocess.Popen(
+            [sys.executable, "-m", "dso_service", "--config", str(tmp_path / "dso.json")],
+            stderr=subprocess.DEVNULL,
+        )
+        procs.append(dso)
+        log = tmp_path / "recorder.log"
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "deploy.recorder",
+                    "--run",
+                    new,
+                    "--log",
+                    str(log),
+                    "--zenoh-config",
+                    str(zdir / "recorder.json5"),
+                    "--out",
+                    str(tmp_path / "replayed.mcap"),
+                ],
+                stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+        )
+        deadline = time.monotonic() + 60
+        while not (log.exists() and "recording" in log.read_text()):
+            assert time.monotonic() < deadline, "recorder did not start"
+            time.sleep(0.1)
+        while not (tmp_path / "dso.log").exists():  # the DSO is subscribed and waits for agents
+            assert time.monotonic() < deadline, "DSO did not start"
+            time.sleep(0.1)
+        replay = _lcdm(
+            "replay", str(trained / "bus.mcap"), "--run", new, "--connect", endpoint,
+            "--run-dir", str(tmp_path), "--keys", "agent/*/bid", "--keys", "agent/*/ready",
+            "--keys", "alive/agent/*", "--wait", "30",
+        )  # fmt: skip
+        assert replay.returncode == 0, replay.stderr[-3000:]
+        assert dso.wait(timeout=300) == 0
+    finally:
+        for p in procs:
+            p.terminate()
+            p.wait(timeout=30)
+        router.terminate()
+        router.wait(timeout=15)
+    original, again = (
+        _cleared_hours(trained / "bus.mcap"),
+        _cleared_hours(tmp_path / "replayed.mcap"),
+    )
+    assert len(original) == EPISODES * 24 and set(again) == set(original)
+    for hour, c in original.items():
+        assert np.array_equal(again[hour].demand_mw, c.demand_mw), hour
+        assert np.array_equal(again[hour].imputed, c.imputed), hour
+        assert np.array_equal(again[hour].dlmp_usd_per_mwh, c.dlmp_usd_per_mwh), hour
+
+
 def test_agent_killed_between_episodes_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     episodes = 4
