@@ -23,11 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deploy.scenario import Scenario
-from dso_service.grid import load_grid
+from deploy.simulate import RealMarket
 from dso_service.market import clear_hour, hour_inputs
-from dso_service.opf import OPF
-from dso_service.profiles import load_profiles
 from load_agent.loads import LoadParams, settle
 
 BISECTION_STEPS = 60
@@ -44,25 +41,14 @@ class DayTrace:
     ok: np.ndarray  # [E, T] the OPF reported "optimal"
 
 
-class Clearing:
-    """The DSO's clearing of a scenario's days with given agent demand (no bus, no learners)."""
-
-    def __init__(self, scn: Scenario) -> None:
-        self.scn = scn
-        self.grid = load_grid(scn.network)
-        self.opf = OPF(self.grid)
-        self.profiles = load_profiles()
-        self.agent_bus = np.array([self.grid.bus_index(a) for a in scn.agent_ids])
+class Clearing(RealMarket):
+    """The DSO's clearing of a scenario's whole days with given agent demand (no learners)."""
 
     def uc_mw(self, days: Sequence[int]) -> np.ndarray:
-        """[E, T, A] every agent's uncontrollable load on ``days`` (its own meter column)."""
-        rows = np.asarray(days, dtype=np.int64)[:, None] * 24 + np.arange(self.scn.horizon)
-        return np.stack(
-            [self.profiles.agent_load[rows, a.profile] * a.p_uc_mw for a in self.scn.agents],
-            axis=-1,
-        )
+        """[E, T, A] every agent's uncontrollable load on ``days`` (its own meter data)."""
+        return self.days(np.asarray(days, dtype=np.int64)).uc_mw
 
-    def clear(self, days: Sequence[int], demand_mw: np.ndarray) -> DayTrace:
+    def clear_days(self, days: Sequence[int], demand_mw: np.ndarray) -> DayTrace:
         """Clear ``demand_mw`` [E, T, A] hour by hour (one batched OPF per hour)."""
         days = np.asarray(days, dtype=np.int64)
         n_e, n_t, n_a = demand_mw.shape
@@ -155,11 +141,16 @@ def best_plans(
         fixed_mw = u[:, None, :] + on[None] * load.p_tr_mw  # [E, S, T]
         fixed_t = (c[:, None, :] * fixed_mw).sum(-1)  # [E, S]
         budget = load.allowance_t - fixed_t if constrained else None
-        dd, cc = np.broadcast_to(d[:, None], fixed_mw.shape), np.broadcast_to(c[:, None], fixed_mw.shape)
+        dd, cc = (
+            np.broadcast_to(d[:, None], fixed_mw.shape),
+            np.broadcast_to(c[:, None], fixed_mw.shape),
+        )
         p = adjustable_plan(load, dd, cc, budget)
         reward, cost = settle(fixed_mw + p, p, dd, cc, load)
         profit, emission = reward.sum(-1), cost.sum(-1)  # [E, S]
-        feasible = emission <= load.allowance_t + 1e-9 if constrained else np.ones_like(profit, bool)
+        feasible = (
+            emission <= load.allowance_t + 1e-9 if constrained else np.ones_like(profit, bool)
+        )
         score = np.where(feasible, profit, -np.inf)
         pick = np.where(feasible.any(-1), score.argmax(-1), emission.argmin(-1))  # [E]
         rows = np.arange(n_e)
@@ -185,7 +176,7 @@ def settle_plans(
 ) -> tuple[DayTrace, np.ndarray, np.ndarray]:
     """Clear ``plans`` and settle each agent-day: (trace, profit [E, A] $, emission [E, A] t)."""
     loads = clearing.scn.agents
-    trace = clearing.clear(days, plans.demand_mw(uc_mw, loads))
+    trace = clearing.clear_days(days, plans.demand_mw(uc_mw, loads))
     reward, cost = settle(
         plans.demand_mw(uc_mw, loads),
         plans.p_a_mw,

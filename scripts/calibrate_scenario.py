@@ -38,7 +38,9 @@ def calibrated(scn: Scenario, clearing: oracle.Clearing, days: np.ndarray, lo: f
     e1 = oracle.case1(clearing, days).emission_t.mean(0)
     share = np.round(scn.allowance_total_t * e1 / e1.sum(), 3)
     share[-1] = round(scn.allowance_total_t - share[:-1].sum(), 3)
-    agents = [a.model_copy(update={"allowance_t": float(x)}) for a, x in zip(agents, share)]
+    agents = [
+        a.model_copy(update={"allowance_t": float(x)}) for a, x in zip(agents, share, strict=True)
+    ]
     return scn.model_copy(update={"agents": agents}), e1
 
 
@@ -55,7 +57,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     scn, e1 = calibrated(scn, clearing, days, args.lo, args.hi)
     clearing.scn = scn
     total = scn.allowance_total_t
-    for a, e in zip(scn.agents, e1):
+    for a, e in zip(scn.agents, e1, strict=True):
         print(
             f"agent {a.agent_id}: util_a = {a.util_a:.1f}, util_b = {a.util_b:.1f}, "
             f"Case I {e:.3f} t/day, allowance_t = {a.allowance_t}"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import cvxpy as cp
 import numpy as np
+
 from deploy import oracle
 from deploy.scenario import load_scenario
 from load_agent.loads import LoadParams
