@@ -17,7 +17,16 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from bus_schema import Bid, bid_key, decode, encode, episode_key, everything, signal_key
+from bus_schema import (
+    SCHEMA_VERSION,
+    Bid,
+    bid_key,
+    decode,
+    encode,
+    episode_key,
+    everything,
+    signal_key,
+)
 from bus_schema.keys import alive_agent_key
 from deploy.recording import (
     Recorded,
@@ -66,7 +75,7 @@ def test_round_trip_and_metadata(tmp_path: Path) -> None:
     meta, got = read_recording(path)
     assert _strip_seq(got) == _strip_seq(messages)
     assert (meta.run, meta.scenario, meta.algo, meta.bus_schema_version) == (
-        RUN, "ieee33", "cmacpo", "1"
+        RUN, "ieee33", "cmacpo", str(SCHEMA_VERSION)
     )  # fmt: skip
     assert meta.lcdm_version and abs(int(meta.created_ns) - time.time_ns()) < 60e9
     # per-channel sequence numbers count from 1
