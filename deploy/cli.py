@@ -175,12 +175,15 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from deploy.faults.evidence import fault_report
+    from deploy.figures import run_figures
     from deploy.metrics import episode_totals, eval_table
 
-    run_dir = Path(args.run_dir)
+    if (args.dir is None) == (args.run_dir is None):
+        raise ValueError("report: give the run directory once, as DIR or --run-dir")
+    run_dir = Path(args.dir or args.run_dir)
     totals = episode_totals(run_dir / "metrics")
-    if not totals:
-        print(f"error: --run-dir {run_dir}: no training metrics", file=sys.stderr)
+    if not totals and not (run_dir / "eval.json").exists():
+        print(f"error: {run_dir}: no training metrics and no evaluation", file=sys.stderr)
         return 2
     print(f"{'episode':>7} {'return $/day':>13} {'emission t/day':>15} {'violation':>10}")
     for t in totals:
@@ -192,6 +195,19 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(line)
     if (run_dir / "eval.json").exists():
         print(eval_table(json.loads((run_dir / "eval.json").read_text())))
+    if not args.no_figures:
+        for path in run_figures(run_dir):
+            print(f"wrote {path}")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from deploy.reproduce import reproduce
+
+    if args.seeds < 1 or args.episodes < 1 or args.envs < 1:
+        raise ValueError("reproduce: --seeds, --episodes and --envs must be at least 1")
+    out = args.out or Path("runs") / f"reproduce-{args.scenario}"
+    print(reproduce(args.scenario, args.seeds, args.episodes, args.envs, out))
     return 0
 
 
@@ -465,11 +481,32 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser(
         "report",
-        help="print the training curve and the evaluation table of a run",
-        description="Print per-episode team return, emission and violation, and eval.json.",
+        help="print a run's training curve and evaluation, and draw its figures",
+        description="Print per-episode team return, emission and violation, and eval.json; "
+        "draw the run's figures (convergence, consensus, the sample test day, and with an "
+        "evaluation trace the load/DLMP/intensity/voltage figures) into DIR/figures.",
     )
-    rp.add_argument("--run-dir", required=True, type=Path)
+    rp.add_argument("dir", nargs="?", type=Path, default=None, help="the run directory")
+    rp.add_argument("--run-dir", type=Path, default=None, help="the run directory (as DIR)")
+    rp.add_argument("--no-figures", action="store_true", help="print only")
     rp.set_defaults(func=cmd_report)
+
+    rpr = sub.add_parser(
+        "reproduce",
+        help="the paper's Tables III-V and Figs. 3-12 over the real deployment",
+        description="Run each experiment of the scenario's tables (ieee33: Table III cmacpo, "
+        "macpo, cpo, ppo-penalty, ppo-lag and Table IV cmacpo, case1, case2; ieee123: Table V "
+        "cmacpo, macpo, cpo, ppo-penalty) for every seed as its own lcdm up in OUT/<algo>-s<seed> "
+        "(finished runs are kept, interrupted ones resumed), evaluate each on every held-out "
+        "day, compute the Case I and perfect-foresight references in-process, and write "
+        "OUT/tables.md, OUT/tables.csv and OUT/figures/*.png.",
+    )
+    rpr.add_argument("--scenario", default="ieee33", choices=["ieee33", "ieee123"])
+    rpr.add_argument("--seeds", type=int, default=1, help="seeds 0..K-1 per method (default 1)")
+    rpr.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
+    rpr.add_argument("--envs", type=int, default=8, help="parallel days per episode (default 8)")
+    rpr.add_argument("--out", type=Path, default=None, help="default runs/reproduce-<scenario>")
+    rpr.set_defaults(func=cmd_reproduce)
 
     fl = sub.add_parser(
         "faults",
