@@ -8,9 +8,10 @@ the DSO's data. The result of hour t is compared with what ``Signal(t + 1).clear
 
 Which bids the DSO took is read off the recording the way the DSO takes them: the bids of
 (episode, t) that arrived after ``Signal(t)`` and before ``Signal(t + 1)``, the first valid
-one of each agent. A DSO restarted mid-episode re-runs it from the bid book of its last
-checkpoint; a repeated ``EpisodeStart`` restores the book as it was when that episode first
-started. Differences are relative to the recorded signal's largest magnitude that hour.
+one of each agent, cut to the agent's connection limit as the DSO cuts it. A DSO that
+re-runs an episode (restarted mid-episode, or a void episode) re-runs it from the bid book of
+its last checkpoint; a repeated ``EpisodeStart`` restores the book as it was when that episode
+first started. Differences are relative to the recorded signal's largest magnitude that hour.
 """
 
 from __future__ import annotations
@@ -81,6 +82,7 @@ def verify(
     opf = OPF(grid)
     profiles = load_profiles()
     agent_bus = np.array([grid.bus_index(a) for a in scn.agent_ids])
+    limit_mw = {a.agent_id: a.connection_limit_mw for a in scn.agents}
     days: dict[int, np.ndarray] = {}
     starts: dict[int, dict] = {}
     pending: dict[tuple[int, int], dict[str, np.ndarray]] = {}
@@ -134,8 +136,8 @@ def verify(
                 pending[(msg.episode, msg.t)] = {}
         elif isinstance(msg, Bid) and parsed.agent_id is not None:
             hour = pending.get((msg.episode, msg.t))
-            if hour is not None and parsed.agent_id not in hour:
-                hour[parsed.agent_id] = msg.demand_mw
+            if hour is not None and parsed.agent_id in limit_mw and parsed.agent_id not in hour:
+                hour[parsed.agent_id] = np.minimum(msg.demand_mw, limit_mw[parsed.agent_id])
     unmatched += len(pending)
     return VerifyReport(
         file=str(path),
