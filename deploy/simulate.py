@@ -6,8 +6,8 @@ carbon-flow intensity) on the packaged profile year; the agents' side is the lea
 load_agent.episode_loop, which calls them as load_agent/process.py does (one learner per agent,
 or one for all with a centralised algorithm; consensus (53) over the scenario's graph after every
 training episode). What ``lcdm up`` splits over processes comes from the same functions here:
-the days (dso_service.days.episode_days, drawn with the run's seed as the DSO draws them), each
-agent's meter data (AgentSpec.meter_mw) and the learners' settings and seeds
+the days and episode seeds (dso_service.days.draw_episode, drawn with the run's seed as the DSO
+draws them), each agent's meter data (AgentSpec.meter_mw) and the learners' settings and seeds
 (launcher.learner_config). Evaluation: every held-out test day, deterministic actions.
 """
 
@@ -23,7 +23,7 @@ import torch
 
 from deploy.launcher import learner_config, speakers
 from deploy.scenario import Scenario, load_scenario
-from dso_service.days import episode_days, eval_episodes
+from dso_service.days import EpisodeDraw, draw_episode, eval_episodes
 from dso_service.grid import load_grid
 from dso_service.market import clear_hour, hour_inputs
 from dso_service.opf import OPF
@@ -36,10 +36,12 @@ from load_agent.observation import ObservedClearing, PublicInputs
 
 @dataclass(frozen=True)
 class ProfileDays:
-    """E days of the profile year: their indices and every agent's meter data [E, T, A]."""
+    """E days of the profile year: their indices, every agent's meter data [E, T, A] and the
+    episode's sampling seed."""
 
     days: np.ndarray
     uc_mw: np.ndarray
+    seed: int
 
 
 class RealMarket:
@@ -57,9 +59,9 @@ class RealMarket:
         self.n_res = len(self.grid.res_capacity_mw)
         self.uc_year = np.stack([a.meter_mw() for a in scn.agents], axis=-1)  # [365, 24, A]
 
-    def days(self, days: np.ndarray) -> ProfileDays:
-        days = np.asarray(days, dtype=np.int64)
-        return ProfileDays(days, self.uc_year[days, : self.horizon])
+    def days(self, draw: EpisodeDraw) -> ProfileDays:
+        days = np.asarray(draw.days, dtype=np.int64)
+        return ProfileDays(days, self.uc_year[days, : self.horizon], draw.seed)
 
     def inputs(self, days: ProfileDays, t: int, last: ObservedClearing | None) -> PublicInputs:
         hour = hour_inputs(self.grid, self.profiles, days.days, t)
@@ -115,7 +117,7 @@ def simulate(
     history = []
     tic = time.perf_counter()
     for episode in range(episodes):
-        days = market.days(episode_days("train", n_envs, episode, rng))
+        days = market.days(draw_episode("train", n_envs, episode, rng))
         (log,) = run_days(groups, market, [days], scn.edges)
         row = {
             "episode": episode,
@@ -131,8 +133,9 @@ def simulate(
         history.append(row)
         progress(row)
     eval_n_envs = eval_n_envs or len(market.profiles.test_days)
+    eval_rng = np.random.default_rng(seed)  # an evaluation phase's DSO starts afresh
     tests = [
-        market.days(episode_days("eval", eval_n_envs, k, rng))
+        market.days(draw_episode("eval", eval_n_envs, k, eval_rng))
         for k in range(eval_episodes(eval_n_envs))
     ]
     evals: list[EpisodeLog] = run_days(

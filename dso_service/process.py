@@ -44,7 +44,7 @@ from bus_schema.inbox import Inbox, Liveliness, Received
 from bus_schema.jsonlog import log_event, setup_logging
 from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_subscriber
 from dso_service.config import DSOConfig
-from dso_service.days import episode_days
+from dso_service.days import draw_episode
 from dso_service.grid import load_grid
 from dso_service.market import BidBook, clear_hour, hour_inputs
 from dso_service.opf import OPF
@@ -299,8 +299,8 @@ class DSOService:
         """One episode; False (void: to be run again) when no agent bid in every hour."""
         cfg = self.cfg
         episode = self.state.episode
-        days = episode_days(cfg.split, cfg.n_envs, episode, self.rng)
-        seed = int(self.rng.integers(0, 2**31 - 1))
+        draw = draw_episode(cfg.split, cfg.n_envs, episode, self.rng)
+        days, seed = draw.days, draw.seed
         started = time.monotonic()
         pub_episode.put(
             encode(

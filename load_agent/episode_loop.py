@@ -22,10 +22,14 @@ from load_agent.observation import ObservedClearing, PublicInputs
 
 
 class Days(Protocol):
-    """E days of a market; ``uc_mw`` [E, T, A] is every agent's own meter data (MW)."""
+    """E days of a market; ``uc_mw`` [E, T, A] is every agent's own meter data (MW), ``seed``
+    the episode's sampling seed (``EpisodeStart.seed``; None: learners continue their RNG)."""
 
     @property
     def uc_mw(self) -> np.ndarray: ...
+
+    @property
+    def seed(self) -> int | None: ...
 
 
 class Market(Protocol):
@@ -107,7 +111,7 @@ def run_days(
     for days in episodes:
         n_envs = days.uc_mw.shape[0]
         for learner, cols in groups:
-            learner.begin_episode(days.uc_mw[:, :, list(cols)], train=train)
+            learner.begin_episode(days.uc_mw[:, :, list(cols)], train=train, seed=days.seed)
         last: ObservedClearing | None = None
         rewards = np.zeros((n_envs, n_agents))
         costs = np.zeros((n_envs, n_agents))

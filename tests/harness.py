@@ -77,6 +77,7 @@ class Days:
     grid_ci_t_per_mwh: np.ndarray
     res_avail_mw: np.ndarray
     uc_mw: np.ndarray
+    seed: int | None = None
 
 
 class SyntheticGrid:

@@ -31,7 +31,9 @@ from bus_schema import (
     signal_key,
 )
 from bus_schema.jsonlog import read_log
+from deploy.metrics import episode_totals
 from deploy.scenario import load_scenario
+from deploy.simulate import simulate
 from dso_service.config import DSOConfig
 from load_agent.config import AgentConfig
 from load_agent.loads import LoadParams
@@ -402,6 +404,22 @@ def test_replaying_the_agents_side_into_a_fresh_dso_clears_the_same_bids(
         assert np.array_equal(again[hour].demand_mw, c.demand_mw), hour
         assert np.array_equal(again[hour].imputed, c.imputed), hour
         assert np.array_equal(again[hour].dlmp_usd_per_mwh, c.dlmp_usd_per_mwh), hour
+
+
+def test_simulate_gives_the_bus_runs_results(trained: Path) -> None:
+    """``lcdm simulate`` with the run's seed trains and evaluates exactly as the deployment did:
+    the same days, episode seeds, meter data, learner seeds and code path, only without the bus."""
+    out = simulate("ieee33", "cmacpo", EPISODES, ENVS, 3, {})
+    totals = episode_totals(trained / "metrics")
+    assert [t["return"] for t in totals] == pytest.approx(
+        [r["team_return"] for r in out["history"]], rel=1e-9
+    )
+    assert [t["emission_t"] for t in totals] == pytest.approx(
+        [r["team_emission"] for r in out["history"]], rel=1e-9
+    )
+    total = json.loads((trained / "eval.json").read_text())["total"]
+    assert total["profit_usd_per_day"] == pytest.approx(out["result"]["eval_return"], rel=1e-9)
+    assert total["emission_t_per_day"] == pytest.approx(out["result"]["eval_emission"], rel=1e-9)
 
 
 def test_agent_killed_between_episodes_resumes_from_its_checkpoint(tmp_path: Path) -> None:
