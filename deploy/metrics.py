@@ -7,11 +7,13 @@ these functions only aggregate them for the operator (the launcher and ``lcdm re
 from __future__ import annotations
 
 import csv
-import json
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+
+from dso_service.results import read_results
+from load_agent.eval_log import AgentEval, read_eval
 
 
 def read_metrics(metrics_dir: Path) -> dict[str, list[dict[str, str]]]:
@@ -76,29 +78,28 @@ def summarize_eval(agent_eval_dir: Path, dso_results: Path) -> dict:
     allowance (0 when under), averaged over the evaluated days. The total's violation is that
     of the team's summed emission against the summed allowance.
     """
-    agents: dict[str, dict] = {}
+    agents: dict[str, AgentEval] = {}
     for path in sorted(Path(agent_eval_dir).glob("*.json")):
-        agents.update(json.loads(path.read_text()))
+        agents.update(read_eval(path))
     if not agents:
         raise ValueError(f"no agent evaluation results in {agent_eval_dir}")
-    days = sorted({d for a in agents.values() for d in a["days"]}, key=int)
+    days = sorted({d for a in agents.values() for d in a.days}, key=int)
     out_agents = {}
     for agent_id, entry in sorted(agents.items(), key=lambda kv: kv[0]):
-        per_day = [entry["days"][d] for d in days]
+        per_day = [entry.days[d] for d in days]
         out_agents[agent_id] = {
-            "profit_usd_per_day": float(np.mean([x["profit_usd"] for x in per_day])),
-            "emission_t_per_day": float(np.mean([x["emission_t"] for x in per_day])),
-            "allowance_t": entry["allowance_t"],
-            "violation_rate": float(np.mean([x["violation"] for x in per_day])),
+            "profit_usd_per_day": float(np.mean([x.profit_usd for x in per_day])),
+            "emission_t_per_day": float(np.mean([x.emission_t for x in per_day])),
+            "allowance_t": entry.allowance_t,
+            "violation_rate": float(np.mean([x.violation for x in per_day])),
         }
-    allowance = sum(a["allowance_t"] for a in agents.values())
-    team_em = [sum(a["days"][d]["emission_t"] for a in agents.values()) for d in days]
+    allowance = sum(a.allowance_t for a in agents.values())
+    team_em = [sum(a.days[d].emission_t for a in agents.values()) for d in days]
     v_min, v_max, shed = np.inf, -np.inf, 0.0
-    for line in Path(dso_results).read_text().splitlines():
-        hour = json.loads(line)
-        v_min = min(v_min, *hour["v_pu_min"])
-        v_max = max(v_max, *hour["v_pu_max"])
-        shed += sum(hour["shed_mw"])
+    for hour in read_results(Path(dso_results)):
+        v_min = min(v_min, *hour.v_pu_min)
+        v_max = max(v_max, *hour.v_pu_max)
+        shed += sum(hour.shed_mw)
     return {
         "days": [int(d) for d in days],
         "agents": out_agents,

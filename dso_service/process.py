@@ -9,15 +9,12 @@ bytes and keeps time.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
-from pathlib import Path
 from typing import TextIO
 
 import numpy as np
 import zenoh
-from pydantic import BaseModel
 
 from bus_schema import (
     ANY_AGENT,
@@ -39,7 +36,6 @@ from bus_schema import (
     signal_key,
 )
 from bus_schema.faults import Injector
-from bus_schema.files import atomic_write_text
 from bus_schema.inbox import Inbox, Liveliness, Received
 from bus_schema.jsonlog import log_event, setup_logging
 from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_subscriber
@@ -49,28 +45,11 @@ from dso_service.grid import load_grid
 from dso_service.market import BidBook, clear_hour, hour_inputs
 from dso_service.opf import OPF
 from dso_service.profiles import load_profiles
+from dso_service.results import hour_result, write_result
+from dso_service.state import load_state, save_state
 
 MAX_VOID_EPISODES = 3
 """The DSO gives up (exit 1) after this many episodes in a row in which no agent took part."""
-
-
-class DSOState(BaseModel):
-    """What the DSO needs to resume exactly: the episode counter, its RNG and the bid book."""
-
-    episode: int = 0
-    rng: dict
-    bid_book: dict | None = None
-
-
-def _state_path(cfg: DSOConfig) -> Path:
-    return cfg.state_dir / "dso_state.json"
-
-
-def _load_state(cfg: DSOConfig) -> DSOState:
-    path = _state_path(cfg)
-    if path.exists():
-        return DSOState.model_validate_json(path.read_text())
-    return DSOState(rng=np.random.default_rng(cfg.seed).bit_generator.state)
 
 
 class DSOService:
@@ -81,7 +60,7 @@ class DSOService:
         self.opf = OPF(self.grid)
         self.profiles = load_profiles()
         self.agent_bus = np.array([self.grid.bus_index(a) for a in cfg.agent_ids])
-        self.state = _load_state(cfg)
+        self.state = load_state(cfg.state_dir, cfg.seed)
         self.rng = np.random.default_rng()
         self.rng.bit_generator.state = self.state.rng
         self.book = BidBook(cfg.agent_ids, cfg.n_envs, cfg.horizon)
@@ -277,7 +256,7 @@ class DSOService:
                         self.state.episode += 1
                         self.state.rng = self.rng.bit_generator.state
                         self.state.bid_book = self.book.state()
-                        atomic_write_text(_state_path(cfg), self.state.model_dump_json())
+                        save_state(cfg.state_dir, self.state)
             finally:
                 token.undeclare()
                 inbox.close()
@@ -361,25 +340,9 @@ class DSOService:
                 shed_mw=hour.shed_mw,
                 v_pu_min=hour.v_pu_min,
             )
-            statuses = sorted({r.status for r in hour.results})
-            results.write(
-                json.dumps(
-                    {
-                        "split": cfg.split,
-                        "episode": episode,
-                        "t": t,
-                        "days": days.tolist(),
-                        "status": statuses,
-                        "v_pu_min": hour.v_pu_min.tolist(),
-                        "v_pu_max": hour.v_pu_max.tolist(),
-                        "shed_mw": [float(r.shed_mw.sum()) for r in hour.results],
-                        "cost_usd": [float(r.cost_usd_per_h) for r in hour.results],
-                        "gap": max(float(r.gap_pu) for r in hour.results),
-                        "imputed": [cfg.agent_ids[a] for a in np.flatnonzero(imputed[0])],
-                    }
-                )
-                + "\n"
-            )
+            imputed_agents = [cfg.agent_ids[a] for a in np.flatnonzero(imputed[0])]
+            row = hour_result(cfg.split, episode, t, days, hour, imputed_agents)
+            write_result(results, row)
             if not hour.ok:
                 log_event(
                     self.logger,
@@ -387,7 +350,7 @@ class DSOService:
                     logging.WARNING,
                     episode=episode,
                     t=t,
-                    status=statuses,
+                    status=row.status,
                 )
         results.flush()
         ready = self._wait_ready(inbox, episode)

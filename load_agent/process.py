@@ -10,15 +10,10 @@ Everything private (rewards, costs, parameters) stays in this process and its ru
 
 from __future__ import annotations
 
-import csv
-import hashlib
-import io
-import json
 import logging
 import math
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -42,34 +37,17 @@ from bus_schema import (
     signal_key,
 )
 from bus_schema.faults import Injector
-from bus_schema.files import atomic_write_bytes, atomic_write_text
 from bus_schema.inbox import Inbox, Liveliness, Received
 from bus_schema.jsonlog import log_event, setup_logging
 from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_subscriber
+from load_agent.checkpoint import Checkpoint, load_checkpoint, save_checkpoint, state_digest
 from load_agent.config import AgentConfig
 from load_agent.consensus import consensus_distance, mix
+from load_agent.eval_log import append_eval
 from load_agent.learners import Learner
+from load_agent.metrics_log import append_metrics
 from load_agent.observation import ObservedClearing, PublicInputs
 
-METRIC_FIELDS = [
-    "episode",
-    "agent",
-    "return",
-    "cost",
-    "allowance",
-    "kl",
-    "cpo_case",
-    "lam",
-    "nu",
-    "accepted_fraction",
-    "loss_v",
-    "loss_c",
-    "consensus_distance",
-    "neighbours_heard",
-    "imputed_hours",
-]
-
-CHECKPOINT = "checkpoint.pt"
 CRITIC_REPEAT_S = 1.0
 
 
@@ -93,43 +71,15 @@ class OutgoingCritic:
             self.last_put = now
 
 
-def state_digest(obj: object) -> str:
-    """SHA-256 over every tensor, array and scalar of a (nested) state dict, in key order.
+@dataclass
+class Publishers:
+    """The publishers of one agent id this process speaks for; ``bid_matched`` once a
+    subscriber (the DSO) has matched its bid publisher."""
 
-    Logged at save and after load, so a resumed process shows it holds exactly the saved state.
-    """
-    h = hashlib.sha256()
-
-    def walk(x: object) -> None:
-        if isinstance(x, dict):
-            for k in sorted(x, key=str):
-                h.update(str(k).encode())
-                walk(x[k])
-        elif isinstance(x, (list, tuple)):
-            for v in x:
-                walk(v)
-        elif isinstance(x, torch.Tensor):
-            h.update(x.detach().cpu().contiguous().numpy().tobytes())
-        elif isinstance(x, np.ndarray):
-            h.update(np.ascontiguousarray(x).tobytes())
-        else:
-            h.update(repr(x).encode())
-
-    walk(obj)
-    return h.hexdigest()
-
-
-def save_checkpoint(path: Path, learner_state: dict, episodes_done: int) -> None:
-    """Atomically write everything needed to resume exactly (temp file + rename)."""
-    buf = io.BytesIO()
-    torch.save({"learner": learner_state, "episodes_done": episodes_done}, buf)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def load_checkpoint(path: Path) -> dict | None:
-    if not path.exists():
-        return None
-    return torch.load(path, map_location="cpu", weights_only=False)
+    bid: zenoh.Publisher
+    ready: zenoh.Publisher
+    critic: zenoh.Publisher
+    bid_matched: bool = False
 
 
 class AgentProcess:
@@ -141,11 +91,10 @@ class AgentProcess:
         self.cols = np.array([cfg.agent_ids.index(a) for a in self.own])
         self.uc_mw = np.asarray(cfg.uc_mw, dtype=float)  # [n_loads, 365, 24]
         self.learner = Learner(cfg.learner, cfg.loads, len(cfg.agent_ids), cfg.n_res)
-        self.checkpoint_path = cfg.checkpoint_dir / CHECKPOINT
         self.episodes_done = 0
-        if (ckpt := load_checkpoint(self.checkpoint_path)) is not None:
-            self.learner.load_state_dict(ckpt["learner"])
-            self.episodes_done = int(ckpt["episodes_done"])
+        if (ckpt := load_checkpoint(cfg.checkpoint_dir)) is not None:
+            self.learner.load_state_dict(ckpt.learner)
+            self.episodes_done = ckpt.episodes_done
             log_event(
                 self.logger,
                 "checkpoint loaded",
@@ -199,7 +148,7 @@ class AgentProcess:
         self.costs.append(cost)
         self.imputed_hours += int((~valid).any(axis=0).sum())
 
-    def _act(self, signal: Signal, pubs: dict[str, dict]) -> None:
+    def _act(self, signal: Signal, pubs: dict[str, Publishers]) -> None:
         fc = signal.forecast
         assert fc is not None
         n_envs, n_agents = fc.price_usd_per_mwh.shape[0], len(signal.agent_ids)
@@ -224,12 +173,12 @@ class AgentProcess:
         demand = self.learner.act(inputs, deterministic=self.episode.split == "eval")
         for i, agent_id in enumerate(self.own):
             pub = pubs[agent_id]
-            if not pub["matched"]:
-                pub["matched"] = wait_for_subscriber(pub["bid"], 10.0)
+            if not pub.bid_matched:
+                pub.bid_matched = wait_for_subscriber(pub.bid, 10.0)
             bid = Bid(run=self.cfg.run, episode=signal.episode, t=signal.t, demand_mw=demand[:, i])
-            pub["bid"].put(encode(bid))
+            pub.bid.put(encode(bid))
 
-    def _finish(self, session_pubs: dict[str, dict], critics: Inbox) -> None:
+    def _finish(self, pubs: dict[str, Publishers], critics: Inbox) -> None:
         """After hour T-1: learn (train) or record (eval), then Ready."""
         start = self.episode
         assert start is not None
@@ -241,20 +190,30 @@ class AgentProcess:
         cost = np.sum(self.costs, axis=0) if self.costs else np.zeros_like(ret)
         if start.split == "train":
             diag = self.learner.update()
-            distance, heard = self._consensus(start.episode, session_pubs, critics)
+            distance, heard = self._consensus(start.episode, pubs, critics)
             self.episodes_done = start.episode + 1
             state = self.learner.state_dict()
-            save_checkpoint(self.checkpoint_path, state, self.episodes_done)
+            save_checkpoint(self.cfg.checkpoint_dir, Checkpoint(state, self.episodes_done))
             log_event(
                 self.logger,
                 "checkpoint saved",
                 episodes_done=self.episodes_done,
                 digest=state_digest(state),
             )
-            self._write_metrics(start.episode, ret, cost, diag, distance, heard)
+            append_metrics(
+                self.cfg.metrics_file,
+                start.episode,
+                self.cfg.loads,
+                ret,
+                cost,
+                diag,
+                distance,
+                heard,
+                self.imputed_hours,
+            )
         else:
-            self._write_eval(start, ret, cost)
-        self._say_ready(start.episode, session_pubs)
+            append_eval(self.cfg.eval_file, self.cfg.loads, start.days.tolist(), ret, cost)
+        self._say_ready(start.episode, pubs)
         log_event(
             self.logger,
             "episode done",
@@ -265,13 +224,15 @@ class AgentProcess:
         )
         self.episode = None
 
-    def _consensus(self, episode: int, pubs: dict[str, dict], critics: Inbox) -> tuple[float, int]:
+    def _consensus(
+        self, episode: int, pubs: dict[str, Publishers], critics: Inbox
+    ) -> tuple[float, int]:
         """Average the shared critic with the neighbours heard from before the deadline (53)."""
         if not (self.learner.shares_critic and self.cfg.neighbours):
             return math.nan, 0
         own_id = self.own[0]
         own = self.learner.critic_vector()
-        pub = pubs[own_id]["critic"]
+        pub = pubs[own_id].critic
         wait_for_subscriber(pub, self.cfg.timing.consensus_deadline_s)
         deadline = time.monotonic() + self.cfg.timing.consensus_deadline_s
         self.outgoing_critic = OutgoingCritic(
@@ -312,58 +273,6 @@ class AgentProcess:
         distance = consensus_distance([own, *received.values()]) if received else 0.0
         return float(distance), len(received)
 
-    # --- files ---------------------------------------------------------------------------
-    def _write_metrics(
-        self,
-        episode: int,
-        ret: np.ndarray,
-        cost: np.ndarray,
-        diag: dict,
-        distance: float,
-        heard: int,
-    ) -> None:
-        path = self.cfg.metrics_file
-        new = not path.exists()
-        with path.open("a", newline="", encoding="utf-8") as f:
-            writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
-            if new:
-                writer.writeheader()
-            for i, load in enumerate(self.cfg.loads):
-                writer.writerow(
-                    {
-                        "episode": episode,
-                        "agent": load.agent_id,
-                        "return": float(ret[:, i].mean()),
-                        "cost": float(cost[:, i].mean()),
-                        "allowance": load.allowance_t,
-                        "kl": diag.get("kl", math.nan),
-                        "cpo_case": diag.get("cpo_case", ""),
-                        "lam": diag.get("lam", math.nan),
-                        "nu": diag.get("nu", math.nan),
-                        "accepted_fraction": diag.get("accepted_fraction", math.nan),
-                        "loss_v": diag.get("loss_v", math.nan),
-                        "loss_c": diag.get("loss_c", math.nan),
-                        "consensus_distance": distance,
-                        "neighbours_heard": heard,
-                        "imputed_hours": self.imputed_hours,
-                    }
-                )
-
-    def _write_eval(self, start: EpisodeStart, ret: np.ndarray, cost: np.ndarray) -> None:
-        """Append this eval episode's per-day profit, emission and violation (paper's rate)."""
-        path = self.cfg.eval_file
-        book = json.loads(path.read_text()) if path.exists() else {}
-        for i, load in enumerate(self.cfg.loads):
-            entry = book.setdefault(load.agent_id, {"allowance_t": load.allowance_t, "days": {}})
-            for e, day in enumerate(start.days.tolist()):
-                emission = float(cost[e, i])
-                entry["days"][str(day)] = {
-                    "profit_usd": float(ret[e, i]),
-                    "emission_t": emission,
-                    "violation": max(0.0, emission - load.allowance_t) / load.allowance_t,
-                }
-        atomic_write_text(path, json.dumps(book, indent=1))
-
     # --- the loop ------------------------------------------------------------------------
     def run(self) -> int:
         cfg = self.cfg
@@ -388,12 +297,11 @@ class AgentProcess:
                 critics.subscribe(critic_key(cfg.run, neighbour))
                 critics.watch_liveliness(alive_agent_key(cfg.run, neighbour))
             pubs = {
-                a: {
-                    "bid": declare_publisher(session, bid_key(cfg.run, a)),
-                    "ready": declare_publisher(session, ready_key(cfg.run, a)),
-                    "critic": declare_publisher(session, critic_key(cfg.run, a)),
-                    "matched": False,
-                }
+                a: Publishers(
+                    bid=declare_publisher(session, bid_key(cfg.run, a)),
+                    ready=declare_publisher(session, ready_key(cfg.run, a)),
+                    critic=declare_publisher(session, critic_key(cfg.run, a)),
+                )
                 for a in self.own
             }
             tokens = [declare_token(session, alive_agent_key(cfg.run, a)) for a in self.own]
@@ -405,7 +313,7 @@ class AgentProcess:
                 inbox.close()
                 critics.close()
 
-    def _loop(self, inbox: Inbox, critics: Inbox, pubs: dict[str, dict]) -> int:
+    def _loop(self, inbox: Inbox, critics: Inbox, pubs: dict[str, Publishers]) -> int:
         dso_key = alive_dso_key(self.cfg.run)
         while True:
             if self.outgoing_critic is not None:
@@ -469,7 +377,7 @@ class AgentProcess:
         episode, epoch = self.started
         return start.episode < episode or (start.episode == episode and self.dso_epoch == epoch)
 
-    def _drain(self, pubs: dict[str, dict], critics: Inbox) -> None:
+    def _drain(self, pubs: dict[str, Publishers], critics: Inbox) -> None:
         """Step through buffered signals in hour order.
 
         Signals and EpisodeStart come from different publishers, so a Signal may arrive
@@ -507,11 +415,11 @@ class AgentProcess:
         if current is not None:
             self.pending = {k: v for k, v in self.pending.items() if k[0] >= current}
 
-    def _say_ready(self, episode: int, pubs: dict[str, dict]) -> None:
+    def _say_ready(self, episode: int, pubs: dict[str, Publishers]) -> None:
         for agent_id in self.own:
-            pubs[agent_id]["ready"].put(encode(Ready(run=self.cfg.run, episode=episode)))
+            pubs[agent_id].ready.put(encode(Ready(run=self.cfg.run, episode=episode)))
 
-    def _step(self, signal: Signal, pubs: dict[str, dict], critics: Inbox) -> None:
+    def _step(self, signal: Signal, pubs: dict[str, Publishers], critics: Inbox) -> None:
         assert self.episode is not None
         if signal.n_envs != self.episode.n_envs:
             log_event(

@@ -1,0 +1,67 @@
+"""The agent's checkpoint: one torch file holding the learner's state and the episode count.
+
+Written atomically after every training episode, loaded at start, so a restarted process
+resumes exactly; :func:`state_digest` is logged at save and after load to show it does.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bus_schema.files import atomic_write_bytes
+
+CHECKPOINT_FILE = "checkpoint.pt"
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """What a resumed agent needs: its learner's ``state_dict`` and the episodes done."""
+
+    learner: dict[str, Any]
+    episodes_done: int
+
+
+def state_digest(obj: object) -> str:
+    """SHA-256 over every tensor, array and scalar of a (nested) state dict, in key order."""
+    h = hashlib.sha256()
+
+    def walk(x: object) -> None:
+        if isinstance(x, dict):
+            for k in sorted(x, key=str):
+                h.update(str(k).encode())
+                walk(x[k])
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                walk(v)
+        elif isinstance(x, torch.Tensor):
+            h.update(x.detach().cpu().contiguous().numpy().tobytes())
+        elif isinstance(x, np.ndarray):
+            h.update(np.ascontiguousarray(x).tobytes())
+        else:
+            h.update(repr(x).encode())
+
+    walk(obj)
+    return h.hexdigest()
+
+
+def save_checkpoint(checkpoint_dir: Path, ckpt: Checkpoint) -> None:
+    """Atomically write ``checkpoint_dir/CHECKPOINT_FILE`` (temp file + rename)."""
+    buf = io.BytesIO()
+    torch.save({"learner": ckpt.learner, "episodes_done": ckpt.episodes_done}, buf)
+    atomic_write_bytes(checkpoint_dir / CHECKPOINT_FILE, buf.getvalue())
+
+
+def load_checkpoint(checkpoint_dir: Path) -> Checkpoint | None:
+    """The checkpoint in ``checkpoint_dir``, or None when there is none yet."""
+    path = checkpoint_dir / CHECKPOINT_FILE
+    if not path.exists():
+        return None
+    raw = torch.load(path, map_location="cpu", weights_only=False)
+    return Checkpoint(learner=raw["learner"], episodes_done=int(raw["episodes_done"]))
