@@ -3,9 +3,9 @@
 Table I, and the values the paper omits, each documented in the TOML).
 
 Per unit: ``base_mva`` from the asset file and each bus's ``vn_kv``. Branch impedances,
-charging and transformer taps are taken from pandapower's own internal (pypower) branch model
-(on its ``sn_mva``, rescaled to ``base_mva``), so the OPF and ``runpp`` on
-:meth:`Grid.to_pandapower` model the same physics.
+charging and transformer taps are taken from pandapower's branch model as its public PYPOWER
+converter (``to_ppc``) exports it (on its ``sn_mva``, rescaled to ``base_mva``), so the OPF
+and ``runpp`` on :meth:`Grid.to_pandapower` model the same physics.
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ from typing import Literal
 import numpy as np
 import pandapower as pp
 import pandapower.networks as pn
-from pandapower.pypower import idx_brch
+from pandapower.converter.pypower import to_ppc
+from pandapower.pypower import idx_brch, idx_bus
 from pandapower.toolbox import reindex_buses
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -233,16 +234,19 @@ def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
     index = {b: i for i, b in enumerate(bus_names)}
     n_bus = len(bus_names)
 
-    # pandapower's internal branch model (lines, then trafos), on sn_mva and bus vn_kv
-    probe = copy.deepcopy(net)
-    pp.runpp(probe, numba=False)
-    lookup = probe._pd2ppc_lookups["bus"]
-    if not np.array_equal(lookup[np.arange(n_bus)], np.arange(n_bus)):
+    # pandapower's branch model (lines, then trafos) on sn_mva and bus vn_kv, as its public
+    # PYPOWER converter exports it: the same equations its power flow solves
+    ppc = to_ppc(copy.deepcopy(net), init="flat", calculate_voltage_angles=True)
+    ppc_bus = ppc["bus"]
+    if len(ppc_bus) != n_bus or not np.array_equal(ppc_bus[:, idx_bus.BUS_I], np.arange(n_bus)):
         raise ValueError(f"{name}: pandapower merged or reordered buses")
-    br = probe._ppc["branch"]
-    for col in ("BR_R_ASYM", "BR_X_ASYM", "BR_G_ASYM", "BR_B_ASYM", "BR_G", "SHIFT"):
-        if np.abs(br[:, getattr(idx_brch, col)]).max(initial=0.0) > 1e-12:
-            raise ValueError(f"{name}: branch column {col} is nonzero; not modelled")
+    if not np.allclose(ppc_bus[:, idx_bus.BASE_KV], net.bus.vn_kv.to_numpy()):
+        raise ValueError(f"{name}: pandapower's bus voltage bases differ from bus.vn_kv")
+    br = ppc["branch"]
+    extra = ("branch_r_asym", "branch_x_asym", "branch_g", "branch_g_asym", "branch_b_asym")
+    nonzero = [k for k in extra if k in ppc] + (["shift"] if np.any(br[:, idx_brch.SHIFT]) else [])
+    if nonzero:
+        raise ValueError(f"{name}: branch {', '.join(nonzero)} nonzero; not modelled")
     f = br[:, idx_brch.F_BUS].real.astype(int)
     t = br[:, idx_brch.T_BUS].real.astype(int)
     tap = br[:, idx_brch.TAP].real
@@ -264,7 +268,9 @@ def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
     if len(net.trafo):
         i_max_pu[n_l:] = net.trafo.sn_mva.to_numpy() / base * assets.trafo_max_loading_percent / 100
     if len(br) != n_l + len(net.trafo):
-        raise ValueError(f"{name}: unexpected branch elements {probe._pd2ppc_lookups['branch']}")
+        raise ValueError(
+            f"{name}: {len(br)} branches but {n_l} lines and {len(net.trafo)} transformers"
+        )
 
     def per_bus(table: str, col: str, factor: str) -> np.ndarray:
         """Sum of ``col`` x ``factor`` (load scaling, shunt step) per bus, in-service rows."""
