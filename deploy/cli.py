@@ -220,11 +220,14 @@ def cmd_faults(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_bench(args: argparse.Namespace) -> int:
-    if args.what == "opf":
-        from dso_service.bench import main as bench_opf
+def cmd_bench_opf(args: argparse.Namespace) -> int:
+    from dso_service.bench import bench, bench_table
 
-        return bench_opf([]) or 0
+    print(bench_table([bench(n, e, args.repeats) for n in args.networks for e in args.sizes]))
+    return 0
+
+
+def cmd_bench_train(args: argparse.Namespace) -> int:
     from deploy.bench import bench_train
 
     return bench_train(args.n_envs, args.episodes)
@@ -369,6 +372,9 @@ def cmd_audit(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from typing import get_args
+
+    from dso_service.grid import NetworkName
     from load_agent.algos import ALGOS
 
     algos = list(ALGOS)
@@ -455,7 +461,6 @@ def build_parser() -> argparse.ArgumentParser:
         "fresh deployment; writes DIR/eval.json and prints the table.",
     )
     ev.add_argument("--run-dir", required=True, type=Path, help="a directory made by lcdm up")
-    ev.add_argument("--split", default="test", choices=["test"], help="days to evaluate on")
     ev.add_argument(
         "--envs", dest="n_envs", type=int, default=0, help="days per episode (default: all)"
     )
@@ -526,10 +531,34 @@ def build_parser() -> argparse.ArgumentParser:
         description="opf: OPF time per instance vs Clarabel's own time; train: env-steps/s of "
         "a short training over the bus vs the DSO's bare OPF throughput at the same E.",
     )
-    bn.add_argument("what", choices=["opf", "train"])
-    bn.add_argument("--envs", dest="n_envs", type=int, default=4, help="train: E (default 4)")
-    bn.add_argument("--episodes", type=int, default=3, help="train: episodes (default 3)")
-    bn.set_defaults(func=cmd_bench)
+    what = bn.add_subparsers(dest="what", required=True, metavar="WHAT")
+    bo = what.add_parser(
+        "opf",
+        help="OPF wall time per instance beside Clarabel's own solve time",
+        description="Clear --repeats batches of E seeded synthetic hours per network and E; "
+        "print the median whole and Clarabel milliseconds per instance.",
+    )
+    bo.add_argument(
+        "--networks",
+        nargs="+",
+        default=["ieee33", "ieee123"],
+        choices=list(get_args(NetworkName)),
+        help="networks to clear (default both)",
+    )
+    bo.add_argument(
+        "--sizes", nargs="+", type=int, default=[1, 16], help="batch sizes E (default 1 16)"
+    )
+    bo.add_argument("--repeats", type=int, default=20, help="batches per size (default 20)")
+    bo.set_defaults(func=cmd_bench_opf)
+    bt = what.add_parser(
+        "train",
+        help="env-steps/s of a short training over the bus vs the bare batched OPF",
+        description="Train cmacpo on ieee33 for --episodes over a real deployment and compare "
+        "its env-steps/s with the DSO's bare batched OPF at the same E.",
+    )
+    bt.add_argument("--envs", dest="n_envs", type=int, default=4, help="E (default 4)")
+    bt.add_argument("--episodes", type=int, default=3, help="training episodes (default 3)")
+    bt.set_defaults(func=cmd_bench_train)
     rc = sub.add_parser(
         "record",
         help="MCAP recordings: recover a cut file, export to JSON",
@@ -649,7 +678,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        code: int = args.func(args)
+        return code
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -21,6 +21,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from bus_schema import keys
 from bus_schema.faults import MessageFaults
 from bus_schema.files import atomic_write_text
 from bus_schema.jsonlog import LogTail, read_log
@@ -350,6 +351,7 @@ def run_phase(
     scn = load_scenario(spec.scenario)
     run = spec.run if phase.split == "train" else f"{spec.run}-eval"
     procs_of = speakers(scn, spec.algo)
+    roles = acl.roles(procs_of, scn.edges, run)
     files = write_private_files(spec, scn, phase, episodes, n_envs, run, plan)
     rfiles = write_router_files(phase.dir, procs_of, scn.edges, run)
     router = Supervised("router", router_argv(rfiles.router_config), phase.logs / "router.stderr")
@@ -423,7 +425,7 @@ def run_phase(
             now = pids()
             if live_seen and now != deployed and None not in now.values():
                 meter.sample(now)  # written at first and after every restart: pids current
-                _write_deployment(phase, rfiles.endpoint, now, scn, meter)
+                _write_deployment(phase, run, rfiles.endpoint, now, scn, roles, meter)
                 deployed = now
             if progress is not None and (line := progress()) and line != last_progress:
                 log(line)
@@ -434,7 +436,7 @@ def run_phase(
         meter.sample(pids())  # the DSO has ended: the others, at their peak, before they stop
         if deployed is not None:
             live = {name: pid for name, pid in pids().items() if pid is not None}
-            _write_deployment(phase, rfiles.endpoint, {**deployed, **live}, scn, meter)
+            _write_deployment(phase, run, rfiles.endpoint, {**deployed, **live}, scn, roles, meter)
     finally:
         if schedule is not None:
             schedule.finish()
@@ -468,18 +470,29 @@ def _wait_for_event(log_file: Path, event: str, timeout_s: float) -> None:
 
 def _write_deployment(
     phase: Phase,
+    run: str,
     endpoint: str,
     pids: dict[str, int | None],
     scn: Scenario,
+    roles: dict[str, acl.Role],
     meter: UsageMeter,
 ) -> None:
-    """deployment.json: who runs where, with every process's PSS and CPU time as last sampled
+    """deployment.json: who runs where (the run id, each process's pid and the key expressions
+    it publishes and announces), with every process's PSS and CPU time as last sampled
     (rewritten when the DSO has ended, so the peaks then cover the whole phase)."""
     usage = {name: u.model_dump() for name, u in meter.usage.items()}
     info = {
+        "run": run,
+        "key_prefix": keys.run_prefix(run),
         "router": {"endpoint": endpoint, "pid": pids["router"], **usage.get("router", {})},
         "processes": [
-            {"name": name, "pid": pid, **usage.get(name, {})}
+            {
+                "name": name,
+                "pid": pid,
+                "publishes": roles[name].publishes,
+                "tokens": roles[name].tokens,
+                **usage.get(name, {}),
+            }
             for name, pid in pids.items()
             if name != "router"
         ],

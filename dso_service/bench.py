@@ -1,6 +1,6 @@
 """OPF benchmark: wall time per cleared hour beside Clarabel's own solve time, same run.
 
-``python -m dso_service.bench [--repeats N] [--sizes 1 16] [--networks ieee33 ieee123]``
+``lcdm bench opf [--repeats N] [--sizes 1 16] [--networks ieee33 ieee123]``
 
 Each repeat clears E fresh hours (nominal loads scaled 0.5..1.1 per bus, renewable availability
 0..1 of capacity, price 20..200 $/MWh; seeded) through ``OPF.solve_batch``. "whole" is the wall
@@ -11,7 +11,6 @@ builds and canonicalises the problem and is reported separately as "build".
 
 from __future__ import annotations
 
-import argparse
 import time
 from dataclasses import dataclass
 
@@ -69,24 +68,15 @@ def bench(network: NetworkName, n_envs: int, repeats: int, seed: int = 0) -> Ben
     )
 
 
-def main(argv: list[str] | None = None) -> list[BenchRow]:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--networks", nargs="+", default=["ieee33", "ieee123"])
-    ap.add_argument("--sizes", nargs="+", type=int, default=[1, 16])
-    ap.add_argument("--repeats", type=int, default=20)
-    args = ap.parse_args(argv)
-    rows = [bench(n, n_envs, args.repeats) for n in args.networks for n_envs in args.sizes]
-    print(
+def bench_table(rows: list[BenchRow]) -> str:
+    """The rows as the fixed-width table ``lcdm bench opf`` prints."""
+    lines = [
         f"{'network':<8} {'E':>3} {'build s':>8} {'whole ms/inst':>14} "
         f"{'clarabel ms/inst':>17} {'ratio':>6} {'optimal':>9}"
-    )
+    ]
     for r in rows:
-        print(
-            f"{r.network:<8} {r.E:>3} {r.build_s:>8.3f} {r.whole_ms:>14.3f} "
+        lines.append(
+            f"{r.network:<8} {r.n_envs:>3} {r.build_s:>8.3f} {r.whole_ms:>14.3f} "
             f"{r.clarabel_ms:>17.3f} {r.ratio:>6.2f} {r.n_optimal:>4}/{r.n_solved:<4}"
         )
-    return rows
-
-
-if __name__ == "__main__":
-    main()
+    return "\n".join(lines)

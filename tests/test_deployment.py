@@ -24,10 +24,13 @@ from bus_schema import (
     Critic,
     SchemaError,
     Signal,
+    alive_dso_key,
     bid_key,
     critic_key,
     decode,
+    dso_messages,
     parse_key,
+    run_prefix,
     signal_key,
 )
 from bus_schema.jsonlog import read_log
@@ -62,7 +65,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
         "--run-dir", str(run_dir), "--record", str(run_dir / "bus.mcap"), "--no-eval",
     )  # fmt: skip
     assert up.returncode == 0, up.stderr[-4000:]
-    ev = _lcdm("eval", "--run-dir", str(run_dir), "--split", "test")
+    ev = _lcdm("eval", "--run-dir", str(run_dir))
     assert ev.returncode == 0, ev.stderr[-4000:]
     assert "total" in ev.stdout
     return run_dir
@@ -78,8 +81,16 @@ def test_every_process_exits_zero(trained: Path) -> None:
 
 def test_deployment_json_names_every_process(trained: Path) -> None:
     info = json.loads((trained / "deployment.json").read_text())
+    run = json.loads((trained / "run.json").read_text())["run"]
+    assert info["run"] == run and info["key_prefix"] == run_prefix(run)
     assert info["router"]["endpoint"].startswith("tcp/127.0.0.1:")
     assert {p["name"] for p in info["processes"]} == {"dso", "recorder", *AGENTS}
+    by_name = {p["name"]: p for p in info["processes"]}
+    assert by_name["dso"]["publishes"] == [dso_messages(run)]
+    assert by_name["dso"]["tokens"] == [alive_dso_key(run)]
+    assert by_name["recorder"]["publishes"] == [] and by_name["recorder"]["tokens"] == []
+    for process, agent_id in zip(AGENTS, SCENARIO.agent_ids, strict=True):
+        assert {parse_key(k).agent_id for k in by_name[process]["publishes"]} == {agent_id}
     assert all(isinstance(p["pid"], int) for p in info["processes"])
     # rewritten when the DSO has ended: every process's peak PSS over the phase, in KiB
     for p in [info["router"], *info["processes"]]:

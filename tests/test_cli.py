@@ -1,0 +1,131 @@
+"""Every ``lcdm`` verb once, as a user runs it: its help, and a real quick run where one is
+cheap, each ending with an integer exit code (0 done, 1 failed run, 2 bad input)."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import deploy.faults
+from deploy.cli import main
+from load_agent.loads import LoadParams
+from load_agent.metrics_log import append_metrics
+
+KNOWN_VERBS = {"up", "eval", "router", "report", "faults", "bench"}
+PLAN = Path(deploy.faults.__file__).parent / "combined.toml"
+
+
+def _lcdm(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+def _verbs(capsys: pytest.CaptureFixture[str]) -> set[str]:
+    with pytest.raises(SystemExit) as exit_:
+        main(["--help"])
+    assert exit_.value.code == 0
+    # argparse lists each sub-command with its help, indented under the positional arguments
+    return set(re.findall(r"^    (\w+)\s{2,}\S", capsys.readouterr().out, flags=re.M))
+
+
+def test_every_verb_has_help_that_exits_zero(capsys: pytest.CaptureFixture[str]) -> None:
+    verbs = _verbs(capsys)
+    assert verbs >= KNOWN_VERBS, verbs
+    for verb in sorted(verbs):
+        with pytest.raises(SystemExit) as exit_:
+            main([verb, "--help"])
+        assert exit_.value.code == 0, verb
+        assert "usage: lcdm " + verb in capsys.readouterr().out
+    for what in ("opf", "train"):
+        with pytest.raises(SystemExit) as exit_:
+            main(["bench", what, "--help"])
+        assert exit_.value.code == 0 and f"usage: lcdm bench {what}" in capsys.readouterr().out
+
+
+def test_bad_input_exits_two_naming_the_problem(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["up", "--scenario", "no-such-scenario", "--run-dir", str(tmp_path / "r")]) == 2
+    assert "no-such-scenario" in capsys.readouterr().err
+    assert main(["eval", "--run-dir", str(tmp_path)]) == 2
+    assert "no run.json" in capsys.readouterr().err
+    assert main(["report", "--run-dir", str(tmp_path)]) == 2
+    assert "no training metrics" in capsys.readouterr().err
+
+
+def test_faults_check_validates_the_packaged_plan(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["faults", "check", str(PLAN)]) == 0
+    assert "valid for ieee33" in capsys.readouterr().out
+
+
+def test_eval_has_no_split_flag() -> None:
+    with pytest.raises(SystemExit) as exit_:
+        main(["eval", "--run-dir", ".", "--split", "test"])
+    assert exit_.value.code == 2  # argparse: unrecognized argument
+
+
+def test_report_prints_the_curve_and_the_eval_table(tmp_path: Path) -> None:
+    loads = [
+        LoadParams(
+            agent_id=a, p_uc_mw=0.2, p_a_max_mw=0.2, util_a=-250.0, util_b=200.0,
+            p_tr_mw=0.1, delta_h=3, default_start_h=18, allowance_t=0.8,
+        )
+        for a in ("12", "17")
+    ]  # fmt: skip
+    (tmp_path / "metrics").mkdir()
+    for episode in range(3):
+        ret, cost = np.full((2, 2), 10.0 + episode), np.full((2, 2), 0.7)
+        append_metrics(tmp_path / "metrics" / "a.csv", episode, loads, ret, cost, {}, 0.0, 1, 0)
+    agent = {"profit_usd_per_day": 5.0, "emission_t_per_day": 0.7, "allowance_t": 0.8}
+    summary = {
+        "days": [1, 2],
+        "agents": {a: {**agent, "violation_rate": 0.0} for a in ("12", "17")},
+        "total": {**agent, "allowance_t": 1.6, "violation_rate": 0.0},
+        "network": {"v_pu_min": 0.95, "v_pu_max": 1.0, "shed_mwh": 0.0},
+    }
+    (tmp_path / "eval.json").write_text(json.dumps(summary))
+    out = _lcdm("report", "--run-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[1].split()[:2] == ["0", "20.00"] and lines[3].split()[:2] == ["2", "24.00"]
+    assert "total" in out.stdout and "2 test days" in out.stdout
+
+
+@pytest.mark.integration
+def test_bench_opf_prints_its_table_and_exits_zero() -> None:
+    out = _lcdm("bench", "opf", "--networks", "ieee33", "--sizes", "1", "--repeats", "1")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines()[1].split()[:2] == ["ieee33", "1"]
+    assert "Traceback" not in out.stderr
+
+
+@pytest.mark.integration
+def test_router_serves_until_sigterm_then_exits_zero(tmp_path: Path) -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "router", "--run-dir", str(tmp_path)],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "zenoh" / "dso.json5").exists() and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            time.sleep(0.1)
+        assert (tmp_path / "zenoh" / "dso.json5").exists()
+        time.sleep(1.0)  # serving
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
