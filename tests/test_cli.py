@@ -58,7 +58,7 @@ def test_bad_input_exits_two_naming_the_problem(
     assert "no-such-scenario" in capsys.readouterr().err
     assert main(["eval", "--run-dir", str(tmp_path)]) == 2
     assert "no run.json" in capsys.readouterr().err
-    assert main(["report", "--run-dir", str(tmp_path)]) == 2
+    assert main(["report", "--run-dir", str(tmp_path), "--no-figures"]) == 2
     assert "no training metrics" in capsys.readouterr().err
 
 
@@ -93,7 +93,7 @@ def test_report_prints_the_curve_and_the_eval_table(tmp_path: Path) -> None:
         "network": {"v_pu_min": 0.95, "v_pu_max": 1.0, "shed_mwh": 0.0},
     }
     (tmp_path / "eval.json").write_text(json.dumps(summary))
-    out = _lcdm("report", "--run-dir", str(tmp_path))
+    out = _lcdm("report", "--run-dir", str(tmp_path), "--no-figures")
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     assert lines[1].split()[:2] == ["0", "20.00"] and lines[3].split()[:2] == ["2", "24.00"]
