@@ -189,7 +189,7 @@ class RecordingReader:
 
     Reads complete and cut files alike: a file cut mid-write ends at the last complete chunk
     (``complete`` is then False). ``meta`` is known once the first sample has been read (or
-    after ``read_meta``). Raises McapError for a file that is not MCAP at all.
+    after ``read_meta``). Raises RecordingError for a file that is not MCAP at all.
     """
 
     def __init__(self, path: Path) -> None:
@@ -241,6 +241,8 @@ class RecordingReader:
                         self._take(record)
                         if self.meta is not None or isinstance(record, Message):
                             break
+                except InvalidMagic as exc:
+                    raise RecordingError(f"{self.path}: not an MCAP file ({exc})") from None
                 except _CUT:
                     pass
         if self.meta is None:

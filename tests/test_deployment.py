@@ -322,6 +322,19 @@ def test_audit_passes_on_the_run_and_fails_on_a_leaked_utility_or_a_non_agent_cr
         f"VIOLATION {wrong_key} (message 1 of its channel): a critic published by dso" in out.stdout
     )
 
+    # a bid of an agent the run does not have: a key no role may publish under
+    stranger = bid_key(run, "99")
+    bid = Bid(run=run, episode=0, t=0, demand_mw=np.full(ENVS, 0.5))
+    bad = _tampered(
+        rec,
+        tmp_path / "stranger.mcap",
+        lambda s: None,
+        [Recorded(stranger, "put", t, t, encode(bid))],
+    )
+    out = _lcdm("audit", str(bad), "--run-dir", str(trained))
+    assert out.returncode == 1, out.stdout[-3000:]
+    assert f"{stranger} (message 1 of its channel): no process of this run may" in out.stdout
+
 
 def _cleared_hours(path: Path) -> dict[tuple[int, int], object]:
     from deploy.recording import RecordingReader

@@ -136,6 +136,8 @@ def test_not_an_mcap_file_is_a_clear_error(tmp_path: Path) -> None:
     path.write_bytes(b"LCDMREC and more bytes than a magic")
     with pytest.raises(McapError, match="not an MCAP file"):
         list(RecordingReader(path))
+    with pytest.raises(McapError, match="not an MCAP file"):
+        RecordingReader(path).read_meta()
 
 
 def test_export_json_decodes_every_payload(tmp_path: Path) -> None:
