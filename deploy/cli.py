@@ -44,6 +44,12 @@ def cmd_up(args: argparse.Namespace) -> int:
     learner = parse_settings(args.set)
     check_learner_overrides(args.algo, learner)
     plan = None if args.faults is None else _checked_plan(args.faults, args.scenario, args.algo)
+    if args.hosts == "netns":
+        from deploy.netns import unavailable
+
+        if (why := unavailable()) is not None:
+            print(f"error: {why}", file=sys.stderr)
+            return 2
     run_dir = _run_dir(args)
     run_dir.mkdir(parents=True, exist_ok=True)
     spec_path = run_dir / "run.json"
@@ -80,6 +86,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         record=args.record,
         progress=lambda: progress_line(phase.metrics, spec.episodes, n_agents),
         plan=plan,
+        hosts=args.hosts,
     )
     atomic_write_text(run_dir / "train_result.json", result.model_dump_json(indent=1))
     if not result.ok:
@@ -425,6 +432,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="PLAN",
         help="inject the faults of a TOML fault plan into training (see lcdm faults check)",
+    )
+    up.add_argument(
+        "--hosts",
+        default="local",
+        choices=["local", "netns"],
+        help="local: every process on loopback; netns: each in its own network namespace "
+        "with its own address on a bridge (needs root and ip netns)",
     )
     up.set_defaults(func=cmd_up)
 

@@ -29,6 +29,7 @@ from deploy import acl
 from deploy.faults.evidence import fault_counts
 from deploy.faults.plan import FaultPlan, message_faults
 from deploy.faults.supervisor import FaultSchedule
+from deploy.netns import PORT, ROUTER, Hosts
 from deploy.router import router_argv, wait_until_listening, write_router_files
 from deploy.scenario import Scenario, load_scenario
 from deploy.usage import ProcessUsage, UsageMeter
@@ -165,6 +166,7 @@ def write_private_files(
     n_envs: int,
     run: str,
     plan: FaultPlan | None = None,
+    links: bool = False,
 ) -> dict[str, Path]:
     """Split the scenario: one private config per process, each with only what it may know
     (and, with a fault plan, the message faults it applies to what it receives)."""
@@ -175,7 +177,9 @@ def write_private_files(
     procs_of = speakers(scn, spec.algo)
 
     def faults(process: str) -> MessageFaults | None:
-        return None if plan is None else message_faults(plan, process, run, spec.seed, procs_of)
+        if plan is None:
+            return None
+        return message_faults(plan, process, run, spec.seed, procs_of, links)
 
     files = {
         "dso": _write_private(
@@ -342,19 +346,35 @@ def run_phase(
     progress: Callable[[], str | None] | None = None,
     log: Callable[[str], None] = _stamped,
     plan: FaultPlan | None = None,
+    hosts: Literal["local", "netns"] = "local",
 ) -> PhaseResult:
     """Run one phase to the end of the DSO's episodes; stop everything on return or signal.
 
     The router is supervised like every other process: restarted on the same endpoint with
     the same credentials. With a fault ``plan``, the supervisor fires its process faults on
-    the DSO's clock and the phase directory gets ``faults.json``: what was injected."""
+    the DSO's clock and the phase directory gets ``faults.json``: what was injected. With
+    ``hosts="netns"`` every process runs in its own network namespace (``deploy.netns``),
+    removed when the phase ends however it ends."""
     scn = load_scenario(spec.scenario)
     run = spec.run if phase.split == "train" else f"{spec.run}-eval"
     procs_of = speakers(scn, spec.algo)
     roles = acl.roles(procs_of, scn.edges, run)
-    files = write_private_files(spec, scn, phase, episodes, n_envs, run, plan)
-    rfiles = write_router_files(phase.dir, procs_of, scn.edges, run)
-    router = Supervised("router", router_argv(rfiles.router_config), phase.logs / "router.stderr")
+    names = ["dso", *procs_of, *(["recorder"] if record is not None else [])]
+    netns = Hosts(run, names) if hosts == "netns" else None
+    files = write_private_files(spec, scn, phase, episodes, n_envs, run, plan, netns is not None)
+    if netns is None:
+        rfiles = write_router_files(phase.dir, procs_of, scn.edges, run)
+    else:
+        rfiles = write_router_files(
+            phase.dir, procs_of, scn.edges, run, port=PORT, host=netns.address[ROUTER]
+        )
+
+    def on_host(name: str, argv: list[str]) -> list[str]:
+        return argv if netns is None else netns.wrap(name, argv)
+
+    router = Supervised(
+        "router", on_host("router", router_argv(rfiles.router_config)), phase.logs / "router.stderr"
+    )
     zdir = phase.dir / "zenoh"
     argv: dict[str, list[str]] = {}
     if record is not None:
@@ -378,10 +398,11 @@ def run_phase(
         argv[process] = _python("-m", "load_agent", "--config", str(files[process]))
     argv["dso"] = _python("-m", "dso_service", "--config", str(files["dso"]))
     sup = {
-        name: Supervised(name, args, phase.logs / f"{name}.stderr") for name, args in argv.items()
+        name: Supervised(name, on_host(name, args), phase.logs / f"{name}.stderr")
+        for name, args in argv.items()
     }
     everyone = {"router": router, **sup}
-    schedule = FaultSchedule(plan, phase.logs / "supervisor.jsonl") if plan else None
+    schedule = FaultSchedule(plan, phase.logs / "supervisor.jsonl", netns) if plan else None
     dso_log = LogTail(phase.logs / "dso.jsonl")
 
     stop_requested: list[int] = []
@@ -391,7 +412,6 @@ def run_phase(
     }
     live_seen = False  # the DSO has said who is live: deployment.json can be written
     deployed: dict[str, int | None] | None = None  # pids as last written to deployment.json
-    clock: tuple[int, int] | None = None  # the DSO's (episode, hour)
     last_progress = ""
     dso_code: int | None = None
     meter = UsageMeter()
@@ -401,13 +421,20 @@ def run_phase(
         return {name: s.pid for name, s in everyone.items()}
 
     try:
+        if netns is not None:
+            netns.create()
         router.start()
         assert router.proc is not None
-        wait_until_listening(router.proc, rfiles.listen, 20.0)
+        if netns is None:
+            wait_until_listening(router.proc, rfiles.listen, 20.0)
+        else:
+            netns.wait_listening(router.proc, 20.0)
         for name, s in sup.items():
             s.start()
             if name == "recorder":
                 _wait_for_event(phase.logs / "recorder.jsonl", "recording", 20.0)
+        if schedule is not None:
+            schedule.watch(phase.logs / "dso.jsonl", everyone)
         while dso_code is None and not stop_requested:
             for name, s in everyone.items():
                 code = s.poll(log)
@@ -416,27 +443,24 @@ def run_phase(
             if time.monotonic() >= next_sample:
                 meter.sample(pids())
                 next_sample = time.monotonic() + USAGE_EVERY_S
-            for e in dso_log.new():
-                if e.get("event") == "hour open":
-                    clock = (int(e["episode"]), int(e["t"]))
-                live_seen = live_seen or e.get("event") == "agents live"
-            if schedule is not None:
-                schedule.tick(clock, everyone)
+            live_seen = live_seen or any(e.get("event") == "agents live" for e in dso_log.new())
             now = pids()
             if live_seen and now != deployed and None not in now.values():
                 meter.sample(now)  # written at first and after every restart: pids current
-                _write_deployment(phase, run, rfiles.endpoint, now, scn, roles, meter)
+                _write_deployment(phase, run, rfiles.endpoint, now, scn, roles, meter, netns)
                 deployed = now
             if progress is not None and (line := progress()) and line != last_progress:
                 log(line)
                 last_progress = line
-            time.sleep(0.05 if schedule is not None and schedule.pending else 0.2)
+            time.sleep(0.2)
         if stop_requested:
             log(f"stopping on signal {stop_requested[0]}")
         meter.sample(pids())  # the DSO has ended: the others, at their peak, before they stop
         if deployed is not None:
             live = {name: pid for name, pid in pids().items() if pid is not None}
-            _write_deployment(phase, run, rfiles.endpoint, {**deployed, **live}, scn, roles, meter)
+            _write_deployment(
+                phase, run, rfiles.endpoint, {**deployed, **live}, scn, roles, meter, netns
+            )
     finally:
         if schedule is not None:
             schedule.finish()
@@ -446,6 +470,8 @@ def run_phase(
             if name != "dso":
                 s.stop()
         router.stop()
+        if netns is not None:
+            netns.remove()
         for s, handler in previous.items():
             signal.signal(s, handler)
         if plan is not None:
@@ -476,11 +502,16 @@ def _write_deployment(
     scn: Scenario,
     roles: dict[str, acl.Role],
     meter: UsageMeter,
+    netns: Hosts | None = None,
 ) -> None:
     """deployment.json: who runs where (the run id, each process's pid and the key expressions
     it publishes and announces), with every process's PSS and CPU time as last sampled
     (rewritten when the DSO has ended, so the peaks then cover the whole phase)."""
     usage = {name: u.model_dump() for name, u in meter.usage.items()}
+    if netns is not None:  # where each process runs: its namespace and address
+        for name in pids:
+            host = {"namespace": netns.namespace(name), "address": netns.address[name]}
+            usage[name] = {**usage.get(name, {}), **host}
     info = {
         "run": run,
         "key_prefix": keys.run_prefix(run),

@@ -71,6 +71,7 @@ class DSOService:
         # current absence: not waited for again until they are back
         self.waited: set[str] = set()
         self.late: set[str] = set()  # let a bid deadline pass and has not bid in time since
+        self.returned: set[str] = set()  # token came back since: not late from the next episode
         self.limit_mw = np.array(
             [cfg.connection_limit_mw.get(a, MAX_DEMAND_MW) for a in cfg.agent_ids]
         )
@@ -83,9 +84,9 @@ class DSOService:
             agent_id = alive_agent_of(item.key)
             if agent_id in self.cfg.agent_ids:
                 (self.live.add if item.alive else self.live.discard)(agent_id)
-                if item.alive:  # back: waited for again
+                if item.alive:  # back: waited for again, for bids from the next episode on
                     self.waited.discard(agent_id)
-                    self.late.discard(agent_id)
+                    self.returned.add(agent_id)
                 log_event(self.logger, "agent liveliness", agent=agent_id, alive=item.alive)
             return None
         return item
@@ -99,7 +100,9 @@ class DSOService:
         self.announced = True
         deadline = time.monotonic() + timeout_s
         while set(self.cfg.agent_ids) - self.live - self.waited and time.monotonic() < deadline:
-            self._handle(inbox.next(min(0.5, max(0.0, deadline - time.monotonic()))))
+            item = self._handle(inbox.next(min(0.5, max(0.0, deadline - time.monotonic()))))
+            if item is not None and isinstance(item.message, Bid):  # of an episode gone by
+                self._take_bid(item.message, agent_of(item.key), self.state.episode, -1)
         missing = sorted(set(self.cfg.agent_ids) - self.live)
         self.waited |= set(missing)
         log_event(
@@ -195,7 +198,9 @@ class DSOService:
                 )
                 break
             item = self._handle(inbox.next(remaining))
-            if (
+            if item is not None and isinstance(item.message, Bid):
+                self._take_bid(item.message, agent_of(item.key), episode, self.cfg.horizon)
+            elif (
                 item is not None
                 and isinstance(item.message, Ready)
                 and item.message.episode == episode
@@ -296,6 +301,8 @@ class DSOService:
         cleared: SignalCleared | None = None
         n_imputed = 0
         took_part = np.ones(len(cfg.agent_ids), dtype=bool)
+        self.late -= self.returned
+        self.returned.clear()
         opf_s = 0.0
         for t in range(cfg.horizon + 1):
             inputs = hour_inputs(self.grid, self.profiles, days, t) if t < cfg.horizon else None

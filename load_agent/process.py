@@ -114,6 +114,7 @@ class AgentProcess:
         self.outgoing_critic: OutgoingCritic | None = None
         # neighbours whose token is up: consensus waits for these only (a dead one is skipped)
         self.neighbours_live: set[str] = set()
+        self.absent: set[str] = set()  # agents whose bids the DSO imputed in the last hour
 
     # --- episode steps ------------------------------------------------------------------
     def _begin(self, start: EpisodeStart) -> None:
@@ -138,6 +139,8 @@ class AgentProcess:
         assert cleared is not None
         # an imputed bid, or a day the OPF did not clear, stays out of learning
         valid = ~cleared.imputed[:, self.cols] & ~cleared.not_cleared[:, None]
+        # who did not bid in this hour, for consensus (such a neighbour is not waited for)
+        self.absent = {a for j, a in enumerate(signal.agent_ids) if cleared.imputed[:, j].all()}
         reward, cost = self.learner.settle(
             cleared.dlmp_usd_per_mwh[:, self.cols],
             cleared.ci_t_per_mwh[:, self.cols],
@@ -227,7 +230,10 @@ class AgentProcess:
     def _consensus(
         self, episode: int, pubs: dict[str, Publishers], critics: Inbox
     ) -> tuple[float, int]:
-        """Average the shared critic with the neighbours heard from before the deadline (53)."""
+        """Average the shared critic with the neighbours heard from before the deadline (53).
+
+        Waits only for live neighbours that bid in the episode's last hour; a critic that
+        arrives from another one in time is still mixed in."""
         if not (self.learner.shares_critic and self.cfg.neighbours):
             return math.nan, 0
         own_id = self.own[0]
@@ -256,7 +262,8 @@ class AgentProcess:
 
         while (item := critics.next(0.0)) is not None:  # what arrived while learning
             absorb(item)
-        while self.neighbours_live - set(received) and time.monotonic() < deadline:
+        # a live neighbour that did not bid in the last hour is stopped or dropped the episode
+        while self.neighbours_live - self.absent - set(received) and time.monotonic() < deadline:
             self.outgoing_critic.put_due()
             absorb(critics.next(min(CRITIC_REPEAT_S, max(0.0, deadline - time.monotonic()))))
         if len(received) < len(self.cfg.neighbours):

@@ -216,12 +216,14 @@ def message_faults(
     run: str,
     run_seed: int,
     speakers: Mapping[str, Sequence[str]],
+    links: bool = False,
 ) -> MessageFaults | None:
     """The rules one bus process applies to what it receives (None when there are none).
 
     ``speakers`` maps each agent process to the agent ids it publishes for. A partition of
     process P is a cut at both ends: P drops everything it receives, every other process
-    drops what P publishes (with ``--hosts netns`` the link itself goes down instead).
+    drops what P publishes; with ``links`` (``--hosts netns``) the supervisor takes P's link
+    down instead and there is no cut here.
     """
     prefix = keys.run_prefix(run)
     rules: list[MessageRule] = []
@@ -237,7 +239,7 @@ def message_faults(
                     jitter_ms=f.jitter_ms,
                 )
             )
-        elif isinstance(f, ProcessFault) and f.kind == "partition":
+        elif isinstance(f, ProcessFault) and f.kind == "partition" and not links:
             if process in f.targets:
                 cut = [keys.everything(run)]
             else:

@@ -13,12 +13,13 @@ hour), and its end a ``fault ended`` line.
 from __future__ import annotations
 
 import signal
+import threading
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Protocol
 
-from bus_schema.jsonlog import append_event
+from bus_schema.jsonlog import LogTail, append_event
 from deploy.faults.evidence import INJECTED
 from deploy.faults.plan import ROUTER, FaultPlan, ProcessFault
 
@@ -47,6 +48,23 @@ class FaultSchedule:
         self.log_file = log_file
         self.links = links
         self._undo: list[tuple[float, str, str, Callable[[], object]]] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def watch(self, dso_log: Path, procs: Mapping[str, Target], every_s: float = 0.02) -> None:
+        """Follow the DSO's clock (its ``hour open`` lines) in a thread of its own and fire
+        each fault as its hour opens (an hour of E = 1 lasts about 0.1 s)."""
+
+        def follow() -> None:
+            tail, clock = LogTail(dso_log), None
+            while not self._stop.wait(every_s):
+                for e in tail.new():
+                    if e.get("event") == "hour open":
+                        clock = (int(e["episode"]), int(e["t"]))
+                self.tick(clock, procs)
+
+        self._thread = threading.Thread(target=follow, name="faults", daemon=True)
+        self._thread.start()
 
     def _log(self, event: str, **fields: object) -> None:
         append_event(self.log_file, SUPERVISOR, event, "warning", **fields)
@@ -67,7 +85,11 @@ class FaultSchedule:
             self._log("fault ended", kind=kind, target=target)
 
     def finish(self) -> None:
-        """Undo at once what is still in force (continue stopped processes, links up)."""
+        """Stop following the clock; undo at once what is still in force (continue stopped
+        processes, links up)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
         for _, kind, target, undo in self._undo:
             undo()
             self._log("fault ended", kind=kind, target=target, early=True)

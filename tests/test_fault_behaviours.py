@@ -1,0 +1,432 @@
+"""What the deployment does under each fault of a plan, over the real router (issue 9).
+
+Every test runs ``lcdm up --faults PLAN`` (real OS processes, real OPF, real training) on
+ieee33 cmacpo with E = 1, a few episodes and short deadlines (``FAST``), then reads the
+processes' own logs and metrics. The recovery each one measured is printed (``-s``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bus_schema import Bid, Ready, Signal, decode, encode, keys
+from bus_schema.jsonlog import read_log
+from deploy.acl import default_speakers
+from deploy.router import start_router_process
+from deploy.scenario import load_scenario
+from dso_service.config import DSOConfig
+from tests.bus_procs import Client
+
+pytestmark = pytest.mark.integration
+
+SCN = load_scenario("ieee33")
+AGENTS = [f"agent-{a}" for a in SCN.agent_ids]
+FAST = {
+    "start_deadline_s": 60.0,
+    "rejoin_deadline_s": 8.0,
+    "bid_deadline_s": 3.0,
+    "ready_deadline_s": 60.0,
+    "consensus_deadline_s": 5.0,
+    "dso_grace_s": 40.0,
+}
+COMPARED = 12  # metrics columns episode .. loss_c: the learning itself (test_deployment)
+
+
+def _scenario(tmp: Path) -> Path:
+    """ieee33 with the FAST deadlines."""
+    text = resources.files("deploy.scenarios").joinpath("ieee33.toml").read_text()
+    table = "[timing]\n" + "".join(f"{k} = {v}\n" for k, v in FAST.items())
+    text, n = re.subn(r"\[timing\]\n(?:[a-z_]+ = [^\n]+\n)+", table, text)
+    assert n == 1
+    path = tmp / "ieee33.toml"
+    path.write_text(text)
+    return path
+
+
+def _up(tmp: Path, name: str, episodes: int, plan: str | None, seed: int = 5) -> Path:
+    """``lcdm up`` (E = 1, no eval) with ``plan`` (TOML text); the run directory."""
+    run_dir = tmp / name
+    argv = [
+        sys.executable, "-m", "deploy.cli", "up", "--scenario", str(_scenario(tmp)),
+        "--episodes", str(episodes), "--envs", "1", "--seed", str(seed),
+        "--run-dir", str(run_dir), "--no-eval",
+    ]  # fmt: skip
+    if plan is not None:
+        (tmp / f"{name}.toml").write_text(plan)
+        argv += ["--faults", str(tmp / f"{name}.toml")]
+    up = subprocess.run(argv, capture_output=True, text=True, timeout=400)
+    assert up.returncode == 0, up.stderr[-4000:]
+    return run_dir
+
+
+def _log(run_dir: Path, process: str) -> list[dict]:
+    return read_log(run_dir / "logs" / f"{process}.jsonl")
+
+
+def _events(run_dir: Path, process: str, event: str) -> list[dict]:
+    return [e for e in _log(run_dir, process) if e["event"] == event]
+
+
+def _metrics(run_dir: Path, process: str) -> list[dict[str, str]]:
+    with (run_dir / "metrics" / f"{process}.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def _result(run_dir: Path) -> dict:
+    return json.loads((run_dir / "train_result.json").read_text())
+
+
+def _injected(run_dir: Path) -> list[dict]:
+    return _events(run_dir, "supervisor", "fault injected")
+
+
+def test_an_agent_killed_mid_episode_is_left_out_then_resumes(tmp_path: Path) -> None:
+    run = _up(
+        tmp_path, "kill", 4, '[[fault]]\nkind = "kill"\ntarget = "agent-17"\nat_episode = 1\n'
+        "at_hour = 6\n",
+    )  # fmt: skip
+    [kill] = _injected(run)
+    gone = next(
+        e
+        for e in _events(run, "dso", "agent liveliness")
+        if e["agent"] == "17" and not e["alive"] and e["time"] > kill["time"]
+    )
+    waited = gone["time"] - kill["time"]
+    print(f"\nkill agent-17: the DSO stopped waiting after {waited:.3f} s")
+    assert waited < 1.0
+    assert _result(run)["restarts"]["agent-17"] == 1
+    done = {e["episode"]: e for e in _events(run, "dso", "episode done")}
+    assert sorted(done) == [0, 1, 2, 3]
+    assert "17" not in done[1]["ready"] and "17" in done[3]["ready"]
+    assert not _events(run, "dso", "bid deadline passed")  # its token said it was gone
+    # its neighbours mixed over the survivors; it resumed from its checkpoint and rejoined
+    for neighbour in ("agent-12", "agent-19"):
+        heard = {int(r["episode"]): int(r["neighbours_heard"]) for r in _metrics(run, neighbour)}
+        assert heard[0] == 2 and heard[1] == 1 and heard[3] == 2, (neighbour, heard)
+    log = _log(run, "agent-17")
+    loaded = next(e for e in log if e["event"] == "checkpoint loaded")
+    saved = [e for e in log if e["event"] == "checkpoint saved" and e["time"] < loaded["time"]]
+    assert loaded["digest"] == saved[-1]["digest"]
+    episodes = [int(r["episode"]) for r in _metrics(run, "agent-17")]
+    assert episodes[:1] == [0] and 1 not in episodes and episodes[-1] == 3, episodes
+    print(f"  agent-17 rejoined at episode {episodes[1]}")
+
+
+@pytest.fixture(scope="module")
+def baseline(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A fault-free run of 3 episodes with seed 5, to compare faulty runs with."""
+    return _up(tmp_path_factory.mktemp("baseline"), "run", 3, None)
+
+
+def test_the_dso_killed_mid_episode_reruns_it_and_changes_nothing(
+    tmp_path: Path, baseline: Path
+) -> None:
+    run = _up(
+        tmp_path, "dso", 3, '[[fault]]\nkind = "kill"\ntarget = "dso"\nat_episode = 1\n'
+        "at_hour = 12\n",
+    )  # fmt: skip
+    [kill] = _injected(run)
+    assert _result(run)["restarts"]["dso"] == 1
+    back = [e for e in _events(run, "dso", "dso starting") if e["time"] > kill["time"]]
+    assert back and back[0]["resume_episode"] == 1
+    done = [e["episode"] for e in _events(run, "dso", "episode done")]
+    assert done == [0, 1, 2]
+    for process in AGENTS:
+        [abandoned] = _events(run, process, "episode abandoned: the DSO went away")
+        assert abandoned["episode"] == 1
+        # no half episode learnt from, and the re-run drew what a fault-free run draws (to
+        # the last bits of the restarted DSO's fresh solver: ~1e-13 relative, measured)
+        ours = [list(r.values())[:COMPARED] for r in _metrics(run, process)]
+        theirs = [list(r.values())[:COMPARED] for r in _metrics(baseline, process)]
+        assert [r[0] for r in ours] == ["0", "1", "2"]
+        for mine, base in zip(ours, theirs, strict=True):
+            assert mine[:2] == base[:2] and mine[6] == base[6], (process, mine, base)
+            numbers = [2, 3, 4, 5, 7, 8, 9, 10, 11]
+            np.testing.assert_allclose(
+                [float(mine[i]) for i in numbers], [float(base[i]) for i in numbers], rtol=1e-9
+            )
+    started = _events(run, "dso", "dso starting")[-1]["time"]
+    print(f"\nkill dso: down {started - kill['time']:.1f} s, 1 episode re-run, metrics unchanged")
+
+
+def test_the_router_killed_is_restarted_and_every_process_reconnects(tmp_path: Path) -> None:
+    run = _up(
+        tmp_path, "router", 3, '[[fault]]\nkind = "restart-router"\nat_episode = 1\n'
+        "at_hour = 4\n",
+    )  # fmt: skip
+    result = _result(run)
+    assert result["restarts"]["router"] == 1
+    assert all(n == 0 for p, n in result["restarts"].items() if p != "router"), result
+    done = _events(run, "dso", "episode done")
+    assert [e["episode"] for e in done] == [0, 1, 2]
+    assert all(e["ready"] for e in done)  # no episode without its agents counts
+    for process in AGENTS:
+        assert [int(r["episode"]) for r in _metrics(run, process)][-1] == 2
+    void = _events(run, "dso", "episode void: no agent took part in every hour")
+    [kill] = _injected(run)
+    back = [
+        next(e for e in _events(run, p, "dso back") if e["time"] > kill["time"]) for p in AGENTS
+    ]
+    reconnected = max(e["time"] for e in back) - kill["time"]
+    print(f"\nrestart-router: every agent saw the DSO again {reconnected:.1f} s after the kill; "
+          f"{len(void)} void episode(s) re-run")  # fmt: skip
+
+
+def test_a_dso_without_agents_runs_no_episode_and_fails(tmp_path: Path) -> None:
+    """No false success: episodes in which no agent took part are not counted; after three
+    in a row the DSO exits 1 (so lcdm up fails) instead of reporting them done."""
+    run = "tvoid"
+    proc, _ = start_router_process(
+        SCN.agent_ids, SCN.edges, tmp_path, speakers=default_speakers(SCN.agent_ids), run=run
+    )
+    try:
+        cfg = DSOConfig(
+            run=run,
+            network="ieee33",
+            zenoh_config=tmp_path / "zenoh" / "dso.json5",
+            agent_ids=SCN.agent_ids,
+            episodes=5,
+            n_envs=1,
+            horizon=2,
+            timing={**FAST, "start_deadline_s": 2.0, "rejoin_deadline_s": 1.0},
+            state_dir=tmp_path / "state",
+            results_file=tmp_path / "results.jsonl",
+            log_file=tmp_path / "dso.jsonl",
+        )
+        (tmp_path / "dso.json").write_text(cfg.model_dump_json())
+        argv = [sys.executable, "-m", "dso_service", "--config", str(tmp_path / "dso.json")]
+        assert subprocess.run(argv, capture_output=True, timeout=120).returncode == 1
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    log = read_log(tmp_path / "dso.jsonl")
+    assert not [e for e in log if e["event"] == "episode done"]
+    assert len([e for e in log if e["event"].startswith("episode void")]) == 3
+    assert not (tmp_path / "state" / "dso_state.json").exists()  # nothing was counted
+
+
+def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(tmp_path: Path) -> None:
+    run = _up(
+        tmp_path, "stop", 8, '[[fault]]\nkind = "stop"\ntarget = "agent-17"\nat_episode = 1\n'
+        "at_hour = 2\nduration_s = 12\n",
+    )  # fmt: skip
+    [stop] = _injected(run)
+    deadlines = [e for e in _events(run, "dso", "bid deadline passed") if "17" in e["missing"]]
+    assert len(deadlines) == 1
+    gone = next(
+        e
+        for e in _events(run, "dso", "agent liveliness")
+        if e["agent"] == "17" and not e["alive"] and e["time"] > stop["time"]
+    )
+    assert gone["time"] - stop["time"] < 12.0  # departed while stopped (the lease ran out)
+    walls = {e["episode"]: e["wall_s"] for e in _events(run, "dso", "episode done")}
+    assert sorted(walls) == list(range(8))
+    lost = sum(walls.values()) - 8 * float(np.median(list(walls.values())))
+    print(f"\nstop agent-17 for 12 s: the others lost {lost:.1f} s in all (bid deadline "
+          f"{FAST['bid_deadline_s']} s)")  # fmt: skip
+    assert lost < FAST["bid_deadline_s"] + 2.0
+    # nothing it sent for a past hour was used: every hour after the stop imputed for it
+    hours = [json.loads(line) for line in (run / "dso_results.jsonl").read_text().splitlines()]
+    for h in hours:
+        if h["episode"] == 1 and h["t"] > stop["hour"]:
+            assert "17" in h["imputed"], h
+    episodes = [int(r["episode"]) for r in _metrics(run, "agent-17")]
+    assert 1 not in episodes and episodes[-1] == 7, episodes  # it rejoined
+    print(f"  agent-17 rejoined at episode {min(e for e in episodes if e > 1)}")
+    dropped = [e for e in _log(run, "agent-17") if e["event"].startswith("episode abandoned")]
+    assert [e["episode"] for e in dropped] == [1]
+
+
+def test_duplicated_reordered_late_and_corrupted_messages(tmp_path: Path) -> None:
+    plan = """seed = 3
+[[fault]]
+kind = "duplicate"
+keys = ["dso/episode", "dso/signal"]
+probability = 0.5
+[[fault]]
+kind = "reorder"
+keys = ["dso/signal"]
+probability = 0.3
+[[fault]]
+kind = "duplicate"
+keys = ["agent/17/bid", "agent/25/bid"]
+probability = 0.5
+target = "dso"
+[[fault]]
+kind = "corrupt"
+keys = ["agent/*/critic"]
+probability = 0.1
+[[fault]]
+kind = "corrupt"
+keys = ["agent/12/bid"]
+probability = 0.03
+target = "dso"
+[[fault]]
+kind = "drop"
+keys = ["agent/19/bid"]
+probability = 0.05
+target = "dso"
+[[fault]]
+kind = "delay"
+keys = ["agent/22/bid"]
+probability = 1.0
+delay_ms = 3500
+target = "dso"
+episodes = [1, 1]
+"""
+    run = _up(tmp_path, "messages", 3, plan)
+    result = _result(run)
+    assert all(codes == [0] for codes in result["exit_codes"].values()), result
+    assert [e["episode"] for e in _events(run, "dso", "episode done")] == [0, 1, 2]
+    for process in ("dso", *AGENTS):
+        injected = _events(run, process, "fault injected")
+        corrupt = [e for e in injected if e["kind"] == "corrupt"]
+        assert len(_events(run, process, "rejected message")) == len(corrupt), process
+        starts = [e for e in injected if e["kind"] == "duplicate" and e["key"].endswith("episode")]
+        if process != "dso":
+            ignored = _events(run, process, "episode start ignored (already begun)")
+            assert len(ignored) == len(starts), process
+    dso = _events(run, "dso", "fault injected")
+    # a duplicated bid: the second copy is ignored (in its hour as a duplicate, else as late)
+    dup_bids = [e for e in dso if e["kind"] == "duplicate"]
+    late = _events(run, "dso", "bid ignored (late: its hour has closed)")
+    ignored = _events(run, "dso", "bid ignored (duplicate)")
+    assert dup_bids and len(ignored) + sum(e["agent"] in ("17", "25") for e in late) == len(
+        dup_bids
+    )
+    # dropped bids are imputed and flagged; the agent counts them out of its learning
+    dropped = len([e for e in dso if e["kind"] == "drop"])
+    hours = [json.loads(line) for line in (run / "dso_results.jsonl").read_text().splitlines()]
+    imputed_19 = sum("19" in h["imputed"] for h in hours)
+    assert imputed_19 >= dropped > 0
+    assert sum(int(r["imputed_hours"]) for r in _metrics(run, "agent-19")) == imputed_19
+    # 22's bids of episode 1 came after their hour: imputed, ignored as late, one deadline
+    late_22 = [e for e in late if e["agent"] == "22"]
+    assert len(late_22) >= 20
+    assert sum("22" in h["imputed"] for h in hours if h["episode"] == 1) >= 20
+    missed = [e["missing"] for e in _events(run, "dso", "bid deadline passed")]
+    assert sum("22" in m for m in missed) == 1, missed
+    print(f"\nmessages: {len(dup_bids)} duplicate bids ignored, {dropped} dropped bids "
+          f"imputed, {len(late_22)} late bids ignored, {len(missed)} bid deadlines")  # fmt: skip
+
+
+def test_an_oversized_bid_is_cut_and_an_uncleared_hour_is_flagged(tmp_path: Path) -> None:
+    """Agent 12 bids 40 MW with a 0.5 MW connection limit (cut to it: the others' prices are
+    physics), agent 17 bids 40 MW with none (the OPF cannot clear it: flagged, not values)."""
+    run = "tbid"
+    proc, _ = start_router_process(
+        SCN.agent_ids, SCN.edges, tmp_path, speakers=default_speakers(SCN.agent_ids), run=run
+    )
+    zdir = tmp_path / "zenoh"
+    agents = {a: Client(zdir / f"agent-{a}.json5") for a in ("12", "17")}
+    dso = None
+    try:
+        for a, c in agents.items():
+            assert c.opened()
+            c.call("sub", key=keys.signal_key(run), raw=True)
+            c.call("token", key=keys.alive_agent_key(run, a))
+        cfg = DSOConfig(
+            run=run,
+            network="ieee33",
+            zenoh_config=zdir / "dso.json5",
+            agent_ids=SCN.agent_ids,
+            episodes=1,
+            n_envs=2,
+            horizon=2,
+            timing={**FAST, "start_deadline_s": 3.0, "rejoin_deadline_s": 1.0},
+            connection_limit_mw={"12": 0.5},
+            state_dir=tmp_path / "state",
+            results_file=tmp_path / "results.jsonl",
+            log_file=tmp_path / "dso.jsonl",
+        )
+        (tmp_path / "dso.json").write_text(cfg.model_dump_json())
+        dso = subprocess.Popen(
+            [sys.executable, "-m", "dso_service", "--config", str(tmp_path / "dso.json")]
+        )
+
+        def bid(agent: str, t: int, mw: float) -> None:
+            msg = Bid(run=run, episode=0, t=t, demand_mw=np.array([mw, mw]))
+            agents[agent].call("pub", key=keys.bid_key(run, agent), hex=encode(msg).hex(), wait=5)
+
+        def signal(t: int) -> Signal:
+            key = keys.signal_key(run)
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                for s in agents["12"].samples(key=key):
+                    msg = decode(key, bytes.fromhex(s["payload"]))
+                    assert isinstance(msg, Signal)
+                    if msg.t == t:
+                        return msg
+                time.sleep(0.02)
+            raise TimeoutError(f"no Signal({t})")
+
+        signal(0)
+        bid("12", 0, 40.0)
+        bid("17", 0, 0.05)
+        s1 = signal(1)
+        bid("12", 1, 0.05)
+        bid("17", 1, 40.0)
+        s2 = signal(2)
+        for a, c in agents.items():
+            ready = encode(Ready(run=run, episode=0)).hex()
+            c.call("pub", key=keys.ready_key(run, a), hex=ready, wait=5)
+        assert dso.wait(60) == 0
+    finally:
+        if dso is not None and dso.poll() is None:
+            dso.kill()
+        for c in agents.values():
+            c.close()
+        proc.terminate()
+        proc.wait(10)
+    col = {a: s1.agent_ids.index(a) for a in SCN.agent_ids}
+    assert s1.cleared is not None and s2.cleared is not None
+    np.testing.assert_allclose(s1.cleared.demand_mw[:, col["12"]], 0.5)
+    assert not s1.cleared.not_cleared.any()
+    assert (s1.cleared.dlmp_usd_per_mwh > 0).all() and (s1.cleared.v_pu_min > 0.9).all()
+    assert s2.cleared.not_cleared.all()  # 40 MW at bus 17: published as not cleared
+    cut = [e for e in read_log(tmp_path / "dso.jsonl") if e["event"].startswith("bid over")]
+    assert [(e["agent"], e["bid_mw"], e["limit_mw"]) for e in cut] == [("12", 40.0, 0.5)]
+
+
+@pytest.fixture
+def combined(tmp_path: Path) -> Iterator[Path]:
+    plan = Path(__file__).resolve().parents[1] / "deploy" / "faults" / "combined.toml"
+    yield _up(tmp_path, "combined", 7, plan.read_text(), seed=0)
+
+
+def test_the_combined_plan_finishes_and_is_counted(combined: Path) -> None:
+    """The example plan: agent-17 killed in episode 2, the DSO in episode 4, 20% of the
+    critics lost; 7 episodes then lcdm eval."""
+    run = combined
+    counts = json.loads((run / "faults.json").read_text())
+    assert counts["by_kind"]["kill"] == 2
+    assert counts["by_target"]["agent-17"]["kill"] == 1 and counts["by_target"]["dso"]["kill"] == 1
+    drops = counts["by_kind"]["drop"]
+    assert drops == sum(len(_events(run, p, "fault injected")) for p in ("dso", *AGENTS))
+    assert [e["episode"] for e in _events(run, "dso", "episode done")] == list(range(7))
+    partial = sum(len(_events(run, p, "consensus partial")) for p in AGENTS)
+    rounds = sum(len(_metrics(run, p)) for p in AGENTS)
+    assert rounds >= 5 * 7 - 1  # agent-17 missed the episode it was killed in
+    report = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "report", "--run-dir", str(run)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert report.returncode == 0 and "faults injected: drop" in report.stdout
+    ev = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "eval", "--run-dir", str(run), "--envs", "13"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    print(f"\ncombined: {drops} critics dropped, {partial} of {rounds} consensus rounds with "
+          f"fewer neighbours; restarts {_result(run)['restarts']}")  # fmt: skip

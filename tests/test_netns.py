@@ -1,0 +1,76 @@
+"""``lcdm up --hosts netns``: each process in its own network namespace, a link cut past the lease.
+
+A short training where agent-17's link is taken down for longer than the Zenoh lease (10 s):
+the DSO sees it depart, it comes back when the link does, and it trains again; every process
+ran on its own address and no namespace is left behind. Needs root and ``ip netns``.
+"""
+
+from __future__ import annotations
+
+import csv
+import ipaddress
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bus_schema.jsonlog import read_log
+from deploy.netns import SUBNET, leftover, unavailable
+from tests.test_fault_behaviours import _scenario
+
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.skipif(unavailable() is not None, reason=str(unavailable())),
+]
+
+CUT_S = 14.0  # longer than the 10 s lease: the cut is a departure, not a delay
+
+
+def test_a_partitioned_agent_departs_and_rejoins_across_namespaces(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    plan = tmp_path / "plan.toml"
+    plan.write_text(
+        '[[fault]]\nkind = "partition"\ntarget = "agent-17"\nat_episode = 2\n'
+        f"duration_s = {CUT_S}\n"
+    )
+    argv = [
+        sys.executable, "-m", "deploy.cli", "up", "--scenario", str(_scenario(tmp_path)),
+        "--episodes", "40", "--envs", "1", "--run-dir", str(run_dir), "--no-eval",
+        "--hosts", "netns", "--faults", str(plan),
+    ]  # fmt: skip
+    up = subprocess.run(argv, capture_output=True, text=True, timeout=400)
+    run = json.loads((run_dir / "run.json").read_text())["run"]
+    assert leftover(run) == [], "namespaces left behind"
+    assert up.returncode == 0, up.stderr[-4000:]
+
+    info = json.loads((run_dir / "deployment.json").read_text())
+    hosts = [info["router"], *info["processes"]]
+    addresses = [h["address"] for h in hosts]
+    assert len(set(addresses)) == len(hosts) == 7  # router, DSO, five agents
+    assert all(ipaddress.ip_address(a) in ipaddress.ip_network(f"{SUBNET}.0/24") for a in addresses)
+    assert len({h["namespace"] for h in hosts}) == 7
+    assert info["router"]["endpoint"] == f"tcp/{info['router']['address']}:7447"
+
+    sup = read_log(run_dir / "logs" / "supervisor.jsonl")
+    cut = next(e for e in sup if e["event"] == "fault injected")
+    healed = next(e for e in sup if e["event"] == "fault ended")
+    assert healed["time"] - cut["time"] >= CUT_S
+    live = [
+        e
+        for e in read_log(run_dir / "logs" / "dso.jsonl")
+        if e["event"] == "agent liveliness" and e["agent"] == "17" and e["time"] > cut["time"]
+    ]
+    assert live and not live[0]["alive"], "the DSO never saw agent 17 depart"
+    departed = live[0]["time"] - cut["time"]
+    back = next(e for e in live if e["alive"])
+    assert back["time"] > healed["time"]
+    with (run_dir / "metrics" / "agent-17.csv").open() as f:
+        episodes = [int(r["episode"]) for r in csv.DictReader(f)]
+    assert episodes[-1] == 39, episodes  # it trained again after the link came back
+    print(
+        f"\nnetns partition of agent-17 for {CUT_S:g} s: departed after {departed:.1f} s, "
+        f"back {back['time'] - healed['time']:.1f} s after the link; missed "
+        f"{40 - len(episodes)} episodes"
+    )
