@@ -103,7 +103,8 @@ def decode(key: str, payload: bytes, *, n_envs: int | None = None) -> Message:
     try:
         obj: Any = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # noqa: BLE001 - any parser failure means malformed input
-        raise SchemaError(key, "payload", f"not valid msgpack or truncated ({exc})") from None
+        why = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        raise SchemaError(key, "payload", f"not valid msgpack or truncated ({why})") from None
     if not isinstance(obj, dict):
         raise SchemaError(key, "payload", f"must be a msgpack map, got {type(obj).__name__}")
     if "schema" not in obj:

@@ -216,9 +216,12 @@ def test_a_dso_without_agents_runs_no_episode_and_fails(tmp_path: Path) -> None:
     assert not (tmp_path / "state" / "dso_state.json").exists()  # nothing was counted
 
 
+N_STOP = 20  # episodes: at 1-2.5 s each the run outlasts the 12 s stop and the rejoin
+
+
 def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(tmp_path: Path) -> None:
     run = _up(
-        tmp_path, "stop", 8, '[[fault]]\nkind = "stop"\ntarget = "agent-17"\nat_episode = 1\n'
+        tmp_path, "stop", N_STOP, '[[fault]]\nkind = "stop"\ntarget = "agent-17"\nat_episode = 1\n'
         "at_hour = 2\nduration_s = 12\n",
     )  # fmt: skip
     [stop] = _injected(run)
@@ -231,8 +234,8 @@ def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(tmp_path: Path) 
     )
     assert gone["time"] - stop["time"] < 12.0  # departed while stopped (the lease ran out)
     walls = {e["episode"]: e["wall_s"] for e in _events(run, "dso", "episode done")}
-    assert sorted(walls) == list(range(8))
-    lost = sum(walls.values()) - 8 * float(np.median(list(walls.values())))
+    assert sorted(walls) == list(range(N_STOP))
+    lost = sum(walls.values()) - N_STOP * float(np.median(list(walls.values())))
     print(f"\nstop agent-17 for 12 s: the others lost {lost:.1f} s in all (bid deadline "
           f"{FAST['bid_deadline_s']} s)")  # fmt: skip
     assert lost < FAST["bid_deadline_s"] + 2.0
@@ -242,7 +245,7 @@ def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(tmp_path: Path) 
         if h["episode"] == 1 and h["t"] > stop["hour"]:
             assert "17" in h["imputed"], h
     episodes = [int(r["episode"]) for r in _metrics(run, "agent-17")]
-    assert 1 not in episodes and episodes[-1] == 7, episodes  # it rejoined
+    assert 1 not in episodes and episodes[-1] == N_STOP - 1, episodes  # it rejoined
     print(f"  agent-17 rejoined at episode {min(e for e in episodes if e > 1)}")
     dropped = [e for e in _log(run, "agent-17") if e["event"].startswith("episode abandoned")]
     assert [e["episode"] for e in dropped] == [1]

@@ -132,7 +132,9 @@ def test_corrupted_payloads_never_decode(tmp_path: Path) -> None:
         [(_, _, damaged)] = inj.admit(("msg", key, _bid(t % 24)), hold)
         with pytest.raises(SchemaError) as err:
             decode(key, damaged)
-        assert err.value.field == "payload" and err.value.reason
+        assert err.value.field == "payload" and not err.value.reason.endswith("()")
+    with pytest.raises(SchemaError, match=r"FormatError\)$"):
+        decode(key, b"\xc1")  # msgpack's own message for this byte is empty
 
 
 def test_duplicate_reorder_and_delay(tmp_path: Path) -> None:
