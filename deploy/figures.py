@@ -21,6 +21,8 @@ import numpy as np  # noqa: E402
 
 from deploy.metrics import episode_totals, read_metrics  # noqa: E402
 
+SAMPLE_DAY = 171
+"""The sample test day of Figs. 6-10 (day 171 of the year, 21 June, held out)."""
 SMOOTH = 5
 """Moving-average window (episodes) of the convergence curves (the paper's are smoothed)."""
 
@@ -124,42 +126,96 @@ def sample_day(network: str, day: int, out: Path) -> list[Path]:
     return written
 
 
-def trace_figures(trace_file: Path, day: int, out: Path) -> list[Path]:
+def eval_trace(eval_dir: Path, agent_ids: Sequence[str], day: int) -> dict | None:
+    """The hourly trace of one evaluated day from an evaluation's files: per agent bus the
+    adjustable and transferable load (the agents' books) and the DLMP and intensity, and every
+    bus's voltage (the DSO's results); None when the evaluation kept no trace."""
+    from dso_service.results import read_results
+    from load_agent.eval_log import read_eval
+
+    books: dict = {}
+    for path in sorted((eval_dir / "agent_eval").glob("*.json")):
+        books.update(read_eval(path))
+    rows = [r for r in read_results(eval_dir / "dso_results.jsonl") if day in r.days]
+    if not books or len(rows) == 0 or rows[0].v_pu is None:
+        return None
+    rows.sort(key=lambda r: r.t)
+    hours = [r.days.index(day) for r in rows]
+    trace = {
+        "v_pu": np.array([r.v_pu[e] for r, e in zip(rows, hours, strict=True)], dtype=float),
+        "agents": {},
+    }
+    for k, a in enumerate(agent_ids):
+        d = books[a].days[str(day)]
+        trace["agents"][a] = {
+            "p_a_mw": np.array(d.p_a_mw),
+            "p_tr_mw": np.array(d.p_tr_mw),
+            "dlmp_usd_per_mwh": np.array(
+                [r.dlmp_usd_per_mwh[e][k] for r, e in zip(rows, hours, strict=True)], dtype=float
+            ),
+            "ci_t_per_mwh": np.array(
+                [r.ci_t_per_mwh[e][k] for r, e in zip(rows, hours, strict=True)], dtype=float
+            ),
+        }
+    return trace
+
+
+def trace_figures(
+    trace: dict, day: int, v_limits_pu: tuple[float, float], bus_names: Sequence[str], out: Path
+) -> list[Path]:
     """Figs. 8-10 from an evaluation trace: per agent bus the adjustable and transferable load
     with its DLMP (8) and its carbon intensity (9); every bus's voltage with the limits (10)."""
-    trace = json.loads(trace_file.read_text())
-    if str(day) not in trace["days"]:
-        day = int(next(iter(trace["days"])))
-    rec = trace["days"][str(day)]
-    hours = np.arange(len(rec["v_pu"]))
     agents = trace["agents"]
+    hours = np.arange(trace["v_pu"].shape[0])
     written = []
     for fig_name, key, label in (
         ("fig08_load_dlmp.png", "dlmp_usd_per_mwh", "DLMP ($/MWh)"),
-        ("fig09_load_ci.png", "ci_t_per_mwh", "nodal carbon intensity (t/MWh)"),
+        ("fig09_load_ci.png", "ci_t_per_mwh", "carbon intensity (t/MWh)"),
     ):
-        fig, axes = plt.subplots(len(agents), 1, figsize=(7, 2.2 * len(agents)), sharex=True)
-        for ax, a in zip(np.atleast_1d(axes), agents, strict=True):
-            r = rec["agents"][a]
+        fig, axes = plt.subplots(len(agents), 1, figsize=(7, 1.8 * len(agents) + 1), sharex=True)
+        axes = np.atleast_1d(axes)
+        for ax, (a, r) in zip(axes, agents.items(), strict=True):
             ax.bar(hours, r["p_a_mw"], color="C2", label="adjustable")
             ax.bar(hours, r["p_tr_mw"], bottom=r["p_a_mw"], color="C1", label="transferable")
-            ax.set_ylabel(f"bus {a} (MW)")
+            ax.set_ylabel(f"bus {a}\nload (MW)", fontsize=8)
             ax2 = ax.twinx()
             ax2.plot(hours, r[key], color="k", marker=".", label=label)
             ax2.set_ylabel(label, fontsize=7)
-        np.atleast_1d(axes)[0].legend(fontsize=7, loc="upper left")
-        np.atleast_1d(axes)[-1].set_xlabel("hour of day")
-        fig.suptitle(f"test day {day}: flexible load and {label}")
+        axes[0].legend(fontsize=7, loc="upper left")
+        axes[-1].set_xlabel("hour of day")
+        fig.suptitle(f"test day {day}: flexible load and {label}", fontsize=10)
         written.append(_save(fig, out / fig_name))
-    v = np.array(rec["v_pu"])  # [T, n_bus]
+    v = trace["v_pu"]  # [T, n_bus]
     fig, ax = plt.subplots(figsize=(7, 4))
-    im = ax.imshow(v.T, aspect="auto", origin="lower", cmap="viridis")
-    fig.colorbar(im, ax=ax, label="voltage (p.u.)")
+    for b in range(v.shape[1]):
+        ax.plot(hours, v[:, b], color="C0", alpha=0.35, lw=0.8)
+    worst = int(np.nanargmin(v.min(0)))
+    ax.plot(hours, v[:, worst], color="C3", lw=1.5, label=f"bus {bus_names[worst]} (lowest)")
+    for lim in v_limits_pu:
+        ax.axhline(lim, color="k", ls="--", lw=1)
     ax.set_xlabel("hour of day")
-    ax.set_ylabel("bus index")
-    lo, hi = trace["v_limits_pu"]
-    ax.set_title(f"test day {day}: voltage, limits [{lo}, {hi}] p.u., min {v.min():.4f}")
+    ax.set_ylabel("voltage (p.u.)")
+    ax.set_title(
+        f"test day {day}: every bus's voltage, limits [{v_limits_pu[0]}, {v_limits_pu[1]}] p.u."
+    )
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
     written.append(_save(fig, out / "fig10_voltage.png"))
+    return written
+
+
+def day_figures(scenario: str, run_dir: Path, day: int, out: Path) -> list[Path]:
+    """Figs. 6-7 of ``day`` and, when ``run_dir``'s evaluation kept a trace, Figs. 8-10."""
+    from deploy.scenario import load_scenario
+    from dso_service.grid import load_grid
+
+    scn = load_scenario(scenario)
+    grid = load_grid(scn.network)
+    written = sample_day(scn.network, day, out)
+    trace = eval_trace(run_dir / "eval", scn.agent_ids, day)
+    if trace is not None:
+        limits = (grid.v_min_pu, grid.v_max_pu)
+        written += trace_figures(trace, day, limits, grid.bus_names, out)
     return written
 
 
@@ -174,7 +230,6 @@ def _save(fig: plt.Figure, path: Path) -> Path:
 def run_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
     """Everything one run directory can show (``lcdm report DIR``), into DIR/figures."""
     from deploy.scenario import load_scenario
-    from dso_service.profiles import load_profiles
 
     spec = json.loads((run_dir / "run.json").read_text())
     scn = load_scenario(spec["scenario"])
@@ -187,10 +242,7 @@ def run_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
     )
     if (path := consensus([run_dir], out)) is not None:
         written.append(path)
-    day = int(load_profiles().test_days[0])
-    written += sample_day(scn.network, day, out)
-    if (run_dir / "eval" / "trace.json").exists():
-        written += trace_figures(run_dir / "eval" / "trace.json", day, out)
+    written += day_figures(spec["scenario"], run_dir, SAMPLE_DAY, out)
     return written
 
 
@@ -199,7 +251,6 @@ def reproduction_figures(
 ) -> list[Path]:
     """The paper's figures from a reproduction directory into OUT/figures."""
     from deploy.scenario import load_scenario
-    from dso_service.profiles import load_profiles
 
     scn = load_scenario(scenario)
     figs = out / "figures"
@@ -222,8 +273,6 @@ def reproduction_figures(
     cmacpo = [d for s in range(seeds) if ((d := out / f"cmacpo-s{s}") / "metrics").exists()]
     if (path := consensus(cmacpo, figs)) is not None:
         written.append(path)
-    day = int(load_profiles().test_days[0])
-    written += sample_day(scn.network, day, figs)
-    if cmacpo and (cmacpo[0] / "eval" / "trace.json").exists():
-        written += trace_figures(cmacpo[0] / "eval" / "trace.json", day, figs)
+    if cmacpo:
+        written += day_figures(scenario, cmacpo[0], SAMPLE_DAY, figs)
     return written

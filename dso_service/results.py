@@ -35,6 +35,12 @@ class HourResult(BaseModel):
     cost_usd: list[float]  # the OPF cost (8) of the hour per day
     gap: float  # largest relaxation gap of the E days, per unit
     imputed: list[str]  # agents whose bid was imputed (on the first day: bids cover all E)
+    # evaluation only (None in training, to keep that file small): the hourly trace of the
+    # paper's Figs. 8-10, [E][A] at the agent buses in the config's order and [E][n_bus]
+    # (None where the OPF of a day failed)
+    dlmp_usd_per_mwh: list[list[float | None]] | None = None
+    ci_t_per_mwh: list[list[float | None]] | None = None
+    v_pu: list[list[float | None]] | None = None
 
 
 def hour_result(
@@ -45,7 +51,14 @@ def hour_result(
     hour: MarketClearing,
     imputed_agents: Sequence[str],
 ) -> HourResult:
-    """The results line of one cleared hour."""
+    """The results line of one cleared hour (with the hourly trace when evaluating)."""
+    trace = {}
+    if split == "eval":
+        trace = {
+            "dlmp_usd_per_mwh": _finite(hour.dlmp_usd_per_mwh),
+            "ci_t_per_mwh": _finite(hour.ci_t_per_mwh),
+            "v_pu": _finite(np.array([r.v_pu for r in hour.results])),
+        }
     return HourResult(
         split=split,
         episode=episode,
@@ -58,7 +71,13 @@ def hour_result(
         cost_usd=[float(r.cost_usd_per_h) for r in hour.results],
         gap=max(float(r.gap_pu) for r in hour.results),
         imputed=list(imputed_agents),
+        **trace,
     )
+
+
+def _finite(x: np.ndarray) -> list[list[float | None]]:
+    """[E][k] lists with NaN (a failed OPF) as None, which JSON can carry."""
+    return [[float(v) if np.isfinite(v) else None for v in row] for row in x]
 
 
 def write_result(out: TextIO, row: HourResult) -> None:

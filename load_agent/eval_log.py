@@ -26,6 +26,8 @@ class DayEval(BaseModel):
     profit_usd: float
     emission_t: float
     violation: float
+    p_a_mw: list[float] | None = None  # hourly adjustable load (the trace of Figs. 8-9)
+    p_tr_mw: list[float] | None = None  # hourly transferable load
 
 
 class AgentEval(BaseModel):
@@ -51,8 +53,10 @@ def append_eval(
     days: Sequence[int],
     ret: np.ndarray,
     cost: np.ndarray,
+    loads_mw: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> None:
-    """Add one evaluation episode's days (``ret`` $, ``cost`` t, [E, n_loads]) to ``path``."""
+    """Add one evaluation episode's days (``ret`` $, ``cost`` t, [E, n_loads]) to ``path``,
+    with the hourly adjustable and transferable load ``loads_mw`` ([E, T, n_loads] each)."""
     book = read_eval(path)
     for i, load in enumerate(loads):
         entry = book.setdefault(load.agent_id, AgentEval(allowance_t=load.allowance_t, days={}))
@@ -62,5 +66,7 @@ def append_eval(
                 profit_usd=float(ret[e, i]),
                 emission_t=emission,
                 violation=max(0.0, emission - load.allowance_t) / load.allowance_t,
+                p_a_mw=None if loads_mw is None else loads_mw[0][e, :, i].tolist(),
+                p_tr_mw=None if loads_mw is None else loads_mw[1][e, :, i].tolist(),
             )
     atomic_write_text(path, json.dumps(EvalBook.dump_python(book), indent=1))

@@ -298,6 +298,17 @@ class Learner:
 
     # ----------------------------------------------------------------- consensus
 
+    def episode_loads(self) -> tuple[np.ndarray, np.ndarray]:
+        """The adjustable and transferable load (MW) of the hours acted so far in this episode,
+        [E, t, n_loads] each (an evaluation episode keeps them until the next one begins)."""
+        state = self._require_state()
+        if not self._hours:
+            empty = np.zeros((state.started.shape[0], 0, self.n_loads))
+            return empty, empty
+        p_tr = np.array([p.p_tr_mw for p in self.loads])
+        p_a = np.stack([h.p_a_mw for h in self._hours], axis=1)
+        return p_a, np.stack([h.o * p_tr for h in self._hours], axis=1)
+
     def critic_vector(self) -> np.ndarray:
         """The shared critic: V and r_hat with their normalisers, flat float32 (53)."""
         return to_vector(self._shared())

@@ -215,7 +215,14 @@ class AgentProcess:
                 self.imputed_hours,
             )
         else:
-            append_eval(self.cfg.eval_file, self.cfg.loads, start.days.tolist(), ret, cost)
+            append_eval(
+                self.cfg.eval_file,
+                self.cfg.loads,
+                start.days.tolist(),
+                ret,
+                cost,
+                self.learner.episode_loads(),
+            )
         self._say_ready(start.episode, pubs)
         log_event(
             self.logger,

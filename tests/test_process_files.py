@@ -82,6 +82,16 @@ def test_eval_book_accumulates_days_with_the_papers_violation_rate(tmp_path: Pat
     assert book["17"].days["9"].profit_usd == 4.0
     assert book["12"].days["3"].violation == (1.0 - 0.8) / 0.8
     assert book["12"].days["11"].violation == 0.0
+    assert book["12"].days["3"].p_a_mw is None  # no trace given
+
+
+def test_eval_book_keeps_the_hourly_loads(tmp_path: Path) -> None:
+    path = tmp_path / "e.json"
+    p_a = np.arange(2 * 24 * 2, dtype=float).reshape(2, 24, 2)
+    append_eval(path, LOADS, [3, 9], np.ones((2, 2)), np.ones((2, 2)), (p_a, 2 * p_a))
+    book = read_eval(path)
+    assert book["17"].days["9"].p_a_mw == p_a[1, :, 1].tolist()
+    assert book["12"].days["3"].p_tr_mw == (2 * p_a[0, :, 0]).tolist()
 
 
 def test_dso_state_starts_seeded_and_round_trips(tmp_path: Path) -> None:
@@ -110,3 +120,8 @@ def test_results_lines_read_back_as_written(tmp_path: Path) -> None:
         write_result(out, row)
         write_result(out, row.model_copy(update={"t": 19}))
     assert read_results(path) == [row, row.model_copy(update={"t": 19})]
+    # an evaluation row keeps the hourly trace of the figures; a training row does not
+    assert row.dlmp_usd_per_mwh == hour.dlmp_usd_per_mwh.tolist()
+    assert row.v_pu == [r.v_pu.tolist() for r in hour.results]
+    train = hour_result("train", 2, 18, np.array([10, 200]), hour, [])
+    assert train.v_pu is None and train.dlmp_usd_per_mwh is None and train.ci_t_per_mwh is None
