@@ -46,7 +46,7 @@ class Clearing(RealMarket):
 
     def uc_mw(self, days: Sequence[int]) -> np.ndarray:
         """[E, T, A] every agent's uncontrollable load on ``days`` (its own meter data)."""
-        return self.days(np.asarray(days, dtype=np.int64)).uc_mw
+        return self.uc_year[np.asarray(days, dtype=np.int64), : self.horizon]
 
     def clear_days(self, days: Sequence[int], demand_mw: np.ndarray) -> DayTrace:
         """Clear ``demand_mw`` [E, T, A] hour by hour (one batched OPF per hour)."""
