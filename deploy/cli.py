@@ -237,7 +237,15 @@ def cmd_bench_opf(args: argparse.Namespace) -> int:
 def cmd_bench_train(args: argparse.Namespace) -> int:
     from deploy.bench import bench_train
 
-    return bench_train(args.n_envs, args.episodes)
+    return bench_train(args.n_envs, args.episodes, args.scenario)
+
+
+def cmd_bench_scale(args: argparse.Namespace) -> int:
+    from deploy.bench_scale import bench_scale
+
+    counts = [int(x) for x in args.agents.split(",") if x.strip()]
+    out = args.out or Path("runs") / f"bench-scale-{time.strftime('%Y%m%d-%H%M%S')}"
+    return bench_scale(args.scenario, counts, args.episodes, args.n_envs, out)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -541,9 +549,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     bn = sub.add_parser(
         "bench",
-        help="benchmarks: OPF throughput, or training over the bus",
+        help="benchmarks: OPF throughput, training over the bus, its cost vs agents",
         description="opf: OPF time per instance vs Clarabel's own time; train: env-steps/s of "
-        "a short training over the bus vs the DSO's bare OPF throughput at the same E.",
+        "a short training over the bus vs the DSO's bare OPF throughput at the same E, and "
+        "every process's peak PSS; scale: the cost of training over the bus vs agents.",
     )
     what = bn.add_subparsers(dest="what", required=True, metavar="WHAT")
     bo = what.add_parser(
@@ -572,7 +581,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bt.add_argument("--envs", dest="n_envs", type=int, default=4, help="E (default 4)")
     bt.add_argument("--episodes", type=int, default=3, help="training episodes (default 3)")
+    bt.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
     bt.set_defaults(func=cmd_bench_train)
+    bs = what.add_parser(
+        "scale",
+        help="cost of a training over the bus vs the number of agents",
+        description="Short cmacpo trainings over real deployments on --agents of the "
+        "scenario's agents (spread evenly, a ring with chords over them): episode wall time, "
+        "hour round (Signal to last bid), DSO OPF time, agent update and consensus round, "
+        "peak PSS of every process and router CPU, as a table, OUT/scale.json and "
+        "OUT/scale.png.",
+    )
+    bs.add_argument("--scenario", default="ieee123-50", help="default ieee123-50")
+    bs.add_argument("--agents", default="5,10,20,50", help="agent counts (default 5,10,20,50)")
+    bs.add_argument("--envs", dest="n_envs", type=int, default=4, help="E (default 4)")
+    bs.add_argument("--episodes", type=int, default=3, help="episodes per count (default 3)")
+    bs.add_argument(
+        "--out", type=Path, default=None, help="output directory (default runs/bench-scale-<time>)"
+    )
+    bs.set_defaults(func=cmd_bench_scale)
     rc = sub.add_parser(
         "record",
         help="MCAP recordings: recover a cut file, export to JSON",

@@ -303,7 +303,7 @@ class DSOService:
         took_part = np.ones(len(cfg.agent_ids), dtype=bool)
         self.late -= self.returned
         self.returned.clear()
-        opf_s = 0.0
+        opf_s = bids_s = 0.0  # time clearing; time from each Signal to the hour's last bid
         for t in range(cfg.horizon + 1):
             inputs = hour_inputs(self.grid, self.profiles, days, t) if t < cfg.horizon else None
             forecast = (
@@ -329,7 +329,9 @@ class DSOService:
             if inputs is None:
                 break
             log_event(self.logger, "hour open", episode=episode, t=t)
+            tic = time.perf_counter()
             self._collect_bids(inbox, episode, t)
+            bids_s += time.perf_counter() - tic
             demand, imputed = self.book.close_hour(t)
             n_imputed += int(imputed[0].sum())
             took_part &= ~imputed[0]
@@ -372,6 +374,7 @@ class DSOService:
             imputed_hours=n_imputed,
             ready=sorted(ready),
             opf_s=round(opf_s, 3),
+            bids_s=round(bids_s, 3),
             wall_s=round(time.monotonic() - started, 3),
         )
         return counted

@@ -191,9 +191,13 @@ class AgentProcess:
             else np.zeros((start.n_envs, len(self.own)))
         )
         cost = np.sum(self.costs, axis=0) if self.costs else np.zeros_like(ret)
+        timing: dict[str, float] = {}  # seconds learning and in the consensus round (train)
         if start.split == "train":
+            tic = time.perf_counter()
             diag = self.learner.update()
+            timing["update_s"] = round(time.perf_counter() - tic, 3)
             distance, heard = self._consensus(start.episode, pubs, critics)
+            timing["consensus_s"] = round(time.perf_counter() - tic - timing["update_s"], 3)
             self.episodes_done = start.episode + 1
             state = self.learner.state_dict()
             save_checkpoint(self.cfg.checkpoint_dir, Checkpoint(state, self.episodes_done))
@@ -231,6 +235,7 @@ class AgentProcess:
             split=start.split,
             mean_return=float(ret.mean()),
             mean_cost_t=float(cost.mean()),
+            **timing,
         )
         self.episode = None
 
