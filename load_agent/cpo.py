@@ -41,6 +41,12 @@ from torch import Tensor
 COST_GRAD_EPS = 1e-8
 """b'b at or below this counts as a zero cost gradient (case 4)."""
 
+CG_ITERS = 10
+"""Default conjugate-gradient iterations (the learner's ``cg_iters``)."""
+MAX_BACKTRACKS = 10
+"""Default backtracks of the line search after the full step."""
+BACKTRACK_RATIO = 0.8
+"""Default factor of each backtrack."""
 CG_TOL = 1e-8
 """Default relative residual |g - Hx| / |g| at which conjugate gradient stops. With iterations
 to spare (in floating point CG needs a few more than the dimension) the step then meets the
@@ -102,7 +108,7 @@ class LineSearchResult:
 
 
 def conjugate_gradient(
-    hvp: Callable[[Tensor], Tensor], g: Tensor, iters: int = 10, tol: float = CG_TOL
+    hvp: Callable[[Tensor], Tensor], g: Tensor, iters: int = CG_ITERS, tol: float = CG_TOL
 ) -> Tensor:
     """Solve H x = g for symmetric positive definite H given only v -> Hv.
 
@@ -138,7 +144,7 @@ def solve_cpo_step(
     c: float,
     delta: float,
     hvp: Callable[[Tensor], Tensor],
-    cg_iters: int = 10,
+    cg_iters: int = CG_ITERS,
     *,
     cg_tol: float = CG_TOL,
     cost_grad_eps: float = COST_GRAD_EPS,
@@ -211,8 +217,8 @@ def line_search(
     c: float,
     delta: float,
     case: CPOCase,
-    max_backtracks: int = 10,
-    ratio: float = 0.8,
+    max_backtracks: int = MAX_BACKTRACKS,
+    ratio: float = BACKTRACK_RATIO,
     *,
     min_improve_ratio: float = 0.0,
 ) -> LineSearchResult:

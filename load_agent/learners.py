@@ -71,13 +71,17 @@ class LearnerConfig(BaseModel):
     huber_delta: float = Field(10.0, gt=0, description="Huber threshold on normalised targets")
     value_norm_beta: float = Field(0.99, gt=0, lt=1, description="EMA factor of ValueNorm")
     kl_delta: float = Field(0.02, gt=0, description="trust region (Table II says 0.2)")
-    cg_iters: int = Field(10, ge=1, description="conjugate-gradient iterations of the CPO step")
+    cg_iters: int = Field(
+        cpo.CG_ITERS, ge=1, description="conjugate-gradient iterations of the CPO step"
+    )
     cg_tol: float = Field(
         cpo.CG_TOL, gt=0, lt=1, description="CG stops at this relative residual |g - Hx| / |g|"
     )
     damping: float = Field(0.1, ge=0, description="added to the KL Hessian-vector product")
-    max_backtracks: int = Field(10, ge=0)
-    backtrack_ratio: float = Field(0.8, gt=0, lt=1)
+    max_backtracks: int = Field(cpo.MAX_BACKTRACKS, ge=0, description="line-search backtracks")
+    backtrack_ratio: float = Field(
+        cpo.BACKTRACK_RATIO, gt=0, lt=1, description="step factor of each backtrack"
+    )
     ppo_clip: float = Field(0.2, gt=0)
     ppo_epochs: int = Field(10, ge=1, description="full-batch PPO steps per update")
     ppo_lr: float = Field(3e-4, gt=0)
@@ -129,7 +133,8 @@ def _flat(tensors: Sequence[Tensor]) -> Tensor:
 
 
 class Learner:
-    """One learner over ``loads``; see the module docstring for what ``cfg.algo`` changes."""
+    """One learner over ``loads``; what ``cfg.algo`` changes is its ``AlgoSpec``
+    (``load_agent.algos.ALGOS``)."""
 
     def __init__(
         self,
