@@ -15,6 +15,7 @@ import csv
 import io
 import json
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -108,18 +109,25 @@ def run_experiments(
         with (run_dir / "up.log").open("a", encoding="utf-8") as up_log:
             proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=up_log, text=True)
             assert proc.stderr is not None
-            for line in proc.stderr:
-                up_log.write(line)
-                if m := PROGRESS.search(line):
-                    ep = int(m.group(1))
-                    elapsed = time.monotonic() - tic
-                    rate = elapsed / max(done + ep, 1)
-                    left = rate * (total - done - ep)
-                    log(
-                        f"{head} {line.strip()} | elapsed {_fmt_s(elapsed)} | "
-                        f"estimate left {_fmt_s(left)}"
-                    )
-            code = proc.wait()
+            try:
+                for line in proc.stderr:
+                    up_log.write(line)
+                    up_log.flush()
+                    if m := PROGRESS.search(line):
+                        ep = int(m.group(1))
+                        elapsed = time.monotonic() - tic
+                        rate = elapsed / max(done + ep, 1)
+                        left = rate * (total - done - ep)
+                        log(
+                            f"{head} {line.strip()} | elapsed {_fmt_s(elapsed)} | "
+                            f"estimate left {_fmt_s(left)}"
+                        )
+            finally:  # interrupted: stop the deployment too (it checkpoints; a rerun resumes)
+                if proc.poll() is None:
+                    proc.terminate()
+                    for line in proc.stderr:
+                        up_log.write(line)
+                code = proc.wait()
         atomic_write_text(
             run_dir / "wall.json", json.dumps({"wall_s": time.monotonic() - start, "rc": code})
         )
@@ -317,12 +325,20 @@ def tables(scenario: str, seeds: int, out: Path) -> tuple[str, str]:
     return "\n".join(md) + "\n", buf.getvalue()
 
 
+def _raise_interrupt(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def reproduce(scenario: str, seeds: int, episodes: int, n_envs: int, out: Path) -> str:
     """Run what is missing, then write OUT/tables.md, OUT/tables.csv and OUT/figures/."""
     from deploy.figures import reproduction_figures
 
     out.mkdir(parents=True, exist_ok=True)
-    run_experiments(scenario, seeds, episodes, n_envs, out)
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        run_experiments(scenario, seeds, episodes, n_envs, out)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     md, table_csv = tables(scenario, seeds, out)
     atomic_write_text(out / "tables.md", md)
     atomic_write_text(out / "tables.csv", table_csv)
