@@ -1,7 +1,8 @@
 """Fixtures shared by the test modules, and the ``integration`` marker's meaning.
 
 ``integration`` (registered in pyproject.toml) marks every test that starts OS processes, a
-Zenoh router or a long training run; ``python -m pytest -m "not integration"`` runs the rest.
+Zenoh router or a long training run, and the heavy ieee123 OPF validations;
+``python -m pytest -m "not integration"`` runs the rest.
 """
 
 from __future__ import annotations

@@ -10,7 +10,8 @@ from dso_service.grid import Grid, NetworkName
 from dso_service.opf import OPFResult
 from tests.grid_fixtures import opf_for, sample_day
 
-NETWORKS: list[NetworkName] = ["ieee33", "ieee123"]
+# the ieee123 cases take most of this module's time: integration lane (pyproject markers)
+NETWORKS = ["ieee33", pytest.param("ieee123", marks=pytest.mark.integration)]
 
 
 def _loss_emission(g: Grid, r: OPFResult, psi: np.ndarray, k: int) -> float:

@@ -79,6 +79,7 @@ def test_a_bad_plan_is_refused_naming_the_entry_and_field(text: str, expected: s
     assert expected in _error(text)
 
 
+@pytest.mark.integration  # three CLI processes
 def test_faults_check_accepts_the_example_and_refuses_a_bad_target(tmp_path: Path) -> None:
     def check(plan: Path, *extra: str) -> subprocess.CompletedProcess[str]:
         argv = [sys.executable, "-m", "deploy.cli", "faults", "check", str(plan), *extra]

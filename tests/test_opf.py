@@ -12,7 +12,8 @@ from dso_service.grid import Grid, NetworkName, load_grid
 from dso_service.opf import OPFResult
 from tests.grid_fixtures import Hours, opf_for, sample_day, stack
 
-NETWORKS: list[NetworkName] = ["ieee33", "ieee123"]
+# the ieee123 cases take most of this module's time: integration lane (pyproject markers)
+NETWORKS = ["ieee33", pytest.param("ieee123", marks=pytest.mark.integration)]
 AGENTS = {
     "ieee33": ["12", "17", "19", "22", "25"],
     "ieee123": ["11", "24", "33", "39", "51", "66", "75", "83", "96", "113"],
