@@ -170,12 +170,16 @@ def metrics(profit: np.ndarray, emission: np.ndarray, allowance: np.ndarray) -> 
     }
 
 
+REFERENCES = ("case1 (in-process)", "oracle", "oracle, no allowance")
+
+
 def references(scenario: str, days: Sequence[int], out: Path) -> dict[str, dict]:
-    """Case I and the perfect-foresight oracle on ``days`` in-process (cached in OUT)."""
+    """Case I and the perfect-foresight oracle with and without the allowance (Case II's
+    ceiling) on ``days``, in-process (cached in OUT)."""
     path = out / "oracle.json"
     if path.exists():
         cached = json.loads(path.read_text())
-        if cached["days"] == list(days):
+        if cached["days"] == list(days) and all(k in cached for k in REFERENCES):
             return cached
     from deploy import oracle
     from deploy.scenario import load_scenario
@@ -187,6 +191,7 @@ def references(scenario: str, days: Sequence[int], out: Path) -> dict[str, dict]
     runs = {
         "case1 (in-process)": oracle.case1(clearing, days),
         "oracle": oracle.oracle(clearing, days),
+        "oracle, no allowance": oracle.oracle(clearing, days, constrained=False),
     }
     for name, o in runs.items():
         result[name] = metrics(o.profit_usd, o.emission_t, allowance) | {
@@ -306,7 +311,10 @@ def tables(scenario: str, seeds: int, out: Path) -> tuple[str, str]:
     writer.writerow(CSV_HEADER)
     for table, algos in TABLES[scenario].items():
         md += [f"\n### Table {table}\n", MD_HEADER]
-        for name, rs in [(a, runs[a]) for a in algos] + [("oracle", [refs["oracle"]])]:
+        extra = [("oracle", [refs["oracle"]])]
+        if "case2" in algos:
+            extra.append(("oracle, no allowance", [refs["oracle, no allowance"]]))
+        for name, rs in [(a, runs[a]) for a in algos] + extra:
             if not rs:
                 md.append(f"| {name} | 0 | not run |" + " |" * 8)
                 continue
@@ -318,7 +326,8 @@ def tables(scenario: str, seeds: int, out: Path) -> tuple[str, str]:
         "allowance, relative to it. Agent-days over: share of agent-days above the agent's own "
         "allowance; mean excess: their relative excess averaged over all agent-days. Oracle "
         f"gain share: (profit - Case I) / (oracle - Case I), with Case I {base:.1f} and the "
-        f"oracle {best:.1f} $/day computed in-process (deploy.oracle) on the same days. Wall "
+        f"oracle {best:.1f} $/day computed in-process (deploy.oracle) on the same days; the "
+        "oracle without allowance is Case II's ceiling. Wall "
         "time: training and evaluation of one run over the bus. Days to 95%: days of "
         "experience until the smoothed team return covered 95% of its rise."
     )

@@ -54,6 +54,7 @@ def test_tables_from_run_dirs(tmp_path: Path) -> None:
         "days": [3, 9],
         "oracle": ref,
         "case1 (in-process)": ref | {"profit_usd_per_day": -600.0},
+        "oracle, no allowance": ref | {"profit_usd_per_day": -350.0, "emission_t_per_day": 4.6},
     }
     (tmp_path / "oracle.json").write_text(json.dumps(cached))
     md, table_csv = reproduce.tables("ieee33", 2, tmp_path)
@@ -63,6 +64,7 @@ def test_tables_from_run_dirs(tmp_path: Path) -> None:
     assert "| 86% |" in row  # (-410 + 600) / (-380 + 600)
     assert "| case1 | 1 |" in md and "41.2 ± 0.0%" in md  # 6.0 / 4.25 - 1
     assert "| macpo | 0 | not run |" in md
+    assert md.count("| oracle, no allowance | 1 | -350.0") == 1  # Table IV only (has case2)
     lines = table_csv.splitlines()
     assert lines[0].startswith("table,method,seeds,profit_usd_per_day_mean")
     assert not any(line.startswith("IV,case2") for line in lines)  # not run: no CSV row
