@@ -201,12 +201,14 @@ def oracle(
     constrained: bool = True,
     max_rounds: int = 4,
     tol_mw: float = 1e-4,
+    case1_trace: DayTrace | None = None,
 ) -> Outcome:
-    """Perfect-foresight plans on ``days``: planned at the Case I prices, then re-planned at the
-    prices their own clearing gives until no agent's demand moves by more than ``tol_mw``."""
+    """Perfect-foresight plans on ``days``: planned at the Case I prices (``case1_trace`` if
+    the caller has cleared Case I already), then re-planned at the prices their own clearing
+    gives until no agent's demand moves by more than ``tol_mw``."""
     uc = clearing.uc_mw(days)
     loads = clearing.scn.agents
-    trace = case1(clearing, days).trace
+    trace = case1_trace if case1_trace is not None else case1(clearing, days).trace
     plans = best_plans(loads, uc, trace, constrained)
     trace, profit, emission = settle_plans(clearing, days, uc, plans)
     for rounds in range(1, max_rounds + 1):

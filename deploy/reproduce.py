@@ -170,16 +170,22 @@ def metrics(profit: np.ndarray, emission: np.ndarray, allowance: np.ndarray) -> 
     }
 
 
-REFERENCES = ("case1 (in-process)", "oracle", "oracle, no allowance")
+def reference_names(scenario: str) -> list[str]:
+    """Case I and the oracle always; the oracle without allowance where a table has Case II."""
+    names = ["case1 (in-process)", "oracle"]
+    if any("case2" in algos for algos in TABLES[scenario].values()):
+        names.append("oracle, no allowance")
+    return names
 
 
 def references(scenario: str, days: Sequence[int], out: Path) -> dict[str, dict]:
-    """Case I and the perfect-foresight oracle with and without the allowance (Case II's
-    ceiling) on ``days``, in-process (cached in OUT)."""
+    """Case I and the perfect-foresight oracle on ``days``, with it the oracle without the
+    allowance (Case II's ceiling) where a table has Case II; in-process, cached in OUT."""
     path = out / "oracle.json"
+    names = reference_names(scenario)
     if path.exists():
         cached = json.loads(path.read_text())
-        if cached["days"] == list(days) and all(k in cached for k in REFERENCES):
+        if cached["days"] == list(days) and all(k in cached for k in names):
             return cached
     from deploy import oracle
     from deploy.scenario import load_scenario
@@ -188,12 +194,16 @@ def references(scenario: str, days: Sequence[int], out: Path) -> dict[str, dict]
     allowance = np.array([a.allowance_t for a in clearing.scn.agents])
     result: dict = {"days": list(days)}
     tic = time.monotonic()
-    runs = {
-        "case1 (in-process)": oracle.case1(clearing, days),
-        "oracle": oracle.oracle(clearing, days),
-        "oracle, no allowance": oracle.oracle(clearing, days, constrained=False),
+    base = oracle.case1(clearing, days)
+    make = {
+        "case1 (in-process)": lambda: base,
+        "oracle": lambda: oracle.oracle(clearing, days, case1_trace=base.trace),
+        "oracle, no allowance": lambda: oracle.oracle(
+            clearing, days, constrained=False, case1_trace=base.trace
+        ),
     }
-    for name, o in runs.items():
+    for name in names:
+        o = make[name]()
         result[name] = metrics(o.profit_usd, o.emission_t, allowance) | {
             "rounds": o.rounds,
             "converged": o.converged,
