@@ -211,10 +211,10 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from deploy.reproduce import reproduce
 
-    if args.seeds < 1 or args.episodes < 1 or args.envs < 1:
-        raise ValueError("reproduce: --seeds, --episodes and --envs must be at least 1")
+    if args.seeds < 1 or args.episodes < 1 or args.envs < 1 or args.eval_envs < 0:
+        raise ValueError("reproduce: --seeds, --episodes, --envs >= 1 and --eval-envs >= 0")
     out = args.out or Path("runs") / f"reproduce-{args.scenario}"
-    print(reproduce(args.scenario, args.seeds, args.episodes, args.envs, out))
+    print(reproduce(args.scenario, args.seeds, args.episodes, args.envs, out, args.eval_envs))
     return 0
 
 
@@ -532,6 +532,13 @@ def build_parser() -> argparse.ArgumentParser:
     rpr.add_argument("--seeds", type=int, default=1, help="seeds 0..K-1 per method (default 1)")
     rpr.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
     rpr.add_argument("--envs", type=int, default=8, help="parallel days per episode (default 8)")
+    rpr.add_argument(
+        "--eval-envs",
+        type=int,
+        default=0,
+        help="days per evaluation episode (default 0: all at once; ieee123 needs ~9 GB for "
+        "52, use 13)",
+    )
     rpr.add_argument("--out", type=Path, default=None, help="default runs/reproduce-<scenario>")
     rpr.set_defaults(func=cmd_reproduce)
 

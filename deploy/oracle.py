@@ -27,6 +27,8 @@ from deploy.simulate import RealMarket
 from dso_service.market import clear_hour, hour_inputs
 from load_agent.loads import LoadParams, settle
 
+CHUNK_DAYS = 13
+"""Days per batched OPF: an ieee123 block of 52 days took 8-10 GB (the OOM killer took it)."""
 BISECTION_STEPS = 60
 """Halvings of the multiplier bracket: 2^-60 of its width, far below any $ or t resolution."""
 
@@ -49,25 +51,28 @@ class Clearing(RealMarket):
         return self.uc_year[np.asarray(days, dtype=np.int64), : self.horizon]
 
     def clear_days(self, days: Sequence[int], demand_mw: np.ndarray) -> DayTrace:
-        """Clear ``demand_mw`` [E, T, A] hour by hour (one batched OPF per hour)."""
+        """Clear ``demand_mw`` [E, T, A] hour by hour, one batched OPF per hour and chunk of at
+        most ``CHUNK_DAYS`` days (the block problem's memory grows with its size)."""
         days = np.asarray(days, dtype=np.int64)
         n_e, n_t, n_a = demand_mw.shape
         dlmp, ci = np.zeros((n_e, n_t, n_a)), np.zeros((n_e, n_t, n_a))
         v = np.zeros((n_e, n_t, self.grid.n_bus))
         ok = np.zeros((n_e, n_t), dtype=bool)
-        for t in range(n_t):
-            hour = hour_inputs(self.grid, self.profiles, days, t)
-            out = clear_hour(
-                self.opf,
-                self.grid,
-                hour,
-                self.agent_bus,
-                demand_mw[:, t],
-                self.scn.agent_power_factor,
-            )
-            dlmp[:, t], ci[:, t] = out.dlmp_usd_per_mwh, out.ci_t_per_mwh
-            v[:, t] = [r.v_pu for r in out.results]
-            ok[:, t] = [r.status == "optimal" for r in out.results]
+        for lo in range(0, n_e, CHUNK_DAYS):
+            rows = slice(lo, min(lo + CHUNK_DAYS, n_e))
+            for t in range(n_t):
+                hour = hour_inputs(self.grid, self.profiles, days[rows], t)
+                out = clear_hour(
+                    self.opf,
+                    self.grid,
+                    hour,
+                    self.agent_bus,
+                    demand_mw[rows, t],
+                    self.scn.agent_power_factor,
+                )
+                dlmp[rows, t], ci[rows, t] = out.dlmp_usd_per_mwh, out.ci_t_per_mwh
+                v[rows, t] = [r.v_pu for r in out.results]
+                ok[rows, t] = [r.status == "optimal" for r in out.results]
         return DayTrace(dlmp, ci, v, ok)
 
 

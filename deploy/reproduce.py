@@ -85,6 +85,7 @@ def run_experiments(
     n_envs: int,
     out: Path,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True),
+    eval_n_envs: int = 0,
 ) -> None:
     """Train and evaluate every (method, seed) not finished yet, one ``lcdm up`` each, with a
     progress line per episode: experiment k of n, episode, elapsed, estimate left."""
@@ -103,7 +104,7 @@ def run_experiments(
         argv = [
             sys.executable, "-m", "deploy.cli", "up", "--scenario", scenario, "--algo", algo,
             "--episodes", str(work[(algo, seed)]), "--envs", str(n_envs), "--seed", str(seed),
-            "--run-dir", str(run_dir),
+            "--run-dir", str(run_dir), "--eval-envs", str(eval_n_envs),
         ]  # fmt: skip
         start = time.monotonic()
         with (run_dir / "up.log").open("a", encoding="utf-8") as up_log:
@@ -348,14 +349,16 @@ def _raise_interrupt(signum: int, _frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def reproduce(scenario: str, seeds: int, episodes: int, n_envs: int, out: Path) -> str:
+def reproduce(
+    scenario: str, seeds: int, episodes: int, n_envs: int, out: Path, eval_n_envs: int = 0
+) -> str:
     """Run what is missing, then write OUT/tables.md, OUT/tables.csv and OUT/figures/."""
     from deploy.figures import reproduction_figures
 
     out.mkdir(parents=True, exist_ok=True)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
-        run_experiments(scenario, seeds, episodes, n_envs, out)
+        run_experiments(scenario, seeds, episodes, n_envs, out, eval_n_envs=eval_n_envs)
     finally:
         signal.signal(signal.SIGTERM, previous)
     md, table_csv = tables(scenario, seeds, out)
