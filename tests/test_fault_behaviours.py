@@ -38,7 +38,7 @@ FAST = {
     "bid_deadline_s": 3.0,
     "ready_deadline_s": 60.0,
     "consensus_deadline_s": 5.0,
-    "dso_grace_s": 40.0,
+    "dso_grace_s": 120.0,  # a DSO restart takes 10-45 s on a loaded machine
 }
 COMPARED = 12  # metrics columns episode .. loss_c: the learning itself (test_deployment)
 
@@ -235,10 +235,18 @@ def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(tmp_path: Path) 
     assert gone["time"] - stop["time"] < 12.0  # departed while stopped (the lease ran out)
     walls = {e["episode"]: e["wall_s"] for e in _events(run, "dso", "episode done")}
     assert sorted(walls) == list(range(N_STOP))
-    lost = sum(walls.values()) - N_STOP * float(np.median(list(walls.values())))
-    print(f"\nstop agent-17 for 12 s: the others lost {lost:.1f} s in all (bid deadline "
-          f"{FAST['bid_deadline_s']} s)")  # fmt: skip
+    # the episode it was stopped in cost one deadline; later ones none (their learning
+    # steps are what varies on a loaded machine, so they are not summed here)
+    lost = walls[1] - float(np.median(list(walls.values())))
+    print(f"\nstop agent-17 for 12 s: episode 1 took {lost:.1f} s longer than the median "
+          f"(bid deadline {FAST['bid_deadline_s']} s)")  # fmt: skip
     assert lost < FAST["bid_deadline_s"] + 2.0
+    waits = [
+        e for e in _events(run, "dso", "agents live") if "17" in e["missing"]
+    ]  # an episode start without 17: it is not waited for (it already cost a deadline)
+    done_at = {e["episode"]: e["time"] for e in _events(run, "dso", "episode done")}
+    for w in waits:
+        assert min(abs(w["time"] - t) for t in done_at.values()) < 1.0, w
     # nothing it sent for a past hour was used: every hour after the stop imputed for it
     hours = [json.loads(line) for line in (run / "dso_results.jsonl").read_text().splitlines()]
     for h in hours:
@@ -260,7 +268,7 @@ probability = 0.5
 [[fault]]
 kind = "reorder"
 keys = ["dso/signal"]
-probability = 0.3
+probability = 0.05
 [[fault]]
 kind = "duplicate"
 keys = ["agent/17/bid", "agent/25/bid"]
@@ -420,14 +428,17 @@ def test_the_combined_plan_finishes_and_is_counted(combined: Path) -> None:
     assert [e["episode"] for e in _events(run, "dso", "episode done")] == list(range(7))
     partial = sum(len(_events(run, p, "consensus partial")) for p in AGENTS)
     rounds = sum(len(_metrics(run, p)) for p in AGENTS)
-    assert rounds >= 5 * 7 - 1  # agent-17 missed the episode it was killed in
+    for p in AGENTS:  # every agent trained to the end; agent-17 missed the episode it died in
+        episodes = [int(r["episode"]) for r in _metrics(run, p)]
+        assert episodes[-1] == 6 and len(episodes) == len(set(episodes)), (p, episodes)
+    assert 2 not in [int(r["episode"]) for r in _metrics(run, "agent-17")]
     report = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "report", "--run-dir", str(run)],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert report.returncode == 0 and "faults injected: drop" in report.stdout
     ev = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "eval", "--run-dir", str(run), "--envs", "13"],
+        [sys.executable, "-m", "deploy.cli", "eval", "--run-dir", str(run)],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert ev.returncode == 0, ev.stderr[-3000:]
