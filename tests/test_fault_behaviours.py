@@ -28,7 +28,7 @@ from deploy.scenario import load_scenario
 from dso_service.config import DSOConfig
 from tests.bus_procs import Client
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(900)]  # whole runs, under load
 
 SCN = load_scenario("ieee33")
 AGENTS = [f"agent-{a}" for a in SCN.agent_ids]

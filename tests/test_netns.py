@@ -22,6 +22,7 @@ from tests.test_fault_behaviours import _scenario
 
 pytestmark = [
     pytest.mark.integration,
+    pytest.mark.timeout(900),
     pytest.mark.skipif(unavailable() is not None, reason=str(unavailable())),
 ]
 
