@@ -296,12 +296,18 @@ class Supervised:
         self.next_delay_s = restart_in_s
         return self.send(signal.SIGKILL)
 
-    def stop(self, timeout_s: float = 20.0) -> int | None:
+    def terminate(self) -> None:
+        """Ask it to stop (SIGTERM) without waiting; ``stop`` then waits for it."""
         self.stopping = True
         self.restart_at = None
+        if self.proc is not None and self.proc.returncode is None:
+            self.proc.send_signal(signal.SIGTERM)
+
+    def stop(self, timeout_s: float = 20.0) -> int | None:
+        if not self.stopping:
+            self.terminate()
         if self.proc is None:
             return self.exit_codes[-1] if self.exit_codes else None
-        self.proc.send_signal(signal.SIGTERM)
         try:
             code = self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
@@ -466,6 +472,10 @@ def run_phase(
             schedule.finish()
         # the clock first, so no episode runs on without its agents; the router last
         sup["dso"].stop()
+        # the rest all at once: stopped one by one, 50 agents took longer than their DSO grace
+        for name, s in sup.items():
+            if name != "dso":
+                s.terminate()
         for name, s in sup.items():
             if name != "dso":
                 s.stop()
