@@ -45,7 +45,7 @@ def test_every_verb_has_help_that_exits_zero(capsys: pytest.CaptureFixture[str])
             main([verb, "--help"])
         assert exit_.value.code == 0, verb
         assert "usage: lcdm " + verb in capsys.readouterr().out
-    for what in ("opf", "train"):
+    for what in ("opf", "train", "scale"):
         with pytest.raises(SystemExit) as exit_:
             main(["bench", what, "--help"])
         assert exit_.value.code == 0 and f"usage: lcdm bench {what}" in capsys.readouterr().out
@@ -106,6 +106,23 @@ def test_bench_opf_prints_its_table_and_exits_zero() -> None:
     assert out.returncode == 0, out.stderr
     assert out.stdout.splitlines()[1].split()[:2] == ["ieee33", "1"]
     assert "Traceback" not in out.stderr
+
+
+@pytest.mark.integration
+def test_bench_scale_writes_its_table_json_and_plot(tmp_path: Path) -> None:
+    out = _lcdm(
+        "bench", "scale", "--scenario", "ieee33", "--agents", "1,2", "--episodes", "1",
+        "--envs", "1", "--out", str(tmp_path),
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    rows = json.loads((tmp_path / "scale.json").read_text())
+    assert [r["agents"] for r in rows] == [1, 2] and all(r["episodes"] == 1 for r in rows)
+    assert all(r["episode_s"] > 0 and r["agent_pss_mib"] > 10 for r in rows)
+    assert (tmp_path / "scale.png").read_bytes()[:4] == b"\x89PNG"
+    table = out.stdout.splitlines()
+    assert [line.split()[0] for line in table[2:4]] == ["1", "2"]
+    bad = _lcdm("bench", "scale", "--scenario", "ieee33", "--agents", "0,9", "--out", str(tmp_path))
+    assert bad.returncode == 2 and "--agents" in bad.stderr
 
 
 @pytest.mark.integration
