@@ -129,10 +129,13 @@ def sample_day(network: str, day: int, out: Path) -> list[Path]:
 def eval_trace(eval_dir: Path, agent_ids: Sequence[str], day: int) -> dict | None:
     """The hourly trace of one evaluated day from an evaluation's files: per agent bus the
     adjustable and transferable load (the agents' books) and the DLMP and intensity, and every
-    bus's voltage (the DSO's results); None when the evaluation kept no trace."""
+    bus's voltage (the DSO's results); None when the evaluation kept no trace (or there was
+    no evaluation: a run with --no-eval)."""
     from dso_service.results import read_results
     from load_agent.eval_log import read_eval
 
+    if not (eval_dir / "dso_results.jsonl").exists():
+        return None
     books: dict = {}
     for path in sorted((eval_dir / "agent_eval").glob("*.json")):
         books.update(read_eval(path))

@@ -433,7 +433,7 @@ def test_the_combined_plan_finishes_and_is_counted(combined: Path) -> None:
         assert episodes[-1] == 6 and len(episodes) == len(set(episodes)), (p, episodes)
     assert 2 not in [int(r["episode"]) for r in _metrics(run, "agent-17")]
     report = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "report", "--run-dir", str(run)],
+        [sys.executable, "-m", "deploy.cli", "report", "--run-dir", str(run), "--no-figures"],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert report.returncode == 0 and "faults injected: drop" in report.stdout
