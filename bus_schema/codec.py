@@ -8,6 +8,7 @@ finiteness, shapes), the run id of the key against the message's, and optionally
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import msgpack
@@ -87,11 +88,19 @@ def _from_validation_error(key: str, err: ValidationError) -> SchemaError:
     return SchemaError(key, ".".join(path) or "message", reason)
 
 
-def decode(key: str, payload: bytes, *, n_envs: int | None = None) -> Message:
+def decode(
+    key: str,
+    payload: bytes,
+    *,
+    n_envs: int | None = None,
+    groups: Mapping[int, int] | None = None,
+) -> Message:
     """Validate ``payload`` received on ``key`` and return its model.
 
     ``n_envs``, when given, is the E every array with a day dimension must have
-    (EpisodeStart.days, Signal, Bid). Raises SchemaError and nothing else.
+    (EpisodeStart.days, Signal, Bid). ``groups``, when given, maps the start of every group of
+    days to its size: a Signal or Bid must begin at one of them and have its size in place of
+    E. Raises SchemaError and nothing else.
     """
     run, cls = _match(key)
     if not isinstance(payload, (bytes, bytearray, memoryview)):
@@ -119,6 +128,13 @@ def decode(key: str, payload: bytes, *, n_envs: int | None = None) -> Message:
     if msg.run != run:
         raise SchemaError(key, "run", f"message run {msg.run!r} differs from key run {run!r}")
     msg_n_envs = msg.n_envs if isinstance(msg, (EpisodeStart, Signal, Bid)) else None
-    if n_envs is not None and msg_n_envs is not None and msg_n_envs != n_envs:
+    if groups is not None and isinstance(msg, (Signal, Bid)):
+        if msg.start not in groups:
+            raise SchemaError(key, "start", f"{msg.start} is not the start of a group {groups}")
+        if msg_n_envs != groups[msg.start]:
+            raise SchemaError(
+                key, msg.envs_field, f"{msg_n_envs} days but its group has {groups[msg.start]}"
+            )
+    elif n_envs is not None and msg_n_envs is not None and msg_n_envs != n_envs:
         raise SchemaError(key, msg.envs_field, f"E = {msg_n_envs} but this run has E = {n_envs}")
     return msg

@@ -12,6 +12,7 @@ import logging
 import queue
 import time
 from collections import Counter, deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import zenoh
@@ -47,10 +48,12 @@ class Inbox:
         logger: logging.Logger,
         n_envs: int | None = None,
         faults: Injector | None = None,
+        groups: Mapping[int, int] | None = None,
     ):
         self.session = session
         self.logger = logger
         self.n_envs = n_envs
+        self.groups = groups
         self.faults = faults
         self.rejected: Counter[str] = Counter()
         self._queue: queue.Queue[tuple[str, str, bytes | bool]] = queue.Queue()
@@ -84,7 +87,7 @@ class Inbox:
                 return Liveliness(key, bool(body))
             assert isinstance(body, bytes)
             try:
-                msg = decode(key, body, n_envs=self.n_envs)
+                msg = decode(key, body, n_envs=self.n_envs, groups=self.groups)
             except SchemaError as err:
                 self.rejected[key] += 1
                 log_event(

@@ -28,9 +28,10 @@ from pydantic import (
 
 from bus_schema.keys import check_agent, check_run
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Version of this contract; a message with any other ``schema`` is rejected (2: a cleared
-hour says which days the OPF did not clear, ``not_cleared``)."""
+hour says which days the OPF did not clear, ``not_cleared``; 3: the days are cleared in groups,
+``EpisodeStart.group_sizes``, ``Signal.start`` and ``Bid.start``)."""
 
 MAX_DEMAND_MW = 50.0
 """Upper bound of one agent's demand in one day-hour, MW (the ieee33 agents peak near 1 MW,
@@ -200,10 +201,30 @@ class EpisodeStart(Message):
     )
     seed: int = Field(ge=0, le=_INT64_MAX, description="episode seed (agents' sampling)")
     horizon: Horizon = 24
+    group_sizes: list[Annotated[int, Field(ge=1)]] | None = Field(
+        None,
+        description="sizes of the consecutive groups of days the DSO clears apart (sum E); "
+        "None: one group of all E days",
+    )
+
+    @model_validator(mode="after")
+    def _groups_cover_days(self) -> EpisodeStart:
+        if self.group_sizes is not None and sum(self.group_sizes) != self.n_envs:
+            raise FieldError(
+                "group_sizes", f"sum {sum(self.group_sizes)} but E = len(days) = {self.n_envs}"
+            )
+        return self
 
     @property
     def n_envs(self) -> int:
         return int(self.days.shape[0])
+
+    @property
+    def groups(self) -> list[tuple[int, int]]:
+        """(start, size) of every group of days, in day order."""
+        sizes = self.group_sizes or [self.n_envs]
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        return [(int(a), int(n)) for a, n in zip(starts, sizes, strict=True)]
 
     envs_field: ClassVar[str] = "days"
 
@@ -271,11 +292,19 @@ class Forecast(_Model):
 
 
 class Signal(Message):
-    """``dso/signal``: cleared results of hour t-1 and the forecast for hour t, all E days."""
+    """``dso/signal``: cleared results of hour t-1 and the forecast for hour t, for the group
+    of days that begins at ``start`` (all E days with one group)."""
 
     episode: Episode
     t: Hour
     horizon: Horizon
+    start: int = Field(
+        0,
+        ge=0,
+        lt=DAYS_PER_YEAR,
+        description="first day (index into EpisodeStart.days) of "
+        "the group this signal covers; its arrays have that group's size in place of E",
+    )
     agent_ids: list[str] = Field(
         min_length=1, description="agent ids in the order of the A columns of `cleared`"
     )
@@ -341,10 +370,14 @@ class Signal(Message):
 
 
 class Bid(Message):
-    """``agent/<id>/bid``: one agent's total demand for hour t, each of the E days."""
+    """``agent/<id>/bid``: one agent's total demand for hour t, each day of the group that
+    begins at ``start`` (all E days with one group)."""
 
     episode: Episode
     t: Annotated[int, Field(ge=0, lt=MAX_HORIZON_H, description="hour index of the bid")]
+    start: int = Field(
+        0, ge=0, lt=DAYS_PER_YEAR, description="first day of the group (as Signal.start)"
+    )
     demand_mw: ndarray("float64", 1, ge=0.0, le=MAX_DEMAND_MW, min_len=1) = Field(
         description="[E] total demand of the agent in hour t, MW, in [0, MAX_DEMAND_MW]"
     )

@@ -67,6 +67,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             n_envs=args.n_envs,
             seed=args.seed,
             run=f"r{secrets.token_hex(4)}",
+            clear_groups=args.clear_groups,
             learner=learner,
         )
     atomic_write_text(spec_path, spec.model_dump_json(indent=1))
@@ -237,7 +238,7 @@ def cmd_bench_opf(args: argparse.Namespace) -> int:
 def cmd_bench_train(args: argparse.Namespace) -> int:
     from deploy.bench import bench_train
 
-    return bench_train(args.n_envs, args.episodes, args.scenario)
+    return bench_train(args.n_envs, args.episodes, args.scenario, tuple(args.groups), args.repeats)
 
 
 def cmd_bench_scale(args: argparse.Namespace) -> int:
@@ -421,6 +422,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--envs", dest="n_envs", type=int, default=8, help="parallel days per episode E (default 8)"
     )
     up.add_argument("--seed", type=int, default=0, help="seed of the DSO and the learners")
+    up.add_argument(
+        "--clear-groups",
+        type=int,
+        default=1,
+        help="groups of days the DSO clears apart each hour, overlapping the agents' bids "
+        "(default 1)",
+    )
     up.add_argument(*set_flag, **set_kwargs)
     up.add_argument(
         "--run-dir", type=Path, default=None, help="default runs/<scenario>-<algo>-<time>"
@@ -589,6 +597,16 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--envs", dest="n_envs", type=int, default=4, help="E (default 4)")
     bt.add_argument("--episodes", type=int, default=3, help="training episodes (default 3)")
     bt.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
+    bt.add_argument(
+        "--groups",
+        nargs="+",
+        type=int,
+        default=[1, 2],
+        help="groups of days the DSO clears apart, one training each (default 1 2)",
+    )
+    bt.add_argument(
+        "--repeats", type=int, default=3, help="trainings per --groups value (default 3)"
+    )
     bt.set_defaults(func=cmd_bench_train)
     bs = what.add_parser(
         "scale",

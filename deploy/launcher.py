@@ -58,6 +58,9 @@ class RunSpec(BaseModel):
     learner: dict[str, Any] = Field(
         default_factory=dict, description="LearnerConfig fields set with --set KEY=VALUE"
     )
+    clear_groups: int = Field(
+        1, ge=1, le=365, description="groups of days the DSO clears apart each hour (overlap)"
+    )
 
     @model_validator(mode="after")
     def _learner_fields(self) -> RunSpec:
@@ -196,6 +199,7 @@ def write_private_files(
                 horizon=scn.horizon,
                 agent_power_factor=scn.agent_power_factor,
                 timing=scn.timing,
+                clear_groups=spec.clear_groups,
                 state_dir=phase.dso_state,
                 results_file=phase.dso_results,
                 log_file=phase.logs / "dso.jsonl",

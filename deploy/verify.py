@@ -7,7 +7,8 @@ its own data (the network and profiles in ``dso_service``), so this is run by wh
 the DSO's data. The result of hour t is compared with what ``Signal(t + 1).cleared`` carried.
 
 Which bids the DSO took is read off the recording the way the DSO takes them: the bids of
-(episode, t) that arrived after ``Signal(t)`` and before ``Signal(t + 1)``, the first valid
+(episode, t) that arrived after ``Signal(t)`` and before ``Signal(t + 1)`` of the same group of
+days (``start``; one group of all E days unless the DSO clears in groups), the first valid
 one of each agent, cut to the agent's connection limit as the DSO cuts it. A DSO that
 re-runs an episode (restarted mid-episode, or a void episode) re-runs it from the bid book of
 its last checkpoint; a repeated ``EpisodeStart`` restores the book as it was when that episode
@@ -38,6 +39,7 @@ class HourCheck(BaseModel):
 
     episode: int
     t: int
+    start: int = Field(0, description="first day of the group of days cleared (0: all E)")
     dlmp_rel: float = Field(description="max |DLMP difference| / max |recorded DLMP|")
     ci_rel: float = Field(description="max |intensity difference| / max |recorded intensity|")
     demand_abs_mw: float = Field(description="max |demand taken - recorded cleared demand|")
@@ -85,9 +87,10 @@ def verify(
     limit_mw = {a.agent_id: a.connection_limit_mw for a in scn.agents}
     days: dict[int, np.ndarray] = {}
     starts: dict[int, dict] = {}
-    pending: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+    pending: dict[tuple[int, int, int], dict[str, np.ndarray]] = {}  # (episode, t, start)
     book: BidBook | None = None
     n_envs: int | None = None
+    groups: dict[int, int] | None = None
     checks: list[HourCheck] = []
     unmatched = 0
     for sample in RecordingReader(path):
@@ -99,12 +102,12 @@ def verify(
         ):
             continue
         try:
-            msg = decode(sample.key, sample.payload, n_envs=n_envs)
+            msg = decode(sample.key, sample.payload, n_envs=n_envs, groups=groups)
         except SchemaError:
             continue  # the DSO rejects it too
         if isinstance(msg, EpisodeStart):
             if book is None:
-                n_envs = msg.n_envs
+                n_envs, groups = msg.n_envs, dict(msg.groups)
                 book = BidBook(scn.agent_ids, msg.n_envs, msg.horizon)
             if msg.episode in starts:
                 book.load_state(starts[msg.episode])
@@ -119,13 +122,14 @@ def verify(
                     f"{sample.key}: agent_ids {msg.agent_ids} differ from scenario "
                     f"{scenario}'s {scn.agent_ids}"
                 )
-            if msg.t > 0 and (msg.episode, msg.t - 1) in pending and msg.cleared is not None:
-                bids = pending.pop((msg.episode, msg.t - 1))
+            slot = (msg.episode, msg.t - 1, msg.start)
+            if msg.t > 0 and slot in pending and msg.cleared is not None:
+                bids = pending.pop(slot)
                 checks.append(
                     _check(opf, grid, profiles, agent_bus, scn.agent_power_factor, book,
                            days[msg.episode], msg, bids)
                 )  # fmt: skip
-                if msg.t == msg.horizon:
+                if msg.t == msg.horizon and groups and msg.start == max(groups):
                     h = [c for c in checks if c.episode == msg.episode]
                     progress(
                         f"episode {msg.episode}: {len(h)} hours, worst DLMP "
@@ -133,9 +137,9 @@ def verify(
                         f"{max(c.ci_rel for c in h):.2e} (relative)"
                     )
             if msg.t < msg.horizon:
-                pending[(msg.episode, msg.t)] = {}
+                pending[(msg.episode, msg.t, msg.start)] = {}
         elif isinstance(msg, Bid) and parsed.agent_id is not None:
-            hour = pending.get((msg.episode, msg.t))
+            hour = pending.get((msg.episode, msg.t, msg.start))
             if hour is not None and parsed.agent_id in limit_mw and parsed.agent_id not in hour:
                 hour[parsed.agent_id] = np.minimum(msg.demand_mw, limit_mw[parsed.agent_id])
     unmatched += len(pending)
@@ -159,19 +163,22 @@ def _check(
     signal: Signal,
     bids: dict[str, np.ndarray],
 ) -> HourCheck:
-    """Clear hour ``signal.t - 1`` from ``bids`` as the DSO did and compare with ``signal``."""
-    t = signal.t - 1
-    book.open_hour()
+    """Clear hour ``signal.t - 1`` of the signal's group of days from ``bids`` as the DSO did
+    and compare with ``signal``."""
+    t, start = signal.t - 1, signal.start
+    size = signal.n_envs
+    book.open_hour(t, start, size)
     for agent_id, demand_mw in bids.items():
-        book.offer(agent_id, demand_mw)
-    demand, imputed = book.close_hour(t)
-    inputs = hour_inputs(grid, profiles, days, t)
+        book.offer(agent_id, demand_mw, t, start)
+    demand, imputed = book.close_hour(t, start)
+    inputs = hour_inputs(grid, profiles, days[start : start + size], t)
     cleared = clear_hour(opf, grid, inputs, agent_bus, demand, power_factor)
     rec = signal.cleared
     assert rec is not None
     return HourCheck(
         episode=signal.episode,
         t=t,
+        start=start,
         dlmp_rel=_rel(cleared.dlmp_usd_per_mwh, rec.dlmp_usd_per_mwh),
         ci_rel=_rel(cleared.ci_t_per_mwh, rec.ci_t_per_mwh),
         demand_abs_mw=float(np.max(np.abs(demand - rec.demand_mw))),

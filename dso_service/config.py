@@ -33,6 +33,13 @@ class DSOConfig(BaseModel):
         gt=0.0, le=1.0, default=0.95, description="power factor of agent demand (Q = P tan phi)"
     )
     timing: Timing = Timing()
+    clear_groups: int = Field(
+        1,
+        ge=1,
+        le=365,
+        description="groups of days cleared apart within each hour, so the "
+        "OPF of one group overlaps the agents' bids for the next (at most E)",
+    )
     connection_limit_mw: dict[str, float] = Field(
         default_factory=dict,
         description="each agent's connection limit, MW: a bid above it is cut to it "

@@ -59,6 +59,41 @@ class MarketClearing:
     def ok(self) -> bool:
         return all(r.status == "optimal" for r in self.results)
 
+    @staticmethod
+    def concat(parts: list[MarketClearing]) -> MarketClearing:
+        """The clearings of consecutive groups of days as one clearing of all of them."""
+        if len(parts) == 1:
+            return parts[0]
+        return MarketClearing(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in _ARRAY_FIELDS),
+            results=[r for p in parts for r in p.results],
+        )
+
+
+_ARRAY_FIELDS = ("dlmp_usd_per_mwh", "ci_t_per_mwh", "shed_mw", "v_pu_min", "v_pu_max")
+
+
+def groups_of(n_envs: int, n_groups: int) -> list[tuple[int, int]]:
+    """(start, size) of ``n_groups`` consecutive groups of E days, sizes as equal as they can
+    be (larger first); at most E groups."""
+    k = max(1, min(n_groups, n_envs))
+    sizes = [n_envs // k + (g < n_envs % k) for g in range(k)]
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    return [(int(a), n) for a, n in zip(starts, sizes, strict=True)]
+
+
+def rows(inputs: HourInputs, start: int, size: int) -> HourInputs:
+    """The hour inputs of days ``start:start + size``."""
+    sl = slice(start, start + size)
+    return HourInputs(
+        inputs.hour_of_day,
+        inputs.p_bg_mw[sl],
+        inputs.q_bg_mvar[sl],
+        inputs.res_avail_mw[sl],
+        inputs.price_usd_per_mwh[sl],
+        inputs.grid_ci_t_per_mwh[sl],
+    )
+
 
 def clear_hour(
     opf: OPF,
@@ -99,10 +134,12 @@ def clear_hour(
 
 
 class BidBook:
-    """Bids of one hour, and each agent's last valid bid per hour of day for imputation.
+    """Bids of the open hours, and each agent's last valid bid per hour of day for imputation.
 
-    A missing or rejected bid is imputed with that agent's last valid bid for the same hour of
-    day, else its last valid bid of any hour, else zero demand.
+    An open hour is a slot (t, start): hour t of the group of days that begins at ``start``
+    (0 with one group of all E days). A missing or rejected bid is imputed, day by day, with
+    that agent's last valid bid for the same hour of day, else its last valid bid of any hour,
+    else zero demand.
     """
 
     def __init__(self, agent_ids: list[str], n_envs: int, horizon: int) -> None:
@@ -111,34 +148,42 @@ class BidBook:
         self.horizon = horizon
         self.last_by_hour = np.full((len(agent_ids), horizon, n_envs), np.nan)
         self.last_any = np.full((len(agent_ids), n_envs), np.nan)
-        self._pending: dict[str, np.ndarray] = {}
+        self._open: dict[tuple[int, int], tuple[int, dict[str, np.ndarray]]] = {}
 
-    def open_hour(self) -> None:
-        self._pending = {}
+    def open_hour(self, t: int, start: int = 0, size: int | None = None) -> None:
+        """Open slot (t, start) of ``size`` days (default all E) for bids."""
+        self._open[(t, start)] = (self.n_envs if size is None else size, {})
 
-    def offer(self, agent_id: str, demand_mw: np.ndarray) -> bool:
-        """Take a valid bid; a second bid of the same agent for the same hour is ignored."""
-        if agent_id not in self.agent_ids or agent_id in self._pending:
+    def is_open(self, t: int, start: int = 0) -> bool:
+        return (t, start) in self._open
+
+    def offer(self, agent_id: str, demand_mw: np.ndarray, t: int, start: int = 0) -> bool:
+        """Take a valid bid for an open slot; a second bid of the same agent is ignored."""
+        bids = self._open[(t, start)][1]
+        if agent_id not in self.agent_ids or agent_id in bids:
             return False
-        self._pending[agent_id] = np.asarray(demand_mw, dtype=float)
+        bids[agent_id] = np.asarray(demand_mw, dtype=float)
         return True
 
-    def has(self, agent_id: str) -> bool:
-        return agent_id in self._pending
+    def has(self, agent_id: str, t: int, start: int = 0) -> bool:
+        return agent_id in self._open[(t, start)][1]
 
-    def close_hour(self, t: int) -> tuple[np.ndarray, np.ndarray]:
-        """Demand [E, A] for hour t and the imputed mask [E, A]; remembers the valid bids."""
-        demand = np.zeros((self.n_envs, len(self.agent_ids)))
+    def close_hour(self, t: int, start: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Demand [n, A] of slot (t, start) and the imputed mask [n, A] (n = the slot's days);
+        remembers the valid bids."""
+        size, bids = self._open.pop((t, start))
+        sl = slice(start, start + size)
+        demand = np.zeros((size, len(self.agent_ids)))
         imputed = np.zeros_like(demand, dtype=bool)
         for a, agent_id in enumerate(self.agent_ids):
-            bid = self._pending.get(agent_id)
+            bid = bids.get(agent_id)
             if bid is not None:
                 demand[:, a] = bid
-                self.last_by_hour[a, t] = bid
-                self.last_any[a] = bid
+                self.last_by_hour[a, t, sl] = bid
+                self.last_any[a, sl] = bid
                 continue
             imputed[:, a] = True
-            for fallback in (self.last_by_hour[a, t], self.last_any[a]):
+            for fallback in (self.last_by_hour[a, t, sl], self.last_any[a, sl]):
                 if not np.isnan(fallback).any():
                     demand[:, a] = fallback
                     break

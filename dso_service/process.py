@@ -1,10 +1,11 @@
 """The DSO process: the clock of every episode (docs/design.md#episode-protocol), wired to the bus.
 
-Per episode: publish EpisodeStart, then for t = 0..T publish Signal(t) (cleared results of
-hour t-1, forecast for hour t), collect the live agents' bids for hour t until a deadline,
-impute the missing ones, clear the E days in one batched OPF. After hour T-1, wait for every
-live agent's Ready, then checkpoint. All the physics is in ``market``; this file only moves
-bytes and keeps time.
+Per episode: publish EpisodeStart, then for t = 0..T and each group of days publish
+Signal(t) (cleared results of hour t-1, forecast for hour t), collect the live agents' bids
+for the group's hour t until a deadline, impute the missing ones, clear the group's days in
+one batched OPF; the next group's bids arrive meanwhile (docs/design.md#overlapped-clearing).
+After hour T-1, wait for every live agent's Ready, then checkpoint. All the physics is in
+``market``; this file only moves bytes and keeps time.
 """
 
 from __future__ import annotations
@@ -42,7 +43,15 @@ from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_s
 from dso_service.config import DSOConfig
 from dso_service.days import draw_episode
 from dso_service.grid import load_grid
-from dso_service.market import BidBook, clear_hour, hour_inputs
+from dso_service.market import (
+    BidBook,
+    HourInputs,
+    MarketClearing,
+    clear_hour,
+    groups_of,
+    hour_inputs,
+    rows,
+)
 from dso_service.opf import OPF
 from dso_service.profiles import load_profiles
 from dso_service.results import hour_result, write_result
@@ -76,6 +85,7 @@ class DSOService:
             [cfg.connection_limit_mw.get(a, MAX_DEMAND_MW) for a in cfg.agent_ids]
         )
         self.announced = False
+        self.groups = groups_of(cfg.n_envs, cfg.clear_groups)  # (start, size) of each
 
     # --- bus plumbing -------------------------------------------------------------------
     def _handle(self, item: Received | Liveliness | None) -> Received | None:
@@ -113,20 +123,20 @@ class DSOService:
             missing=missing,
         )
 
-    def _collect_bids(self, inbox: Inbox, episode: int, t: int) -> None:
-        """Take bids for (episode, t) until every live agent has bid or the deadline passes.
+    def _collect_bids(self, inbox: Inbox, episode: int, t: int, start: int) -> None:
+        """Take bids for slot (t, start) of the episode until every live agent has bid or the
+        deadline passes; bids for the other open slots are taken on the way.
 
         An agent that lets the deadline pass is not waited for again (for bids or Ready) until
         it bids in time or rejoins (its bids are still taken while others are awaited): a
         stopped agent costs one deadline, not one per hour. A bid above the agent's connection
         limit is cut to it (the excess logged).
         """
-        self.book.open_hour()
         deadline = time.monotonic() + self.cfg.timing.bid_deadline_s
-        while any(not self.book.has(a) for a in self.live - self.late):
+        while any(not self.book.has(a, t, start) for a in self.live - self.late):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                missed = sorted(a for a in self.live - self.late if not self.book.has(a))
+                missed = sorted(a for a in self.live - self.late if not self.book.has(a, t, start))
                 self.late |= set(missed)
                 self.waited |= set(missed)
                 log_event(
@@ -135,6 +145,7 @@ class DSOService:
                     logging.WARNING,
                     episode=episode,
                     t=t,
+                    start=start,
                     missing=missed,
                 )
                 break
@@ -144,9 +155,10 @@ class DSOService:
             self._take_bid(item.message, agent_of(item.key), episode, t)
 
     def _take_bid(self, bid: Bid, agent_id: str | None, episode: int, t: int) -> None:
+        """Offer a bid to its open slot of ``episode`` (``t``: the hour being collected)."""
         if agent_id is None or agent_id not in self.cfg.agent_ids:
             return
-        if (bid.episode, bid.t) != (episode, t):
+        if bid.episode != episode or not self.book.is_open(bid.t, bid.start):
             why = "late: its hour has closed" if (bid.episode, bid.t) < (episode, t) else "early"
             log_event(
                 self.logger,
@@ -154,6 +166,7 @@ class DSOService:
                 agent=agent_id,
                 bid_episode=bid.episode,
                 bid_t=bid.t,
+                bid_start=bid.start,
                 episode=episode,
                 t=t,
             )
@@ -172,8 +185,15 @@ class DSOService:
                 limit_mw=limit,
             )
             demand = np.minimum(demand, limit)
-        if not self.book.offer(agent_id, demand):
-            log_event(self.logger, "bid ignored (duplicate)", agent=agent_id, episode=episode, t=t)
+        if not self.book.offer(agent_id, demand, bid.t, bid.start):
+            log_event(
+                self.logger,
+                "bid ignored (duplicate)",
+                agent=agent_id,
+                episode=episode,
+                t=bid.t,
+                start=bid.start,
+            )
             return
         self.late.discard(agent_id)
 
@@ -225,7 +245,13 @@ class DSOService:
         with Bus(cfg.zenoh_config) as bus:
             session = bus.session
             faults = Injector(cfg.faults, self.logger) if cfg.faults else None
-            inbox = Inbox(session, self.logger, n_envs=cfg.n_envs, faults=faults)
+            inbox = Inbox(
+                session,
+                self.logger,
+                n_envs=cfg.n_envs,
+                faults=faults,
+                groups=dict(self.groups),
+            )
             inbox.subscribe(bid_key(cfg.run, ANY_AGENT))
             inbox.subscribe(ready_key(cfg.run, ANY_AGENT))
             inbox.watch_liveliness(alive_agent_key(cfg.run, ANY_AGENT))
@@ -295,62 +321,57 @@ class DSOService:
                     days=days,
                     seed=seed,
                     horizon=cfg.horizon,
+                    group_sizes=[n for _, n in self.groups] if len(self.groups) > 1 else None,
                 )
             )
         )
-        cleared: SignalCleared | None = None
         n_imputed = 0
         took_part = np.ones(len(cfg.agent_ids), dtype=bool)
         self.late -= self.returned
         self.returned.clear()
-        opf_s = bids_s = 0.0  # time clearing; time from each Signal to the hour's last bid
-        for t in range(cfg.horizon + 1):
-            inputs = hour_inputs(self.grid, self.profiles, days, t) if t < cfg.horizon else None
-            forecast = (
-                None
-                if inputs is None
-                else Forecast(
-                    hour_of_day=t % 24,
-                    price_usd_per_mwh=inputs.price_usd_per_mwh,
-                    grid_ci_t_per_mwh=inputs.grid_ci_t_per_mwh,
-                    res_avail_mw=inputs.res_avail_mw,
-                )
-            )
-            signal = Signal(
-                run=cfg.run,
-                episode=episode,
-                t=t,
-                horizon=cfg.horizon,
-                agent_ids=cfg.agent_ids,
-                cleared=cleared,
-                forecast=forecast,
-            )
-            pub_signal.put(encode(signal))
-            if inputs is None:
-                break
+        opf_s = bids_s = 0.0  # time clearing; time waiting for each slot's last bid
+        inputs = hour_inputs(self.grid, self.profiles, days, 0)
+        for start, size in self.groups:
+            self._signal(pub_signal, episode, 0, start, None, rows(inputs, start, size))
+        for t in range(cfg.horizon):
             log_event(self.logger, "hour open", episode=episode, t=t)
-            tic = time.perf_counter()
-            self._collect_bids(inbox, episode, t)
-            bids_s += time.perf_counter() - tic
-            demand, imputed = self.book.close_hour(t)
-            n_imputed += int(imputed[0].sum())
-            took_part &= ~imputed[0]
-            tic = time.perf_counter()
-            hour = clear_hour(
-                self.opf, self.grid, inputs, self.agent_bus, demand, cfg.agent_power_factor
+            following = (
+                hour_inputs(self.grid, self.profiles, days, t + 1) if t + 1 < cfg.horizon else None
             )
-            opf_s += time.perf_counter() - tic
-            cleared = SignalCleared(
-                dlmp_usd_per_mwh=hour.dlmp_usd_per_mwh,
-                ci_t_per_mwh=hour.ci_t_per_mwh,
-                demand_mw=demand,
-                imputed=imputed,
-                not_cleared=np.array([r.status != "optimal" for r in hour.results]),
-                shed_mw=hour.shed_mw,
-                v_pu_min=hour.v_pu_min,
-            )
-            imputed_agents = [cfg.agent_ids[a] for a in np.flatnonzero(imputed[0])]
-            row = hour_result(cfg.split, episode, t, days, hour, imputed_agents)
+            parts: list[MarketClearing] = []
+            imputed_agents: set[str] = set()
+            for start, size in self.groups:
+                tic = time.perf_counter()
+                self._collect_bids(inbox, episode, t, start)
+                bids_s += time.perf_counter() - tic
+                demand, imputed = self.book.close_hour(t, start)
+                n_imputed += int(imputed[0].sum())
+                took_part &= ~imputed[0]
+                imputed_agents |= {cfg.agent_ids[a] for a in np.flatnonzero(imputed[0])}
+                tic = time.perf_counter()
+                part = clear_hour(
+                    self.opf,
+                    self.grid,
+                    rows(inputs, start, size),
+                    self.agent_bus,
+                    demand,
+                    cfg.agent_power_factor,
+                )
+                opf_s += time.perf_counter() - tic
+                parts.append(part)
+                cleared = SignalCleared(
+                    dlmp_usd_per_mwh=part.dlmp_usd_per_mwh,
+                    ci_t_per_mwh=part.ci_t_per_mwh,
+                    demand_mw=demand,
+                    imputed=imputed,
+                    not_cleared=np.array([r.status != "optimal" for r in part.results]),
+                    shed_mw=part.shed_mw,
+                    v_pu_min=part.v_pu_min,
+                )
+                nxt = None if following is None else rows(following, start, size)
+                self._signal(pub_signal, episode, t + 1, start, cleared, nxt)
+            hour = MarketClearing.concat(parts)
+            row = hour_result(cfg.split, episode, t, days, hour, sorted(imputed_agents))
             write_result(results, row)
             if not hour.ok:
                 log_event(
@@ -361,6 +382,8 @@ class DSOService:
                     t=t,
                     status=row.status,
                 )
+            if following is not None:
+                inputs = following
         results.flush()
         ready = self._wait_ready(inbox, episode)
         counted = bool(took_part.any())
@@ -378,3 +401,40 @@ class DSOService:
             wall_s=round(time.monotonic() - started, 3),
         )
         return counted
+
+    def _signal(
+        self,
+        pub_signal: zenoh.Publisher,
+        episode: int,
+        t: int,
+        start: int,
+        cleared: SignalCleared | None,
+        inputs: HourInputs | None,
+    ) -> None:
+        """Publish Signal(t) of the group that begins at ``start`` (the results of its hour
+        t-1, the forecast of its hour t) and open its hour t for bids first, so that no bid
+        answering it comes before its slot."""
+        if inputs is not None:
+            size = inputs.price_usd_per_mwh.shape[0]
+            self.book.open_hour(t, start, size)
+        forecast = (
+            None
+            if inputs is None
+            else Forecast(
+                hour_of_day=t % 24,
+                price_usd_per_mwh=inputs.price_usd_per_mwh,
+                grid_ci_t_per_mwh=inputs.grid_ci_t_per_mwh,
+                res_avail_mw=inputs.res_avail_mw,
+            )
+        )
+        signal = Signal(
+            run=self.cfg.run,
+            episode=episode,
+            t=t,
+            horizon=self.cfg.horizon,
+            start=start,
+            agent_ids=self.cfg.agent_ids,
+            cleared=cleared,
+            forecast=forecast,
+        )
+        pub_signal.put(encode(signal))

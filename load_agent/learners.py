@@ -128,6 +128,19 @@ class _Hour:
     post: np.ndarray | None = None
 
 
+@dataclass
+class _Group:
+    """One group of an episode's days (rows ``start:start + n`` of E), acted and settled hour
+    by hour on its own: the DSO clears groups apart (docs/design.md#overlapped-clearing)."""
+
+    start: int
+    state: LoadState
+    uc: np.ndarray  # [n, T, n_loads] own meter data
+    rng: np.random.Generator
+    not_started: np.ndarray  # [n, n_loads] carried by the deterministic start rule
+    hours: list[_Hour]
+
+
 def _flat(tensors: Sequence[Tensor]) -> Tensor:
     return torch.cat([t.reshape(-1) for t in tensors])
 
@@ -186,60 +199,81 @@ class Learner:
         self._exo_cost_sum = 0.0
         self._exo_days = 0
         self.episode = 0
-        self._state: LoadState | None = None
-        self._uc: np.ndarray | None = None
-        self._hours: list[_Hour] = []
-        self._not_started = np.ones((0, self.n_loads))
+        self._groups: list[_Group] = []
         self._train = False
 
     # ----------------------------------------------------------------- episode protocol
 
-    def begin_episode(self, uc_mw: np.ndarray, train: bool, seed: int | None = None) -> None:
+    def begin_episode(
+        self,
+        uc_mw: np.ndarray,
+        train: bool,
+        seed: int | None = None,
+        group_sizes: Sequence[int] | None = None,
+    ) -> None:
         """Start an episode of E days with own meter data ``uc_mw`` [E, T, n_loads] (MW).
 
         ``seed`` (the episode's ``EpisodeStart.seed``) re-seeds the sampling from this
         learner's seed and it, so an episode run again after a fault draws what it drew the
-        first time and changes nothing that follows; None continues the learner's generator."""
+        first time and changes nothing that follows; None continues the learner's generator.
+        ``group_sizes`` (default one group of E) splits the days into consecutive groups that
+        ``act``/``settle`` step apart; group 0 samples from the learner's generator, group
+        g > 0 from its own generator seeded by (learner seed, ``seed``, g)."""
         if seed is not None:
             self.rng = np.random.default_rng([self._sampling_seed, seed])
         uc = np.asarray(uc_mw, dtype=float)
         if uc.ndim != 3 or uc.shape[1:] != (self.horizon, self.n_loads):
             raise ValueError(f"uc_mw must be [E, {self.horizon}, {self.n_loads}], got {uc.shape}")
-        self._uc = uc
-        self._state = LoadState(self.loads, uc.shape[0], self.horizon)
-        self._not_started = np.ones((uc.shape[0], self.n_loads))
-        self._hours = []
+        sizes = [uc.shape[0]] if group_sizes is None else list(group_sizes)
+        if sum(sizes) != uc.shape[0] or min(sizes) < 1:
+            raise ValueError(f"group_sizes {sizes} must be positive and sum to E = {uc.shape[0]}")
+        if len(sizes) > 1 and seed is None:
+            raise ValueError("group_sizes: more than one group needs the episode seed")
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)
+        self._groups = [
+            _Group(
+                int(start),
+                LoadState(self.loads, n, self.horizon),
+                uc[start : start + n],
+                self.rng if g == 0 else np.random.default_rng([self._sampling_seed, seed, g]),
+                np.ones((n, self.n_loads)),
+                [],
+            )
+            for g, (start, n) in enumerate(zip(starts, sizes, strict=True))
+        ]
         self._train = train
 
-    def act(self, inp: PublicInputs, deterministic: bool) -> np.ndarray:
-        """Demand (MW) of every load for the current hour, [E, n_loads]; the decision is stored."""
-        state = self._require_state()
-        if self._hours and self._hours[-1].reward is None:
+    def act(self, inp: PublicInputs, deterministic: bool, group: int = 0) -> np.ndarray:
+        """Demand (MW) of every load for the group's current hour, [n, n_loads] (n = the
+        group's days, E with one group); the decision is stored."""
+        grp = self._group(group)
+        state, hours = grp.state, grp.hours
+        if hours and hours[-1].reward is None:
             raise RuntimeError("act() called again before the last hour was settled")
         if state.t >= self.horizon:
             raise RuntimeError("the episode's horizon is over: call update()")
-        if self.reward_head is not None and self._hours and self._hours[-1].post is None:
+        if self.reward_head is not None and hours and hours[-1].post is None:
             last = ObservedClearing(
                 inp.last_dlmp_usd_per_mwh, inp.last_ci_t_per_mwh, inp.last_demand_mw
             )
-            self._hours[-1].post = self._post(self._hours[-1].inp, last)
+            hours[-1].post = self._post(hours[-1].inp, last)
         pub = public_obs(inp, self.cfg.obs_scales)
-        obs = np.concatenate([pub, private_obs(state, self._uc[:, state.t])], axis=1)
+        obs = np.concatenate([pub, private_obs(state, grp.uc[:, state.t])], axis=1)
         forced_on, free = state.mask()
         if self.learns:
             with torch.no_grad():
                 dist = self.actor(torch.from_numpy(obs), torch.from_numpy(free))
             if deterministic:
-                alpha, o, self._not_started = dist.mode(forced_on, self._not_started)
+                alpha, o, grp.not_started = dist.mode(forced_on, grp.not_started)
             else:
-                alpha, o = dist.sample(self.rng, forced_on)
+                alpha, o = dist.sample(grp.rng, forced_on)
         else:
             alpha, o = np.ones(free.shape), state.default_schedule()
-        uc_now = self._uc[:, state.t]
+        uc_now = grp.uc[:, state.t]
         state.step(o)
         p_a = alpha * np.array([p.p_a_max_mw for p in self.loads])
         demand = uc_now + p_a + o * np.array([p.p_tr_mw for p in self.loads])
-        self._hours.append(_Hour(inp, pub, obs, alpha, o, free, p_a, demand, uc_now))
+        hours.append(_Hour(inp, pub, obs, alpha, o, free, p_a, demand, uc_now))
         return demand
 
     def settle(
@@ -248,18 +282,19 @@ class Learner:
         ci_t_per_mwh: np.ndarray,
         valid: np.ndarray,
         cleared: ObservedClearing | None = None,
+        group: int = 0,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Settle the hour last acted: (reward $, cost t), each [E, n_loads].
+        """Settle the group's hour last acted: (reward $, cost t), each [n, n_loads].
 
         ``dlmp``/``ci`` are at the own buses; ``valid`` is False where the DSO imputed the bid
         (such samples stay out of the learning batch). ``cleared`` (the Signal's results of this
         hour at every agent bus) feeds the reward head of ``actor_reward="team_estimate"``; there
         it may be omitted except for the last hour of a training episode (no later ``act``
         brings it); other learners ignore it."""
-        self._require_state()
-        if not self._hours or self._hours[-1].reward is not None:
+        grp = self._group(group)
+        if not grp.hours or grp.hours[-1].reward is not None:
             raise RuntimeError("settle() without an unsettled act()")
-        hour = self._hours[-1]
+        hour = grp.hours[-1]
         reward, cost = settle(
             hour.demand_mw, hour.p_a_mw, dlmp_usd_per_mwh, ci_t_per_mwh, self.loads
         )
@@ -270,24 +305,23 @@ class Learner:
         hour.valid = np.broadcast_to(np.asarray(valid, dtype=bool), reward.shape).copy()
         if cleared is not None and self.reward_head is not None:
             hour.post = self._post(hour.inp, cleared)
-        self._state.add_emission(cost)
+        grp.state.add_emission(cost)
         return reward, cost
 
     def update(self) -> dict[str, float]:
         """End of episode: train the critics and the actor (training episodes only) and return
         diagnostics. NaN marks what this algorithm or episode does not compute."""
-        self._require_state()
-        if len(self._hours) != self.horizon or self._hours[-1].reward is None:
+        self._group(0)
+        if any(len(g.hours) != self.horizon or g.hours[-1].reward is None for g in self._groups):
             raise RuntimeError(f"update() before all {self.horizon} hours were acted and settled")
-        stack = lambda name: np.stack(  # noqa: E731
-            [getattr(h, name).sum(-1) for h in self._hours], axis=1
-        )  # [E, T], summed over the loads
+        stack = lambda name: self._stacked(name).sum(-1)  # noqa: E731  [E, T], over the loads
         reward, cost = stack("reward"), stack("cost")
+        valid = self._stacked("valid").all(-1)  # [E, T]
         diag = {
             "episode_return": float(reward.sum(1).mean()),
             "episode_cost": float(cost.sum(1).mean()),
             "allowance": self.allowance_t,
-            "valid_fraction": float(np.mean([h.valid.all(-1).mean() for h in self._hours])),
+            "valid_fraction": float(np.mean([valid[:, t].mean() for t in range(self.horizon)])),
         }
         for key in ("loss_v", "loss_r", "loss_c", "kl", "entropy", "cpo_case", "lam", "nu"):
             diag[key] = math.nan
@@ -297,8 +331,7 @@ class Learner:
             diag.update(
                 self._train_on_episode(reward, cost, stack("exo_reward"), stack("exo_cost"))
             )
-        self._hours = []
-        self._state = None
+        self._groups = []
         return diag
 
     # ----------------------------------------------------------------- consensus
@@ -306,13 +339,13 @@ class Learner:
     def episode_loads(self) -> tuple[np.ndarray, np.ndarray]:
         """The adjustable and transferable load (MW) of the hours acted so far in this episode,
         [E, t, n_loads] each (an evaluation episode keeps them until the next one begins)."""
-        state = self._require_state()
-        if not self._hours:
-            empty = np.zeros((state.started.shape[0], 0, self.n_loads))
+        self._group(0)
+        if any(not g.hours for g in self._groups):
+            n_envs = sum(g.state.started.shape[0] for g in self._groups)
+            empty = np.zeros((n_envs, 0, self.n_loads))
             return empty, empty
         p_tr = np.array([p.p_tr_mw for p in self.loads])
-        p_a = np.stack([h.p_a_mw for h in self._hours], axis=1)
-        return p_a, np.stack([h.o * p_tr for h in self._hours], axis=1)
+        return self._stacked("p_a_mw"), self._stacked("o") * p_tr
 
     def critic_vector(self) -> np.ndarray:
         """The shared critic: V and r_hat with their normalisers, flat float32 (53)."""
@@ -366,10 +399,17 @@ class Learner:
             raise RuntimeError(f"{self.cfg.algo} does not share its critic")
         return [self.value] if self.reward_head is None else [self.value, self.reward_head]
 
-    def _require_state(self) -> LoadState:
-        if self._state is None:
+    def _group(self, group: int) -> _Group:
+        if not self._groups:
             raise RuntimeError("no episode in progress: call begin_episode()")
-        return self._state
+        if not 0 <= group < len(self._groups):
+            raise ValueError(f"group {group} not in 0..{len(self._groups) - 1}")
+        return self._groups[group]
+
+    def _stacked(self, name: str) -> np.ndarray:
+        """[E, T, ...] of one _Hour field: each group's hours stacked, groups in day order."""
+        parts = [np.stack([getattr(h, name) for h in g.hours], axis=1) for g in self._groups]
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=0)
 
     def _post(self, inp: PublicInputs, cleared: ObservedClearing) -> np.ndarray:
         return public_obs(inp.with_cleared(cleared), self.cfg.obs_scales)
@@ -384,10 +424,7 @@ class Learner:
         j_c = self._cost_estimate(cost, exo_cost)
         if cfg.split_exogenous:
             reward, cost = reward - exo_reward, cost - exo_cost
-        hours = self._hours
-        stack = lambda name: torch.from_numpy(  # noqa: E731
-            np.stack([getattr(h, name) for h in hours], axis=1)
-        )
+        stack = lambda name: torch.from_numpy(self._stacked(name))  # noqa: E731
         obs, pub = stack("obs"), stack("pub")
         action = HybridAction(stack("alpha").float(), stack("o"))
         free = stack("free")
@@ -400,7 +437,7 @@ class Learner:
         critic_in = obs if self.centralised else pub
         post = None
         if self.reward_head is not None:
-            if any(h.post is None for h in hours):
+            if any(h.post is None for g in self._groups for h in g.hours):
                 raise RuntimeError(
                     f"{cfg.algo}: settle() of the last hour needs cleared= (the results at "
                     "every agent bus) for the reward head"

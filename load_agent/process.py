@@ -1,8 +1,9 @@
 """The agent process: acts for E days each hour, settles privately, learns, runs consensus.
 
 The episode protocol (docs/design.md#episode-protocol) from the agent's side. On EpisodeStart
-it begins E days of its own meter data; on Signal(t) it settles hour t-1 from the cleared DLMP
-and carbon intensity at its bus, then bids for hour t; after hour T-1 it updates its learner,
+it begins E days of its own meter data; on Signal(t) of a group of days it settles the group's
+hour t-1 from the cleared DLMP and carbon intensity at its bus, then bids for the group's hour
+t (docs/design.md#overlapped-clearing); after hour T-1 of every group it updates its learner,
 averages its critic with the neighbours heard from before a deadline (53), checkpoints
 atomically and says Ready.
 Everything private (rewards, costs, parameters) stays in this process and its run files.
@@ -102,15 +103,14 @@ class AgentProcess:
                 digest=state_digest(self.learner.state_dict()),
             )
         self.episode: EpisodeStart | None = None
-        self.next_t = 0
-        self.last_inputs: PublicInputs | None = None
-        self.rewards: list[np.ndarray] = []
-        self.costs: list[np.ndarray] = []
+        self.next_t: dict[int, int] = {}  # group start -> its next hour
+        self.rewards: dict[int, list[np.ndarray]] = {}  # group start -> hourly [n, own]
+        self.costs: dict[int, list[np.ndarray]] = {}
         self.imputed_hours = 0
         self.dso_gone_since: float | None = None
         self.dso_epoch = 0  # times the DSO's token went away: a re-run episode follows
         self.started: tuple[int, int] | None = None  # (episode, dso_epoch) last begun
-        self.pending: dict[tuple[int, int], Signal] = {}
+        self.pending: dict[tuple[int, int, int], Signal] = {}  # (episode, t, start)
         self.outgoing_critic: OutgoingCritic | None = None
         # neighbours whose token is up: consensus waits for these only (a dead one is skipped)
         self.neighbours_live: set[str] = set()
@@ -120,12 +120,18 @@ class AgentProcess:
     def _begin(self, start: EpisodeStart) -> None:
         uc = self.uc_mw[:, start.days, : start.horizon]  # [n_loads, E, T]
         self.learner.begin_episode(
-            np.transpose(uc, (1, 2, 0)), train=start.split == "train", seed=start.seed
+            np.transpose(uc, (1, 2, 0)),
+            train=start.split == "train",
+            seed=start.seed,
+            group_sizes=[n for _, n in start.groups],
         )
-        self.episode, self.next_t = start, 0
+        self.episode = start
+        self.next_t = {g: 0 for g, _ in start.groups}
         self.started = (start.episode, self.dso_epoch)
         self.outgoing_critic = None  # a new episode: the last one's critic is of no use now
-        self.rewards, self.costs, self.imputed_hours = [], [], 0
+        self.rewards = {g: [] for g, _ in start.groups}
+        self.costs = {g: [] for g, _ in start.groups}
+        self.imputed_hours = 0
         log_event(
             self.logger,
             "episode begins",
@@ -133,6 +139,10 @@ class AgentProcess:
             split=start.split,
             n_envs=start.n_envs,
         )
+
+    def _group(self, signal: Signal) -> int:
+        assert self.episode is not None
+        return [g for g, _ in self.episode.groups].index(signal.start)
 
     def _settle(self, signal: Signal) -> None:
         cleared = signal.cleared
@@ -146,9 +156,10 @@ class AgentProcess:
             cleared.ci_t_per_mwh[:, self.cols],
             valid,
             ObservedClearing(cleared.dlmp_usd_per_mwh, cleared.ci_t_per_mwh, cleared.demand_mw),
+            group=self._group(signal),
         )
-        self.rewards.append(reward)
-        self.costs.append(cost)
+        self.rewards[signal.start].append(reward)
+        self.costs[signal.start].append(cost)
         self.imputed_hours += int((~valid).any(axis=0).sum())
 
     def _act(self, signal: Signal, pubs: dict[str, Publishers]) -> None:
@@ -173,24 +184,34 @@ class AgentProcess:
             last_demand_mw=last[2],
         )
         assert self.episode is not None
-        demand = self.learner.act(inputs, deterministic=self.episode.split == "eval")
+        demand = self.learner.act(
+            inputs, deterministic=self.episode.split == "eval", group=self._group(signal)
+        )
         for i, agent_id in enumerate(self.own):
             pub = pubs[agent_id]
             if not pub.bid_matched:
                 pub.bid_matched = wait_for_subscriber(pub.bid, 10.0)
-            bid = Bid(run=self.cfg.run, episode=signal.episode, t=signal.t, demand_mw=demand[:, i])
+            bid = Bid(
+                run=self.cfg.run,
+                episode=signal.episode,
+                t=signal.t,
+                start=signal.start,
+                demand_mw=demand[:, i],
+            )
             pub.bid.put(encode(bid))
 
     def _finish(self, pubs: dict[str, Publishers], critics: Inbox) -> None:
         """After hour T-1: learn (train) or record (eval), then Ready."""
         start = self.episode
         assert start is not None
-        ret = (
-            np.sum(self.rewards, axis=0)
-            if self.rewards
-            else np.zeros((start.n_envs, len(self.own)))
-        )
-        cost = np.sum(self.costs, axis=0) if self.costs else np.zeros_like(ret)
+
+        def total(hourly: dict[int, list[np.ndarray]]) -> np.ndarray:  # [E, own] over hours
+            return np.concatenate(
+                [np.sum(hourly[g], axis=0) if hourly[g] else np.zeros((n, len(self.own)))
+                 for g, n in start.groups]
+            )  # fmt: skip
+
+        ret, cost = total(self.rewards), total(self.costs)
         timing: dict[str, float] = {}  # seconds learning and in the consensus round (train)
         if start.split == "train":
             tic = time.perf_counter()
@@ -363,7 +384,7 @@ class AgentProcess:
                     continue
                 self._begin(msg)
             elif isinstance(msg, Signal):
-                self.pending[(msg.episode, msg.t)] = msg
+                self.pending[(msg.episode, msg.t, msg.start)] = msg
             self._drain(pubs, critics)
 
     def _dso_liveliness(self, alive: bool) -> None:
@@ -384,7 +405,7 @@ class AgentProcess:
                 "episode abandoned: the DSO went away",
                 logging.WARNING,
                 episode=self.episode.episode,
-                t=self.next_t,
+                t=min(self.next_t.values()),
             )
             self.episode = None
 
@@ -397,20 +418,23 @@ class AgentProcess:
         return start.episode < episode or (start.episode == episode and self.dso_epoch == epoch)
 
     def _drain(self, pubs: dict[str, Publishers], critics: Inbox) -> None:
-        """Step through buffered signals in hour order.
+        """Step through buffered signals in hour order, each group of days on its own.
 
         Signals and EpisodeStart come from different publishers, so a Signal may arrive
         before its EpisodeStart; it waits here. An episode this process cannot follow (it
-        joined late, or an hour's signal was lost) is abandoned when its last signal arrives,
-        with a Ready so the DSO does not wait for it.
+        joined late, or an hour's signal was lost) is abandoned when a last signal arrives
+        that it cannot step, with a Ready so the DSO does not wait for it.
         """
-        while (
-            self.episode is not None
-            and (key := (self.episode.episode, self.next_t)) in self.pending
-        ):
-            self._step(self.pending.pop(key), pubs, critics)
+        stepped = True
+        while stepped and self.episode is not None:
+            stepped = False
+            for g, t in list(self.next_t.items()):
+                key = (self.episode.episode, t, g)
+                if self.episode is not None and key in self.pending:
+                    self._step(self.pending.pop(key), pubs, critics)
+                    stepped = True
         current = self.episode.episode if self.episode is not None else None
-        for (episode, t), signal in sorted(self.pending.items()):
+        for (episode, t, _), signal in sorted(self.pending.items()):
             if t != signal.horizon:
                 continue
             if episode == current:
@@ -419,7 +443,7 @@ class AgentProcess:
                     "episode abandoned: a signal was lost",
                     logging.WARNING,
                     episode=episode,
-                    expected_t=self.next_t,
+                    expected_t=min(self.next_t.values()),
                 )
                 self.episode = None
             elif self.started is None or episode > self.started[0]:
@@ -440,20 +464,21 @@ class AgentProcess:
 
     def _step(self, signal: Signal, pubs: dict[str, Publishers], critics: Inbox) -> None:
         assert self.episode is not None
-        if signal.n_envs != self.episode.n_envs:
+        if signal.n_envs != dict(self.episode.groups)[signal.start]:
             log_event(
                 self.logger,
                 "episode abandoned: signal E differs from EpisodeStart",
                 logging.WARNING,
                 episode=signal.episode,
                 t=signal.t,
+                start=signal.start,
             )
             self.episode = None
             return
-        self.next_t += 1
+        self.next_t[signal.start] += 1
         if signal.cleared is not None:
             self._settle(signal)
         if signal.forecast is not None:
             self._act(signal, pubs)
-        else:
+        elif all(t > signal.horizon for t in self.next_t.values()):
             self._finish(pubs, critics)

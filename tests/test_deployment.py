@@ -546,14 +546,16 @@ def test_a_centralised_learner_runs_as_one_process_holding_every_load(tmp_path: 
     assert set(summary["agents"]) == set(SCENARIO.agent_ids)
 
 
-def test_a_run_is_reproducible_from_its_seed(tmp_path: Path) -> None:
-    """Same seed, same metrics to the last bit: nothing depends on process or message timing."""
+@pytest.mark.parametrize("envs, groups", [(1, 1), (2, 2)])
+def test_a_run_is_reproducible_from_its_seed(tmp_path: Path, envs: int, groups: int) -> None:
+    """Same seed, same metrics to the last bit: nothing depends on process or message timing,
+    also when the DSO clears the days in groups (overlapping the agents' bids)."""
     tables = []
     for i in range(2):
         run_dir = tmp_path / f"run{i}"
         up = _lcdm(
-            "up", "--episodes", "3", "--envs", "1", "--seed", "5", "--run-dir", str(run_dir),
-            "--no-eval",
+            "up", "--episodes", "3", "--envs", str(envs), "--clear-groups", str(groups),
+            "--seed", "5", "--run-dir", str(run_dir), "--no-eval",
         )  # fmt: skip
         assert up.returncode == 0, up.stderr[-4000:]
         tables.append(

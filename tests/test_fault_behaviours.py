@@ -54,13 +54,16 @@ def _scenario(tmp: Path) -> Path:
     return path
 
 
-def _up(tmp: Path, name: str, episodes: int, plan: str | None, seed: int = 5) -> Path:
-    """``lcdm up`` (E = 1, no eval) with ``plan`` (TOML text); the run directory."""
+def _up(
+    tmp: Path, name: str, episodes: int, plan: str | None, seed: int = 5, groups: int = 1
+) -> Path:
+    """``lcdm up`` (E = ``groups``, each day its own group of clearing; no eval) with
+    ``plan`` (TOML text); the run directory."""
     run_dir = tmp / name
     argv = [
         sys.executable, "-m", "deploy.cli", "up", "--scenario", str(_scenario(tmp)),
-        "--episodes", str(episodes), "--envs", "1", "--seed", str(seed),
-        "--run-dir", str(run_dir), "--no-eval",
+        "--episodes", str(episodes), "--envs", str(groups), "--clear-groups", str(groups),
+        "--seed", str(seed), "--run-dir", str(run_dir), "--no-eval",
     ]  # fmt: skip
     if plan is not None:
         (tmp / f"{name}.toml").write_text(plan)
@@ -219,10 +222,14 @@ def test_a_dso_without_agents_runs_no_episode_and_fails(tmp_path: Path) -> None:
 N_STOP = 20  # episodes: at 1-2.5 s each the run outlasts the 12 s stop and the rejoin
 
 
-def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(tmp_path: Path) -> None:
+@pytest.mark.parametrize("groups", [1, 2])
+def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(
+    tmp_path: Path, groups: int
+) -> None:
+    """Also with the days cleared in two groups: late for one slot, not waited for again."""
     run = _up(
         tmp_path, "stop", N_STOP, '[[fault]]\nkind = "stop"\ntarget = "agent-17"\nat_episode = 1\n'
-        "at_hour = 2\nduration_s = 12\n",
+        "at_hour = 2\nduration_s = 12\n", groups=groups,
     )  # fmt: skip
     [stop] = _injected(run)
     deadlines = [e for e in _events(run, "dso", "bid deadline passed") if "17" in e["missing"]]
