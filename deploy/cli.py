@@ -387,6 +387,32 @@ def cmd_audit(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
+def _add_training_args(p: argparse.ArgumentParser, algos: list[str], seed_help: str) -> None:
+    """The arguments ``lcdm up`` and ``lcdm simulate`` share: what to train, and how to eval."""
+    p.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
+    p.add_argument("--algo", default="cmacpo", choices=algos, help="learner (default cmacpo)")
+    p.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
+    p.add_argument(
+        "--envs", dest="n_envs", type=int, default=8, help="parallel days per episode E (default 8)"
+    )
+    p.add_argument("--seed", type=int, default=0, help=seed_help)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a learner setting (a LearnerConfig field, e.g. kl_delta=0.05); "
+        "repeatable; VALUE is JSON or a plain string",
+    )
+    p.add_argument(
+        "--eval-envs",
+        dest="eval_n_envs",
+        type=int,
+        default=0,
+        help="E of the evaluation (default: all test days)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     from typing import get_args
 
@@ -394,14 +420,6 @@ def build_parser() -> argparse.ArgumentParser:
     from load_agent.algos import ALGOS
 
     algos = list(ALGOS)
-    set_flag = ("--set",)
-    set_kwargs = {
-        "action": "append",
-        "default": [],
-        "metavar": "KEY=VALUE",
-        "help": "override a learner setting (a LearnerConfig field, e.g. kl_delta=0.05); "
-        "repeatable; VALUE is JSON or a plain string",
-    }
     parser = argparse.ArgumentParser(
         prog="lcdm",
         description="Low-carbon demand management: a DSO and flexible-load agents that learn "
@@ -415,13 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Start the router, the DSO and the agent processes (and the recorder), "
         "supervise them, train for --episodes, then evaluate (unless --no-eval).",
     )
-    up.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
-    up.add_argument("--algo", default="cmacpo", choices=algos, help="learner (default cmacpo)")
-    up.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
-    up.add_argument(
-        "--envs", dest="n_envs", type=int, default=8, help="parallel days per episode E (default 8)"
-    )
-    up.add_argument("--seed", type=int, default=0, help="seed of the DSO and the learners")
+    _add_training_args(up, algos, seed_help="seed of the DSO and the learners")
     up.add_argument(
         "--clear-groups",
         type=int,
@@ -429,19 +441,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="groups of days the DSO clears apart each hour, overlapping the agents' bids "
         "(default 1)",
     )
-    up.add_argument(*set_flag, **set_kwargs)
     up.add_argument(
         "--run-dir", type=Path, default=None, help="default runs/<scenario>-<algo>-<time>"
     )
     up.add_argument("--record", type=Path, default=None, help="record all bus traffic to FILE")
     up.add_argument("--no-eval", action="store_true", help="skip the evaluation after training")
-    up.add_argument(
-        "--eval-envs",
-        dest="eval_n_envs",
-        type=int,
-        default=0,
-        help="E of the evaluation (default: all test days)",
-    )
     up.add_argument(
         "--faults",
         type=Path,
@@ -466,21 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
         "then evaluate deterministically on every held-out test day. Prints one line per "
         "episode on stderr and the result as JSON on stdout.",
     )
-    sm.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
-    sm.add_argument("--algo", default="cmacpo", choices=algos, help="learner (default cmacpo)")
-    sm.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
-    sm.add_argument(
-        "--envs", dest="n_envs", type=int, default=8, help="parallel days per episode E (default 8)"
-    )
-    sm.add_argument("--seed", type=int, default=0, help="seed of the day draws and the learners")
-    sm.add_argument(*set_flag, **set_kwargs)
-    sm.add_argument(
-        "--eval-envs",
-        dest="eval_n_envs",
-        type=int,
-        default=0,
-        help="E of the evaluation (default: all test days)",
-    )
+    _add_training_args(sm, algos, seed_help="seed of the day draws and the learners")
     sm.add_argument("--out", type=Path, default=None, help="write result and history as JSON")
     sm.set_defaults(func=cmd_simulate)
 
