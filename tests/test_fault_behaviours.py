@@ -219,7 +219,9 @@ def test_a_dso_without_agents_runs_no_episode_and_fails(tmp_path: Path) -> None:
     assert not (tmp_path / "state" / "dso_state.json").exists()  # nothing was counted
 
 
-N_STOP = 20  # episodes: at 1-2.5 s each the run outlasts the 12 s stop and the rejoin
+# episodes: the DSO does not wait for the stopped agent, so the run must outlast the 12 s stop
+# and the rejoin however fast it goes (0.5 s an episode seen with three test workers: 40 s)
+N_STOP = 80
 
 
 @pytest.mark.parametrize("groups", [1, 2])

@@ -49,7 +49,6 @@ def test_policy_rollouts_through_the_learner_respect_the_mask() -> None:
     for k, params in enumerate(loads):
         learner = Learner(LearnerConfig(algo="cmacpo", seed=k), [params], 5, 2)
         learner.begin_episode(rng.uniform(0.1, 0.3, (n_envs, T, 1)), train=False)
-        on = []
         for t in range(T):
             inp = PublicInputs(
                 t,
@@ -59,9 +58,9 @@ def test_policy_rollouts_through_the_learner_respect_the_mask() -> None:
                 *(rng.uniform(0, 1, (n_envs, 5)) for _ in range(3)),
             )
             learner.act(inp, deterministic=False)
-            on.append(learner._hours[-1].o)  # the decision the learner stored for this hour
             learner.settle(np.full((n_envs, 1), 50.0), np.full((n_envs, 1), 0.1), np.ones(1, bool))
-        _assert_one_contiguous_run(np.stack(on, axis=1), np.array([params.delta_h]))
+        _, p_tr_mw = learner.episode_loads()  # the decisions the learner stored, [E, T, 1]
+        _assert_one_contiguous_run((p_tr_mw > 0).astype(int), np.array([params.delta_h]))
 
 
 def test_mask_rejects_an_infeasible_decision() -> None:

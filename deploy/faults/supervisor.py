@@ -16,6 +16,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Mapping
+from functools import partial
 from pathlib import Path
 from typing import Protocol
 
@@ -78,7 +79,7 @@ class FaultSchedule:
                 break
             self.pending.pop(0)
             for target in fault.targets:
-                self._fire(index, fault, target, procs, clock, now)
+                self._fire(index, fault, target, procs, clock)
         for due, kind, target, undo in [u for u in self._undo if u[0] <= now]:
             self._undo.remove((due, kind, target, undo))
             undo()
@@ -102,21 +103,20 @@ class FaultSchedule:
         target: str,
         procs: Mapping[str, Target],
         clock: tuple[int, int],
-        now: float,
     ) -> None:
         proc = procs[target]
         done = True
+        undo: Callable[[], object] | None = None
         if fault.kind == "kill":
             done = proc.kill()
         elif fault.kind == "restart-router":
             done = procs[ROUTER].kill(restart_in_s=fault.duration_s)
         elif fault.kind == "stop":
             done = proc.send(signal.SIGSTOP)
-            self._later(now + fault.duration_s, fault, target, lambda: proc.send(signal.SIGCONT))
+            undo = partial(proc.send, signal.SIGCONT)
         elif fault.kind == "partition" and self.links is not None:
-            links = self.links
-            links.link(target, up=False)
-            self._later(now + fault.duration_s, fault, target, lambda: links.link(target, up=True))
+            self.links.link(target, up=False)
+            undo = partial(self.links.link, target, up=True)
         self._log(
             INJECTED if done else "fault missed: process not running",
             kind=fault.kind,
@@ -126,8 +126,5 @@ class FaultSchedule:
             plan_entry=index,
             duration_s=fault.duration_s,
         )
-
-    def _later(
-        self, due: float, fault: ProcessFault, target: str, undo: Callable[[], object]
-    ) -> None:
-        self._undo.append((due, fault.kind, target, undo))
+        if undo is not None:  # timed from its logged start: in force at least duration_s
+            self._undo.append((time.monotonic() + fault.duration_s, fault.kind, target, undo))
