@@ -212,10 +212,15 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from deploy.reproduce import reproduce
 
-    if args.seeds < 1 or args.episodes < 1 or args.envs < 1 or args.eval_envs < 0:
-        raise ValueError("reproduce: --seeds, --episodes, --envs >= 1 and --eval-envs >= 0")
+    if min(args.seeds, args.episodes, args.envs, args.jobs) < 1 or args.eval_envs < 0:
+        raise ValueError(
+            "reproduce: --seeds, --episodes, --envs and --jobs must be >= 1, --eval-envs >= 0"
+        )
     out = args.out or Path("runs") / f"reproduce-{args.scenario}"
-    print(reproduce(args.scenario, args.seeds, args.episodes, args.envs, out, args.eval_envs))
+    md = reproduce(
+        args.scenario, args.seeds, args.episodes, args.envs, out, args.eval_envs, args.jobs
+    )
+    print(md)
     return 0
 
 
@@ -536,6 +541,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="days per evaluation episode (default 0: all at once; ieee123 needs ~9 GB for "
         "52, use 13)",
+    )
+    rpr.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="deployments run at once (default 1; 2 uses both cores of a 2-core machine: the "
+        "DSO's OPF and the agents' updates take turns within one deployment)",
     )
     rpr.add_argument("--out", type=Path, default=None, help="default runs/reproduce-<scenario>")
     rpr.set_defaults(func=cmd_reproduce)

@@ -2,7 +2,8 @@
 
 Every experiment (algorithm x seed) is one ``lcdm up`` in its own run directory
 ``OUT/<algo>-s<seed>`` (a child process running the same code path: router, DSO and agent
-processes on the bus, training, then the deterministic evaluation on every held-out day). A run
+processes on the bus, training, then the deterministic evaluation on every held-out day), up to
+``--jobs`` of them at once. A run
 directory with an ``eval.json`` is finished and kept; any other is resumed by ``lcdm up`` from
 its checkpoints. Then ``OUT/oracle.json`` holds the in-process Case I and perfect-foresight
 references (deploy.oracle) on the same test days, and ``OUT/tables.md`` / ``OUT/tables.csv`` and
@@ -18,8 +19,10 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -86,56 +89,74 @@ def run_experiments(
     out: Path,
     log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True),
     eval_n_envs: int = 0,
+    jobs: int = 1,
 ) -> None:
-    """Train and evaluate every (method, seed) not finished yet, one ``lcdm up`` each, with a
-    progress line per episode: experiment k of n, episode, elapsed, estimate left."""
+    """Train and evaluate every (method, seed) not finished yet, one ``lcdm up`` each and up to
+    ``jobs`` at a time, with a progress line per episode: experiment k of n, episode, elapsed,
+    estimate left (over all running and waiting experiments)."""
     plan = [(algo, seed) for algo in methods(scenario) for seed in range(seeds)]
     work = {(a, s): 0 if a == "case1" else episodes for a, s in plan}
-    total = sum(work.values()) + len(plan)  # an evaluation counts as one episode's worth
-    done, tic = 0, time.monotonic()
+    todo: list[tuple[int, str, int]] = []
     for k, (algo, seed) in enumerate(plan, 1):
-        run_dir = run_dir_of(out, algo, seed)
-        head = f"[{k}/{len(plan)} {algo} seed {seed}]"
-        if (run_dir / "eval.json").exists():
-            log(f"{head} finished earlier, kept ({run_dir})")
-            total -= work[(algo, seed)] + 1
-            continue
+        if (run_dir_of(out, algo, seed) / "eval.json").exists():
+            log(f"[{k}/{len(plan)} {algo} seed {seed}] finished earlier, kept")
+        else:
+            todo.append((k, algo, seed))
+    total = sum(work[(a, s)] + 1 for _, a, s in todo)  # an evaluation counts as one episode
+    progress: dict[tuple[str, int], int] = {}  # episodes done per experiment (+1 when finished)
+    lock, tic = threading.Lock(), time.monotonic()
+
+    def report(head: str, line: str, key: tuple[str, int], episode: int) -> None:
+        with lock:
+            progress[key] = episode
+            elapsed, done = time.monotonic() - tic, sum(progress.values())
+            left = elapsed / max(done, 1) * (total - done)
+            log(f"{head} {line} | elapsed {_fmt_s(elapsed)} | estimate left {_fmt_s(left)}")
+
+    def run_one(k: int, algo: str, seed: int) -> None:
+        run_dir, head = run_dir_of(out, algo, seed), f"[{k}/{len(plan)} {algo} seed {seed}]"
         run_dir.mkdir(parents=True, exist_ok=True)
         argv = [
             sys.executable, "-m", "deploy.cli", "up", "--scenario", scenario, "--algo", algo,
             "--episodes", str(work[(algo, seed)]), "--envs", str(n_envs), "--seed", str(seed),
             "--run-dir", str(run_dir), "--eval-envs", str(eval_n_envs),
         ]  # fmt: skip
-        start = time.monotonic()
+        start, started_at = time.monotonic(), time.time()
         with (run_dir / "up.log").open("a", encoding="utf-8") as up_log:
             proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=up_log, text=True)
+            running.append(proc)
             assert proc.stderr is not None
             try:
                 for line in proc.stderr:
                     up_log.write(line)
                     up_log.flush()
                     if m := PROGRESS.search(line):
-                        ep = int(m.group(1))
-                        elapsed = time.monotonic() - tic
-                        rate = elapsed / max(done + ep, 1)
-                        left = rate * (total - done - ep)
-                        log(
-                            f"{head} {line.strip()} | elapsed {_fmt_s(elapsed)} | "
-                            f"estimate left {_fmt_s(left)}"
-                        )
+                        report(head, line.strip(), (algo, seed), int(m.group(1)))
             finally:  # interrupted: stop the deployment too (it checkpoints; a rerun resumes)
                 if proc.poll() is None:
                     proc.terminate()
                     for line in proc.stderr:
                         up_log.write(line)
                 code = proc.wait()
-        atomic_write_text(
-            run_dir / "wall.json", json.dumps({"wall_s": time.monotonic() - start, "rc": code})
-        )
+        wall = {"wall_s": time.monotonic() - start, "rc": code, "started_at": started_at}
+        atomic_write_text(run_dir / "wall.json", json.dumps(wall | {"ended_at": time.time()}))
         if code != 0:
             raise RuntimeError(f"{head} lcdm up exited {code}; see {run_dir / 'up.log'}")
-        done += work[(algo, seed)] + 1
-        log(f"{head} done in {_fmt_s(time.monotonic() - start)}")
+        report(head, f"done in {_fmt_s(wall['wall_s'])}", (algo, seed), work[(algo, seed)] + 1)
+
+    running: list[subprocess.Popen[str]] = []
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(run_one, *item) for item in todo]
+        try:
+            for future in as_completed(futures):
+                future.result()  # the first failure stops the rest
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            for proc in running:
+                if proc.poll() is None:
+                    proc.terminate()
+            raise
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -350,7 +371,13 @@ def _raise_interrupt(signum: int, _frame: object) -> None:
 
 
 def reproduce(
-    scenario: str, seeds: int, episodes: int, n_envs: int, out: Path, eval_n_envs: int = 0
+    scenario: str,
+    seeds: int,
+    episodes: int,
+    n_envs: int,
+    out: Path,
+    eval_n_envs: int = 0,
+    jobs: int = 1,
 ) -> str:
     """Run what is missing, then write OUT/tables.md, OUT/tables.csv and OUT/figures/."""
     from deploy.figures import reproduction_figures
@@ -358,7 +385,7 @@ def reproduce(
     out.mkdir(parents=True, exist_ok=True)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
-        run_experiments(scenario, seeds, episodes, n_envs, out, eval_n_envs=eval_n_envs)
+        run_experiments(scenario, seeds, episodes, n_envs, out, eval_n_envs=eval_n_envs, jobs=jobs)
     finally:
         signal.signal(signal.SIGTERM, previous)
     md, table_csv = tables(scenario, seeds, out)

@@ -1,5 +1,6 @@
 """lcdm reproduce's bookkeeping: table metrics by hand, tables from run directories on disk
-(with the oracle reference cached), the resume rule, and the CLI's argument checks."""
+(with the oracle reference cached), the resume rule, two real deployments side by side
+(--jobs 2), and the CLI's argument checks."""
 
 from __future__ import annotations
 
@@ -96,3 +97,26 @@ def test_report_needs_a_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert main(["report", str(tmp_path)]) == 2
     assert "no training metrics and no evaluation" in capsys.readouterr().err
     assert main(["report", str(tmp_path), "--run-dir", str(tmp_path)]) == 2
+
+
+@pytest.mark.integration  # two real deployments (router, DSO, agents) at once
+def test_two_jobs_run_experiments_side_by_side(tmp_path: Path) -> None:
+    for algo in reproduce.methods("ieee33"):
+        if algo not in ("cmacpo", "case1"):
+            _fake_run(tmp_path, algo, 0, -1.0, 1.0)
+    logged: list[str] = []
+    reproduce.run_experiments("ieee33", 1, 1, 1, tmp_path, log=logged.append, jobs=2)
+    walls = [
+        json.loads((reproduce.run_dir_of(tmp_path, a, 0) / "wall.json").read_text())
+        for a in ("cmacpo", "case1")
+    ]
+    assert all(w["rc"] == 0 for w in walls)
+    assert all(
+        (reproduce.run_dir_of(tmp_path, a, 0) / "eval.json").exists() for a in ("cmacpo", "case1")
+    )
+    first, second = sorted(walls, key=lambda w: w["started_at"])
+    assert second["started_at"] < first["ended_at"]  # the two deployments overlapped
+    assert (
+        sum("finished earlier, kept" in m for m in logged) == len(reproduce.methods("ieee33")) - 2
+    )
+    assert any("estimate left" in m and "done in" in m for m in logged)
