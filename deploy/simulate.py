@@ -29,9 +29,9 @@ from dso_service.market import clear_hour, hour_inputs
 from dso_service.opf import OPF
 from dso_service.profiles import load_profiles
 from load_agent.algos import Algo
-from load_agent.episode_loop import EpisodeLog, public_inputs, run_days
+from load_agent.episode_loop import EpisodeLog, run_days
 from load_agent.learners import Learner
-from load_agent.observation import ObservedClearing, PublicInputs
+from load_agent.observation import ObservedClearing, PublicInputs, public_inputs
 
 
 @dataclass(frozen=True)

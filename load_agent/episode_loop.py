@@ -55,28 +55,6 @@ class EpisodeLog:
     day_cost: np.ndarray
 
 
-def public_inputs(
-    t: int,
-    price_usd_per_mwh: np.ndarray,
-    grid_ci_t_per_mwh: np.ndarray,
-    res_avail_mw: np.ndarray,
-    last: ObservedClearing | None,
-    n_agents: int,
-) -> PublicInputs:
-    """The public inputs of hour t: this hour's forecast and the last cleared hour (zeros at
-    the first hour, as the agent process fills them)."""
-    zeros = np.zeros((len(price_usd_per_mwh), n_agents))
-    return PublicInputs(
-        hour_of_day=t % 24,
-        price_usd_per_mwh=price_usd_per_mwh,
-        grid_ci_t_per_mwh=grid_ci_t_per_mwh,
-        res_avail_mw=res_avail_mw,
-        last_dlmp_usd_per_mwh=zeros if last is None else last.dlmp_usd_per_mwh,
-        last_ci_t_per_mwh=zeros if last is None else last.ci_t_per_mwh,
-        last_demand_mw=zeros if last is None else last.demand_mw,
-    )
-
-
 def consensus_round(
     groups: Sequence[tuple[Learner, Sequence[int]]],
     agent_ids: Sequence[str],

@@ -71,6 +71,29 @@ class PublicInputs:
         )
 
 
+def public_inputs(
+    t: int,
+    price_usd_per_mwh: np.ndarray,
+    grid_ci_t_per_mwh: np.ndarray,
+    res_avail_mw: np.ndarray,
+    last: ObservedClearing | None,
+    n_agents: int,
+) -> PublicInputs:
+    """The public inputs of hour t (of the episode, or of the day: only t % 24 is kept): this
+    hour's forecast and the last cleared hour (zeros at the first hour). The one constructor of
+    every caller: the agent process, the in-process simulator and the tests' synthetic market."""
+    zeros = np.zeros((len(price_usd_per_mwh), n_agents))
+    return PublicInputs(
+        hour_of_day=t % 24,
+        price_usd_per_mwh=price_usd_per_mwh,
+        grid_ci_t_per_mwh=grid_ci_t_per_mwh,
+        res_avail_mw=res_avail_mw,
+        last_dlmp_usd_per_mwh=zeros if last is None else last.dlmp_usd_per_mwh,
+        last_ci_t_per_mwh=zeros if last is None else last.ci_t_per_mwh,
+        last_demand_mw=zeros if last is None else last.demand_mw,
+    )
+
+
 def public_dim(n_agents_public: int, n_res: int) -> int:
     """Length of the public observation for A agent buses and R renewable units."""
     return 3 + 2 + n_res + 3 * n_agents_public

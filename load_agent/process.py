@@ -47,7 +47,7 @@ from load_agent.consensus import consensus_distance, mix
 from load_agent.eval_log import append_eval
 from load_agent.learners import Learner
 from load_agent.metrics_log import append_metrics
-from load_agent.observation import ObservedClearing, PublicInputs
+from load_agent.observation import ObservedClearing, public_inputs
 
 CRITIC_REPEAT_S = 1.0
 
@@ -165,23 +165,19 @@ class AgentProcess:
     def _act(self, signal: Signal, pubs: dict[str, Publishers]) -> None:
         fc = signal.forecast
         assert fc is not None
-        n_envs, n_agents = fc.price_usd_per_mwh.shape[0], len(signal.agent_ids)
-        if signal.cleared is not None:
-            last = (
-                signal.cleared.dlmp_usd_per_mwh,
-                signal.cleared.ci_t_per_mwh,
-                signal.cleared.demand_mw,
-            )
-        else:
-            last = tuple(np.zeros((n_envs, n_agents)) for _ in range(3))
-        inputs = PublicInputs(
-            hour_of_day=fc.hour_of_day,
-            price_usd_per_mwh=fc.price_usd_per_mwh,
-            grid_ci_t_per_mwh=fc.grid_ci_t_per_mwh,
-            res_avail_mw=fc.res_avail_mw,
-            last_dlmp_usd_per_mwh=last[0],
-            last_ci_t_per_mwh=last[1],
-            last_demand_mw=last[2],
+        cleared = signal.cleared
+        last = (
+            None
+            if cleared is None
+            else ObservedClearing(cleared.dlmp_usd_per_mwh, cleared.ci_t_per_mwh, cleared.demand_mw)
+        )
+        inputs = public_inputs(
+            fc.hour_of_day,
+            fc.price_usd_per_mwh,
+            fc.grid_ci_t_per_mwh,
+            fc.res_avail_mw,
+            last,
+            len(signal.agent_ids),
         )
         assert self.episode is not None
         demand = self.learner.act(

@@ -27,10 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from load_agent.episode_loop import EpisodeLog, public_inputs, run_days
+from load_agent.episode_loop import EpisodeLog, run_days
 from load_agent.learners import Learner
 from load_agent.loads import LoadParams
-from load_agent.observation import ObservedClearing, PublicInputs
+from load_agent.observation import ObservedClearing, PublicInputs, public_inputs
 
 HORIZON = 24
 N_RES = 2

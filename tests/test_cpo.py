@@ -165,7 +165,9 @@ def test_reference_and_step_agree_with_clarabel(case: CPOCase) -> None:
     for seed in range(4):
         H, g, b, c, delta = make_instance(case, seed)
         status, x = clarabel_step(H, g, b, c, delta)
-        assert status == cp.OPTIMAL
+        # At gap and feasibility 1e-10 Clarabel may not certify the last digits (on an AMD EPYC
+        # one instance ends "optimal_inaccurate" 5e-11 from the reference): the distances decide.
+        assert status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
         expected, (step, _) = reference_step(H, g, b, c, delta), ours(H, g, b, c, delta)
         # With only the ball active an interior-point solve pins the point to about sqrt(gap);
         # where the cost constraint binds too, Clarabel is far tighter.
