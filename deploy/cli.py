@@ -421,7 +421,7 @@ def _add_training_args(p: argparse.ArgumentParser, algos: list[str], seed_help: 
 def build_parser() -> argparse.ArgumentParser:
     from typing import get_args
 
-    from dso_service.grid import NetworkName
+    from dso_service.network_names import NetworkName
     from load_agent.algos import ALGOS
 
     algos = list(ALGOS)

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bus_schema.timing import Timing
 from deploy.meters import N_AGENT_SERIES, load_meters
-from dso_service.grid import NetworkName
+from dso_service.network_names import NetworkName
 from load_agent.loads import LoadParams
 
 CONNECTION_MARGIN = 1.5

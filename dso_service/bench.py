@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dso_service.grid import NetworkName, load_grid
+from dso_service.grid import load_grid
+from dso_service.network_names import NetworkName
 from dso_service.opf import OPF
 
 

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bus_schema.faults import MessageFaults
 from bus_schema.timing import Timing
-from dso_service.grid import NetworkName
+from dso_service.network_names import NetworkName
 
 
 class DSOConfig(BaseModel):

@@ -25,7 +25,7 @@ from pandapower.pypower import idx_brch, idx_bus
 from pandapower.toolbox import reindex_buses
 from pydantic import BaseModel, ConfigDict, Field
 
-NetworkName = Literal["ieee33", "ieee123"]
+from dso_service.network_names import NetworkName
 
 
 class GenKind(BaseModel):

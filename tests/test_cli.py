@@ -51,6 +51,16 @@ def test_every_verb_has_help_that_exits_zero(capsys: pytest.CaptureFixture[str])
         assert exit_.value.code == 0 and f"usage: lcdm bench {what}" in capsys.readouterr().out
 
 
+def test_help_imports_neither_torch_nor_pandapower() -> None:
+    """``lcdm --help`` answers at once: building the parser loads no learner or grid stack."""
+    probe = (
+        "import sys; from deploy.cli import build_parser; build_parser(); "
+        "print(sorted({'torch', 'pandapower', 'cvxpy', 'zenoh'} & set(sys.modules)))"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
 def test_bad_input_exits_two_naming_the_problem(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
