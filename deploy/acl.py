@@ -31,6 +31,7 @@ from typing import Any
 import zenoh
 
 from bus_schema import keys
+from load_agent.algos import ALGOS
 
 DSO = "dso"
 RECORDER = "recorder"
@@ -51,8 +52,15 @@ def neighbours(agent_ids: Sequence[str], edges: Sequence[tuple[str, str]]) -> di
     return adj
 
 
-def default_speakers(agent_ids: Sequence[str]) -> dict[str, list[str]]:
-    """One process per agent: ``agent-<id>`` speaks for ``<id>``."""
+CENTRAL_PROCESS = "agent-central"
+"""The one process of a centralised learner, speaking for every agent id."""
+
+
+def speakers(agent_ids: Sequence[str], algo: str | None = None) -> dict[str, list[str]]:
+    """Process name -> the agent ids it speaks for: ``agent-<id>`` for ``<id>``, or one
+    ``agent-central`` for all of them when ``algo`` is a centralised learner."""
+    if algo is not None and ALGOS[algo].centralised:
+        return {CENTRAL_PROCESS: list(agent_ids)}
     return {keys.agent_process(a): [a] for a in agent_ids}
 
 

@@ -24,13 +24,13 @@ def _run_dir(args: argparse.Namespace) -> Path:
 
 def _checked_plan(path: Path, scenario: str, algo: str) -> FaultPlan:
     """The fault plan at ``path`` checked against the deployment; ValueError naming the field."""
+    from deploy.acl import speakers
     from deploy.faults.plan import check_plan, load_plan
-    from deploy.launcher import speakers
     from deploy.scenario import load_scenario
 
     scn = load_scenario(scenario)
     plan = load_plan(path)
-    processes = ["dso", *speakers(scn, algo)]
+    processes = ["dso", *speakers(scn.agent_ids, algo)]
     check_plan(plan, processes, scn.agent_ids, scn.horizon, str(path))
     return plan
 
@@ -165,7 +165,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    from deploy.launcher import speakers
+    from deploy.acl import speakers
     from deploy.router import run_router
     from deploy.scenario import load_scenario
 
@@ -175,7 +175,7 @@ def cmd_router(args: argparse.Namespace) -> int:
         scn.edges,
         args.port,
         Path(args.run_dir),
-        speakers=speakers(scn, args.algo),
+        speakers=speakers(scn.agent_ids, args.algo),
         replay_run=args.replay_run,
     )
     return 0
@@ -275,7 +275,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     from bus_schema.jsonlog import setup_logging
     from bus_schema.session import Bus
-    from deploy.launcher import speakers
+    from deploy.acl import speakers
     from deploy.recording import RecordingReader
     from deploy.replay import ReplayOptions, replay
     from deploy.router import start_router_process
@@ -319,7 +319,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 scn.agent_ids,
                 scn.edges,
                 run_dir,
-                speakers=speakers(scn, meta.algo or "cmacpo"),
+                speakers=speakers(scn.agent_ids, meta.algo),
                 run=target,
                 replay_run=target,
             )

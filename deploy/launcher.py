@@ -40,7 +40,6 @@ from load_agent.config import AgentConfig
 from load_agent.consensus import weights_row
 from load_agent.learners import LearnerConfig
 
-CENTRAL_PROCESS = "agent-central"
 USAGE_EVERY_S = 5.0  # how often the supervisor samples every process's PSS and CPU time
 
 
@@ -66,13 +65,6 @@ class RunSpec(BaseModel):
     def _learner_fields(self) -> RunSpec:
         check_learner_overrides(self.algo, self.learner)
         return self
-
-
-def speakers(scn: Scenario, algo: str) -> dict[str, list[str]]:
-    """Process name -> the agent ids it holds (all of them for a centralised learner)."""
-    if ALGOS[algo].centralised:
-        return {CENTRAL_PROCESS: scn.agent_ids}
-    return {f"agent-{a}": [a] for a in scn.agent_ids}
 
 
 def learner_config(algo: Algo, seed: int, k: int, overrides: Mapping[str, Any]) -> LearnerConfig:
@@ -177,7 +169,7 @@ def write_private_files(
         d.mkdir(parents=True, exist_ok=True)
     os.chmod(phase.private, 0o700)
     zenoh = phase.dir / "zenoh"
-    procs_of = speakers(scn, spec.algo)
+    procs_of = acl.speakers(scn.agent_ids, spec.algo)
 
     def faults(process: str) -> MessageFaults | None:
         if plan is None:
@@ -367,7 +359,7 @@ def run_phase(
     removed when the phase ends however it ends."""
     scn = load_scenario(spec.scenario)
     run = spec.run if phase.split == "train" else f"{spec.run}-eval"
-    procs_of = speakers(scn, spec.algo)
+    procs_of = acl.speakers(scn.agent_ids, spec.algo)
     roles = acl.roles(procs_of, scn.edges, run)
     names = ["dso", *procs_of, *(["recorder"] if record is not None else [])]
     netns = Hosts(run, names) if hosts == "netns" else None

@@ -180,7 +180,7 @@ def run_router(
     SIGTERM/SIGINT. See ``write_router_files`` for the other arguments."""
     files = write_router_files(
         run_dir,
-        speakers or acl.default_speakers(agent_ids),
+        speakers or acl.speakers(agent_ids),
         edges,
         run,
         port,
@@ -240,7 +240,7 @@ def start_router_process(
     """
     files = write_router_files(
         run_dir,
-        speakers or acl.default_speakers(agent_ids),
+        speakers or acl.speakers(agent_ids),
         edges,
         run,
         port,

@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from deploy.launcher import learner_config, speakers
+from deploy.acl import speakers
+from deploy.launcher import learner_config
 from deploy.scenario import Scenario, load_scenario
 from dso_service.days import EpisodeDraw, draw_episode, eval_episodes
 from dso_service.grid import load_grid
@@ -89,7 +90,7 @@ def make_groups(
     index = {a: k for k, a in enumerate(scn.agent_ids)}
     by_id = {a.agent_id: a for a in scn.agents}
     groups = []
-    for k, ids in enumerate(speakers(scn, algo).values()):
+    for k, ids in enumerate(speakers(scn.agent_ids, algo).values()):
         cfg = learner_config(algo, seed, k, overrides)
         learner = Learner(cfg, [by_id[a] for a in ids], len(scn.agents), n_res, scn.horizon)
         groups.append((learner, [index[a] for a in ids]))

@@ -21,7 +21,7 @@ import pytest
 from bus_schema import Bid, Ready, Signal, decode, encode, keys
 from bus_schema.jsonlog import read_log
 from bus_schema.timing import Timing
-from deploy.acl import default_speakers
+from deploy.acl import speakers
 from deploy.router import start_router_process
 from deploy.scenario import load_scenario
 from dso_service.config import DSOConfig
@@ -51,7 +51,7 @@ def _signal(client: Client, t: int, timeout_s: float = 60.0) -> tuple[Signal, fl
 @pytest.fixture
 def router(tmp_path: Path) -> Iterator[Path]:
     proc, _ = start_router_process(
-        SCN.agent_ids, SCN.edges, tmp_path, speakers=default_speakers(SCN.agent_ids), run=RUN
+        SCN.agent_ids, SCN.edges, tmp_path, speakers=speakers(SCN.agent_ids), run=RUN
     )
     yield tmp_path
     proc.terminate()

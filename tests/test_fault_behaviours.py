@@ -22,7 +22,7 @@ import pytest
 
 from bus_schema import Bid, Ready, Signal, decode, encode, keys
 from bus_schema.jsonlog import read_log
-from deploy.acl import default_speakers
+from deploy.acl import speakers
 from deploy.router import start_router_process
 from deploy.scenario import load_scenario
 from dso_service.config import DSOConfig
@@ -191,7 +191,7 @@ def test_a_dso_without_agents_runs_no_episode_and_fails(tmp_path: Path) -> None:
     in a row the DSO exits 1 (so lcdm up fails) instead of reporting them done."""
     run = "tvoid"
     proc, _ = start_router_process(
-        SCN.agent_ids, SCN.edges, tmp_path, speakers=default_speakers(SCN.agent_ids), run=run
+        SCN.agent_ids, SCN.edges, tmp_path, speakers=speakers(SCN.agent_ids), run=run
     )
     try:
         cfg = DSOConfig(
@@ -346,7 +346,7 @@ def test_an_oversized_bid_is_cut_and_an_uncleared_hour_is_flagged(tmp_path: Path
     physics), agent 17 bids 40 MW with none (the OPF cannot clear it: flagged, not values)."""
     run = "tbid"
     proc, _ = start_router_process(
-        SCN.agent_ids, SCN.edges, tmp_path, speakers=default_speakers(SCN.agent_ids), run=run
+        SCN.agent_ids, SCN.edges, tmp_path, speakers=speakers(SCN.agent_ids), run=run
     )
     zdir = tmp_path / "zenoh"
     agents = {a: Client(zdir / f"agent-{a}.json5") for a in ("12", "17")}

@@ -23,7 +23,7 @@ from bus_schema.faults import Hold, Injector, MessageFaults, MessageRule
 from bus_schema.inbox import Inbox, Received
 from bus_schema.jsonlog import read_log, setup_logging
 from bus_schema.session import Bus
-from deploy.acl import default_speakers
+from deploy.acl import speakers
 from deploy.faults.evidence import fault_counts
 from deploy.faults.plan import check_plan, load_plan, message_faults, parse_plan
 from deploy.router import start_router_process
@@ -32,7 +32,7 @@ from tests.bus_procs import Client
 
 SCN = load_scenario("ieee33")
 PROCESSES = ["dso", *(f"agent-{a}" for a in SCN.agent_ids)]
-SPEAKERS = default_speakers(SCN.agent_ids)
+SPEAKERS = speakers(SCN.agent_ids)
 RUN = "tfault"
 EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "faults" / "combined.toml"
 
