@@ -59,6 +59,8 @@ CENTRAL_PROCESS = "agent-central"
 def speakers(agent_ids: Sequence[str], algo: str | None = None) -> dict[str, list[str]]:
     """Process name -> the agent ids it speaks for: ``agent-<id>`` for ``<id>``, or one
     ``agent-central`` for all of them when ``algo`` is a centralised learner."""
+    if algo is not None and algo not in ALGOS:
+        raise ValueError(f"algo: {algo!r} is not a learner; choose from {sorted(ALGOS)}")
     if algo is not None and ALGOS[algo].centralised:
         return {CENTRAL_PROCESS: list(agent_ids)}
     return {keys.agent_process(a): [a] for a in agent_ids}

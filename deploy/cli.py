@@ -319,7 +319,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 scn.agent_ids,
                 scn.edges,
                 run_dir,
-                speakers=speakers(scn.agent_ids, meta.algo),
+                speakers=speakers(scn.agent_ids, meta.algo or None),
                 run=target,
                 replay_run=target,
             )
