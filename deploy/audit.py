@@ -16,7 +16,10 @@ Per sender: keys, message types, counts, bytes and rates. It fails on
   little-endian), and, where it parses as msgpack, every msgpack float (float64 or float32)
   and every element of every array map (float64 or float32 data) is compared with the values
   (float32 ones with the float32 rounding of the scalar parameters, reward and cost: a float32
-  meter reading would be too often matched by chance among millions of critic weights).
+  meter reading would be too often matched by chance among millions of critic weights). A
+  float32 match counts only where chance does not explain it (``_by_chance``): a value hidden
+  as float32 among a critic's dense weights cannot be told from a coincidence, while its
+  float64 encoding is still found by the byte search.
 """
 
 from __future__ import annotations
@@ -177,9 +180,28 @@ def _leaks(
             arr = np.frombuffer(v["data"], dtype="<f8" if v["dtype"] == "float64" else "<f4")
             wide = v["dtype"] == "float64"
             table = values.owner64 if wide else values.owner32
-            hits = arr[_member(arr.astype(float), sorted_values[0 if wide else 1])]
-            found.update(table[float(h)] for h in np.unique(hits))
+            hits = np.unique(arr[_member(arr.astype(float), sorted_values[0 if wide else 1])])
+            found.update(table[float(h)] for h in hits if wide or not _by_chance(arr, float(h)))
     return found
+
+
+CHANCE_WINDOW = 0.1
+"""Relative half-width of the neighbourhood whose density says how often chance alone puts a
+float32 element on a given value."""
+CHANCE_LIMIT = 1e-6
+"""A float32 match is reported only where fewer than this many are expected by chance."""
+
+
+def _by_chance(arr: np.ndarray, v: float) -> bool:
+    """Whether an exact float32 match of ``v`` in ``arr`` is what chance gives: the expected
+    number of elements on v's float32 value, from the other elements within
+    ``CHANCE_WINDOW`` of v, is at least ``CHANCE_LIMIT``. Among a critic's dense weights an
+    exact coincidence with one of ~30 private values happens in about one run in ten (seen:
+    agent-17's p_tr_mw in agent-12's critic); a lone value among few neighbours is reported."""
+    window = 2.0 * CHANCE_WINDOW * abs(v)
+    near = np.abs(arr.astype(float) - v) <= window / 2.0
+    others = int(np.count_nonzero(near)) - int(np.count_nonzero(arr == np.float32(v)))
+    return others * float(np.spacing(np.float32(v))) / window >= CHANCE_LIMIT
 
 
 def _type_of(sample: Recorded, doc_fields: set[str]) -> str:
