@@ -73,10 +73,22 @@ def client_config(user: str, password: str | None, connect: str) -> dict[str, An
     return cfg
 
 
+BLOCKED_CLOSE_US = 1_000_000
+"""How long (microseconds) the router may block forwarding a reliable (BLOCK) message to one
+client before it closes that client's session (Zenoh's default: 5 s). Every publisher here uses
+BLOCK, and the router forwards a message to its subscribers in turn: a client that stops
+reading (its link cut, its process stopped) fills its queue, and the next Signal or critic for
+it held up everyone else's copy until the close. With the 5 s default a netns cut of one agent
+stalled the others past a 3 s bid deadline (every agent late, three void episodes, the DSO
+gave up); 1 s keeps that stall under any deadline here. A healthy client's Zenoh threads drain
+its socket apart from Python, so only a stopped or cut one is closed (it rejoins later)."""
+
+
 def router_config(
     listen: str, dictionary_file: Path, password: str, access_control: Mapping[str, Any]
 ) -> dict[str, Any]:
-    """Config of the router: listens on ``listen`` only, no scouting, user/password auth, ACL."""
+    """Config of the router: listens on ``listen`` only, no scouting, user/password auth, ACL,
+    and a client it cannot write to for ``BLOCKED_CLOSE_US`` is dropped."""
     return {
         "mode": "router",
         "listen": {"endpoints": [listen]},
@@ -89,7 +101,14 @@ def router_config(
                     "password": password,
                     "dictionary_file": str(dictionary_file),
                 }
-            }
+            },
+            "link": {
+                "tx": {
+                    "queue": {
+                        "congestion_control": {"block": {"wait_before_close": BLOCKED_CLOSE_US}}
+                    }
+                }
+            },
         },
         "access_control": dict(access_control),
     }
