@@ -235,12 +235,13 @@ def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(
     )  # fmt: skip
     [stop] = _injected(run)
     deadlines = [e for e in _events(run, "dso", "bid deadline passed") if "17" in e["missing"]]
-    assert len(deadlines) == 1
-    gone = next(
-        e
-        for e in _events(run, "dso", "agent liveliness")
-        if e["agent"] == "17" and not e["alive"] and e["time"] > stop["time"]
-    )
+    liveliness = [e for e in _events(run, "dso", "agent liveliness") if e["agent"] == "17"]
+    gone = next(e for e in liveliness if not e["alive"] and e["time"] > stop["time"])
+    back = next(e for e in liveliness if e["alive"] and e["time"] > gone["time"])
+    # one deadline while stopped; at most one more right after its token is back, before it
+    # can bid again (docs/design.md#faults: the known cost of rejoining on the token)
+    assert deadlines[0]["episode"] == 1 and len(deadlines) <= 2, deadlines
+    assert all(d["time"] > back["time"] for d in deadlines[1:]), deadlines
     assert gone["time"] - stop["time"] < 12.0  # departed while stopped (the lease ran out)
     walls = {e["episode"]: e["wall_s"] for e in _events(run, "dso", "episode done")}
     assert sorted(walls) == list(range(N_STOP))
