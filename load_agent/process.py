@@ -26,6 +26,7 @@ from bus_schema import (
     EpisodeStart,
     Ready,
     Signal,
+    SignalCleared,
     agent_of,
     alive_agent_key,
     alive_agent_of,
@@ -50,6 +51,11 @@ from load_agent.metrics_log import append_metrics
 from load_agent.observation import ObservedClearing, public_inputs
 
 CRITIC_REPEAT_S = 1.0
+
+
+def _observed(cleared: SignalCleared) -> ObservedClearing:
+    """What an agent observes of a cleared hour at every agent bus (its inputs and reward head)."""
+    return ObservedClearing(cleared.dlmp_usd_per_mwh, cleared.ci_t_per_mwh, cleared.demand_mw)
 
 
 @dataclass
@@ -155,7 +161,7 @@ class AgentProcess:
             cleared.dlmp_usd_per_mwh[:, self.cols],
             cleared.ci_t_per_mwh[:, self.cols],
             valid,
-            ObservedClearing(cleared.dlmp_usd_per_mwh, cleared.ci_t_per_mwh, cleared.demand_mw),
+            _observed(cleared),
             group=self._group(signal),
         )
         self.rewards[signal.start].append(reward)
@@ -165,12 +171,7 @@ class AgentProcess:
     def _act(self, signal: Signal, pubs: dict[str, Publishers]) -> None:
         fc = signal.forecast
         assert fc is not None
-        cleared = signal.cleared
-        last = (
-            None
-            if cleared is None
-            else ObservedClearing(cleared.dlmp_usd_per_mwh, cleared.ci_t_per_mwh, cleared.demand_mw)
-        )
+        last = None if signal.cleared is None else _observed(signal.cleared)
         inputs = public_inputs(
             fc.hour_of_day,
             fc.price_usd_per_mwh,
