@@ -19,6 +19,11 @@ Kinds (each rule: key expressions, a probability, an optional episode window):
 - ``cut``: every payload on the keys is dropped, with probability 1, for ``duration_s`` from
   the first payload of episode ``at_episode`` (hour ``at_hour``) on: one side of a partition.
 
+Rules on liveliness keys (``alive/**``) act on the liveliness changes a process watches too
+(a token appearing or going): ``drop`` loses the change, ``delay``, ``duplicate`` and ``reorder``
+act as on a payload; ``corrupt`` has no bytes to damage and a ``cut`` (one side of a loopback
+partition, where the tokens stay up) leaves them alone (``LIVELINESS_KINDS``).
+
 Every injected fault is a JSON-lines event ``fault injected`` (kind, key, episode, hour) in the
 process's log; ``episode`` and ``hour`` are those of the latest message this process decoded.
 """
@@ -42,6 +47,8 @@ REORDER_HOLD_S = 1.0
 """Longest a reordered payload is held when no other payload follows it."""
 
 MessageKind = Literal["drop", "delay", "duplicate", "reorder", "corrupt", "cut"]
+LIVELINESS_KINDS: tuple[MessageKind, ...] = ("drop", "delay", "duplicate", "reorder")
+"""The kinds that act on a liveliness change as well as on a payload."""
 
 
 class MessageRule(BaseModel):
@@ -79,8 +86,8 @@ class MessageFaults(BaseModel):
     rules: list[MessageRule] = Field(default_factory=list)
 
 
-Item = tuple[str, str, bytes]
-"""(kind, key, payload) as an inbox queues it; kind is always "msg" here."""
+Item = tuple[str, str, bytes | bool]
+"""(kind, key, body) as an inbox queues it: ("msg", key, payload) or ("live", key, alive)."""
 
 
 class Hold:
@@ -122,12 +129,13 @@ class Hold:
 
 
 class Injector:
-    """Applies one process's rules to the payloads its inboxes receive (main thread only).
+    """Applies one process's rules to what its inboxes receive (main thread only).
 
-    ``admit`` takes a payload as it leaves an inbox's subscriber queue and returns what is
-    delivered now (nothing, it, or it twice, possibly damaged); held payloads (delayed,
-    reordered) go to that inbox's :class:`Hold`. ``observe`` tells it the episode and hour
-    of each decoded message, which place the episode windows and the evidence.
+    ``admit`` takes a payload or liveliness change as it leaves an inbox's subscriber queue
+    and returns what is delivered now (nothing, it, or it twice, a payload possibly damaged);
+    held items (delayed, reordered) go to that inbox's :class:`Hold`. ``observe`` tells it
+    the episode and hour of each decoded message, which place the episode windows and the
+    evidence.
     """
 
     def __init__(self, faults: MessageFaults, logger: logging.Logger) -> None:
@@ -178,14 +186,17 @@ class Injector:
         )
 
     def admit(self, item: Item, hold: Hold) -> list[Item]:
-        """What is delivered now of a payload just received (and any reordered before it)."""
+        """What is delivered now of a payload or liveliness change just received (and any
+        reordered before it)."""
         now = time.monotonic()
-        key = item[1]
+        kind, key, _ = item
         out = [item]
         for i in self._rules_for(key):
+            rule = self.rules[i]
+            if kind == "live" and rule.kind not in LIVELINESS_KINDS:
+                continue
             if not self._active(i, now):
                 continue
-            rule = self.rules[i]
             self._event("fault injected", kind=rule.kind, key=key)
             if rule.kind in ("drop", "cut"):
                 out = []
@@ -193,7 +204,7 @@ class Injector:
             if rule.kind == "duplicate":
                 out = [item, item]
             elif rule.kind == "corrupt":
-                out = [(kind, key, self._corrupt(body)) for kind, _, body in out]
+                out = [(k, key, self._corrupt(body)) for k, _, body in out]
             elif rule.kind == "delay":
                 jitter = rule.jitter_ms * (2.0 * self.rng.random() - 1.0)
                 hold.put(now + max(0.0, rule.delay_ms + jitter) / 1000.0, item)
@@ -208,7 +219,8 @@ class Injector:
             out.extend(hold.overtaken())  # held back: arrives after the one that overtook it
         return out
 
-    def _corrupt(self, payload: bytes) -> bytes:
+    def _corrupt(self, payload: bytes | bool) -> bytes:
+        assert isinstance(payload, bytes)  # LIVELINESS_KINDS: never a liveliness change
         if payload and self.rng.random() < 0.5:
             return payload[: int(self.rng.integers(0, len(payload)))]
         return payload + self.rng.bytes(int(self.rng.integers(1, 9)))

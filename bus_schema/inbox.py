@@ -2,8 +2,9 @@
 
 Decoding happens in one place (``bus_schema.decode``); anything that fails is counted, logged
 and dropped, never fatal. Liveliness changes arrive in the same queue, in order. With a fault
-plan, every payload passes through the process's ``bus_schema.faults.Injector`` between the
-queue and the decoder; without one, nothing extra runs.
+plan, every payload and liveliness change passes through the process's
+``bus_schema.faults.Injector`` between the queue and the decoder; without one, nothing extra
+runs.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 import zenoh
 
 from bus_schema.codec import SchemaError, decode
-from bus_schema.faults import Hold, Injector
+from bus_schema.faults import Hold, Injector, Item
 from bus_schema.jsonlog import log_event
 from bus_schema.messages import Message
 
@@ -56,8 +57,8 @@ class Inbox:
         self.groups = groups
         self.faults = faults
         self.rejected: Counter[str] = Counter()
-        self._queue: queue.Queue[tuple[str, str, bytes | bool]] = queue.Queue()
-        self._delivered: deque[tuple[str, str, bytes]] = deque()  # faults: admitted, not read
+        self._queue: queue.Queue[Item] = queue.Queue()
+        self._delivered: deque[Item] = deque()  # faults: admitted, not read
         self._hold = Hold()  # faults: what they hold back in this inbox
         self._handles: list[zenoh.Subscriber] = []
 
@@ -105,7 +106,7 @@ class Inbox:
             return Received(key, msg)
         return None
 
-    def _get(self, until: float) -> tuple[str, str, bytes | bool] | None:
+    def _get(self, until: float) -> Item | None:
         remaining = until - time.monotonic()
         try:
             if remaining > 0:
@@ -114,9 +115,9 @@ class Inbox:
         except queue.Empty:
             return None
 
-    def _take(self, deadline: float) -> tuple[str, str, bytes | bool] | None:
-        """The next raw item by ``deadline``; with faults, payloads pass the injector first
-        and a held one is delivered when due."""
+    def _take(self, deadline: float) -> Item | None:
+        """The next raw item by ``deadline``; with faults, every item passes the injector
+        first and a held one is delivered when due."""
         if self.faults is None:
             return self._get(deadline)
         while True:
@@ -129,10 +130,7 @@ class Inbox:
                     self._delivered.extend(self._hold.release())
                     return self._delivered.popleft() if self._delivered else None
                 continue
-            if item[0] != "msg":
-                return item
-            assert isinstance(item[2], bytes)
-            self._delivered.extend(self.faults.admit((item[0], item[1], item[2]), self._hold))
+            self._delivered.extend(self.faults.admit(item, self._hold))
 
     def close(self) -> None:
         for handle in self._handles:

@@ -24,14 +24,10 @@ def _run_dir(args: argparse.Namespace) -> Path:
 
 def _checked_plan(path: Path, scenario: str, algo: str) -> FaultPlan:
     """The fault plan at ``path`` checked against the deployment; ValueError naming the field."""
-    from deploy.acl import speakers
-    from deploy.faults.plan import check_plan, load_plan
-    from deploy.scenario import load_scenario
+    from deploy.faults.plan import check_for, load_plan
 
-    scn = load_scenario(scenario)
     plan = load_plan(path)
-    processes = ["dso", *speakers(scn.agent_ids, algo)]
-    check_plan(plan, processes, scn.agent_ids, scn.horizon, str(path))
+    check_for(plan, scenario, algo, str(path))
     return plan
 
 

@@ -32,7 +32,9 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from bus_schema import keys
-from bus_schema.faults import MessageFaults, MessageRule
+from bus_schema.faults import LIVELINESS_KINDS, MessageFaults, MessageRule
+from deploy.acl import speakers
+from deploy.scenario import load_scenario
 
 ROUTER = "router"
 PROCESS_KINDS = ("kill", "stop", "restart-router", "partition")
@@ -174,6 +176,11 @@ def contract_keys(agent_ids: Sequence[str]) -> list[str]:
     return ["dso/episode", "dso/signal", *per_agent]
 
 
+def liveliness_keys(agent_ids: Sequence[str]) -> list[str]:
+    """Every liveliness token key of one deployment, relative to lcdm/<run>/."""
+    return ["alive/dso", *(f"alive/agent/{a}" for a in agent_ids)]
+
+
 def check_plan(
     plan: FaultPlan,
     processes: Sequence[str],
@@ -182,9 +189,15 @@ def check_plan(
     source: str = "plan",
 ) -> None:
     """That every target is a process of this deployment, every hour inside the horizon and
-    every key matches some message key; ValueError naming the entry and field otherwise."""
+    every key matches some message or liveliness key (and none a liveliness key for a kind
+    that does not act on liveliness, ``corrupt``); ValueError naming the entry and field
+    otherwise."""
     known = [*processes, ROUTER]
-    contract = [zenoh.KeyExpr(f"{keys.PREFIX}/run/{k}") for k in contract_keys(agent_ids)]
+
+    def exprs(relative: list[str]) -> list[zenoh.KeyExpr]:
+        return [zenoh.KeyExpr(f"{keys.PREFIX}/run/{k}") for k in relative]
+
+    messages, alive = exprs(contract_keys(agent_ids)), exprs(liveliness_keys(agent_ids))
     for i, f in enumerate(plan.fault):
         where = f"{source}: fault[{i}] ({f.kind})"
         for t in f.targets:
@@ -200,8 +213,25 @@ def check_plan(
         if isinstance(f, MessageFault):
             for k in f.keys:
                 expr = zenoh.KeyExpr(f"{keys.PREFIX}/run/{k}")
-                if not any(expr.intersects(c) for c in contract):
-                    raise ValueError(f"{where} keys: {k!r} matches no message key of the contract")
+                live = any(expr.intersects(c) for c in alive)
+                if live and f.kind not in LIVELINESS_KINDS:
+                    raise ValueError(
+                        f"{where} keys: {k!r} matches liveliness keys (alive/...): {f.kind} "
+                        "does not apply to a liveliness change (only "
+                        f"{', '.join(LIVELINESS_KINDS)} do)"
+                    )
+                if not live and not any(expr.intersects(c) for c in messages):
+                    raise ValueError(
+                        f"{where} keys: {k!r} matches no message key of the contract "
+                        "and no liveliness key"
+                    )
+
+
+def check_for(plan: FaultPlan, scenario: str, algo: str, source: str = "plan") -> None:
+    """:func:`check_plan` against the deployment of ``scenario`` trained with ``algo``."""
+    scn = load_scenario(scenario)
+    processes = ["dso", *speakers(scn.agent_ids, algo)]
+    check_plan(plan, processes, scn.agent_ids, scn.horizon, source)
 
 
 def process_seed(plan_seed: int, run_seed: int, process: str) -> int:
