@@ -3,9 +3,9 @@
 Every experiment (algorithm x seed) is one ``lcdm up`` in its own run directory
 ``OUT/<algo>-s<seed>`` (a child process running the same code path: router, DSO and agent
 processes on the bus, training, then the deterministic evaluation on every held-out day), up to
-``--jobs`` of them at once. A run
-directory with an ``eval.json`` is finished and kept; any other is resumed by ``lcdm up`` from
-its checkpoints. Then ``OUT/oracle.json`` holds the in-process Case I and perfect-foresight
+``--jobs`` of them at once (``deploy.batch``). A run directory with an ``eval.json`` is
+finished and kept; any other is resumed by ``lcdm up`` from its checkpoints. Then
+``OUT/oracle.json`` holds the in-process Case I and perfect-foresight
 references (deploy.oracle) on the same test days, and ``OUT/tables.md`` / ``OUT/tables.csv`` and
 ``OUT/figures/`` are written from what the runs left on disk.
 """
@@ -15,19 +15,16 @@ from __future__ import annotations
 import csv
 import io
 import json
-import re
 import signal
-import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
 
 from bus_schema.files import atomic_write_text
+from deploy.batch import Batch, fmt_s
 
 TABLES: dict[str, dict[str, list[str]]] = {
     "ieee33": {
@@ -59,8 +56,6 @@ PAPER: dict[str, dict[str, tuple[float, float, float]]] = {
 }
 """The paper's (reward $, violation rate %, emission t) per table and method."""
 
-PROGRESS = re.compile(r"episode (\d+)/(\d+)")
-
 
 def methods(scenario: str) -> list[str]:
     """Every method the scenario's tables need, each once, in table order."""
@@ -74,11 +69,6 @@ def methods(scenario: str) -> list[str]:
 
 def run_dir_of(out: Path, algo: str, seed: int) -> Path:
     return out / f"{algo}-s{seed}"
-
-
-def _fmt_s(seconds: float) -> str:
-    seconds = int(seconds)
-    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m{seconds % 60:02d}s"
 
 
 def run_experiments(
@@ -102,61 +92,22 @@ def run_experiments(
             log(f"[{k}/{len(plan)} {algo} seed {seed}] finished earlier, kept")
         else:
             todo.append((k, algo, seed))
-    total = sum(work[(a, s)] + 1 for _, a, s in todo)  # an evaluation counts as one episode
-    progress: dict[tuple[str, int], int] = {}  # episodes done per experiment (+1 when finished)
-    lock, tic = threading.Lock(), time.monotonic()
-
-    def report(head: str, line: str, key: tuple[str, int], episode: int) -> None:
-        with lock:
-            progress[key] = episode
-            elapsed, done = time.monotonic() - tic, sum(progress.values())
-            left = elapsed / max(done, 1) * (total - done)
-            log(f"{head} {line} | elapsed {_fmt_s(elapsed)} | estimate left {_fmt_s(left)}")
+    # an evaluation counts as one episode
+    batch = Batch(jobs, sum(work[(a, s)] + 1 for _, a, s in todo), log)
 
     def run_one(k: int, algo: str, seed: int) -> None:
-        run_dir, head = run_dir_of(out, algo, seed), f"[{k}/{len(plan)} {algo} seed {seed}]"
-        run_dir.mkdir(parents=True, exist_ok=True)
-        argv = [
-            sys.executable, "-m", "deploy.cli", "up", "--scenario", scenario, "--algo", algo,
-            "--episodes", str(work[(algo, seed)]), "--envs", str(n_envs), "--seed", str(seed),
-            "--run-dir", str(run_dir), "--eval-envs", str(eval_n_envs),
+        head = f"[{k}/{len(plan)} {algo} seed {seed}]"
+        args = [
+            "--scenario", scenario, "--algo", algo, "--episodes", str(work[(algo, seed)]),
+            "--envs", str(n_envs), "--seed", str(seed), "--eval-envs", str(eval_n_envs),
         ]  # fmt: skip
-        start, started_at = time.monotonic(), time.time()
-        with (run_dir / "up.log").open("a", encoding="utf-8") as up_log:
-            proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=up_log, text=True)
-            running.append(proc)
-            assert proc.stderr is not None
-            try:
-                for line in proc.stderr:
-                    up_log.write(line)
-                    up_log.flush()
-                    if m := PROGRESS.search(line):
-                        report(head, line.strip(), (algo, seed), int(m.group(1)))
-            finally:  # interrupted: stop the deployment too (it checkpoints; a rerun resumes)
-                if proc.poll() is None:
-                    proc.terminate()
-                    for line in proc.stderr:
-                        up_log.write(line)
-                code = proc.wait()
-        wall = {"wall_s": time.monotonic() - start, "rc": code, "started_at": started_at}
-        atomic_write_text(run_dir / "wall.json", json.dumps(wall | {"ended_at": time.time()}))
-        if code != 0:
-            raise RuntimeError(f"{head} lcdm up exited {code}; see {run_dir / 'up.log'}")
-        report(head, f"done in {_fmt_s(wall['wall_s'])}", (algo, seed), work[(algo, seed)] + 1)
+        run_dir = run_dir_of(out, algo, seed)
+        wall = batch.up(args, run_dir, head, (algo, seed))
+        if wall.rc != 0:
+            raise RuntimeError(f"{head} lcdm up exited {wall.rc}; see {run_dir / 'up.log'}")
+        batch.report(head, f"done in {fmt_s(wall.wall_s)}", (algo, seed), work[(algo, seed)] + 1)
 
-    running: list[subprocess.Popen[str]] = []
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(run_one, *item) for item in todo]
-        try:
-            for future in as_completed(futures):
-                future.result()  # the first failure stops the rest
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            for proc in running:
-                if proc.poll() is None:
-                    proc.terminate()
-            raise
+    batch.run(todo, run_one)
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -305,7 +256,7 @@ def _row(table: str, name: str, rs: list[dict], base: float, best: float) -> tup
         f"| {name} | {len(rs)} | {cell('profit_usd_per_day')} | "
         f"{cell('violation_rate', 100)}% | {cell('agent_days_over', 100)}% | "
         f"{cell('mean_excess', 100)}% | {cell('emission_t_per_day', digits=3)} | "
-        f"{100 * share:.0f}% | {_fmt_s(np.mean(wall)) if wall else '-'} | "
+        f"{100 * share:.0f}% | {fmt_s(np.mean(wall)) if wall else '-'} | "
         f"{'-' if exp is None else exp} ({int(np.mean(t95)) if t95 else '-'}) | "
         + (f"${paper[0]:.1f}, {paper[1]:.2f}%, {paper[2]:.3f} t |" if paper else "- |")
     )
