@@ -10,6 +10,7 @@ launcher then stops its deployment). Interrupting the batch stops every running 
 from __future__ import annotations
 
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -124,17 +125,25 @@ class Batch:
         return wall
 
     def run(self, todo: Sequence[tuple], run_one: Callable[..., None]) -> None:
-        """``run_one(*item)`` for every item, ``jobs`` at a time; the first exception stops
-        the rest (and every running child) and is raised."""
-        with ThreadPoolExecutor(max_workers=self.jobs) as pool:
-            futures = [pool.submit(run_one, *item) for item in todo]
-            try:
-                for future in as_completed(futures):
-                    future.result()
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                for proc in self._running:
-                    if proc.poll() is None:
-                        proc.terminate()
-                raise
+        """``run_one(*item)`` for every item, ``jobs`` at a time; the first exception (or
+        SIGINT, SIGTERM) stops the rest and every running child, and is raised."""
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+        try:
+            with ThreadPoolExecutor(max_workers=self.jobs) as pool:
+                futures = [pool.submit(run_one, *item) for item in todo]
+                try:
+                    for future in as_completed(futures):
+                        future.result()
+                except BaseException:
+                    for f in futures:
+                        f.cancel()
+                    for proc in self._running:
+                        if proc.poll() is None:
+                            proc.terminate()
+                    raise
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _raise_interrupt(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")

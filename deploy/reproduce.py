@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -317,10 +316,6 @@ def tables(scenario: str, seeds: int, out: Path) -> tuple[str, str]:
     return "\n".join(md) + "\n", buf.getvalue()
 
 
-def _raise_interrupt(signum: int, _frame: object) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 def reproduce(
     scenario: str,
     seeds: int,
@@ -334,11 +329,7 @@ def reproduce(
     from deploy.figures import reproduction_figures
 
     out.mkdir(parents=True, exist_ok=True)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
-    try:
-        run_experiments(scenario, seeds, episodes, n_envs, out, eval_n_envs=eval_n_envs, jobs=jobs)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    run_experiments(scenario, seeds, episodes, n_envs, out, eval_n_envs=eval_n_envs, jobs=jobs)
     md, table_csv = tables(scenario, seeds, out)
     atomic_write_text(out / "tables.md", md)
     atomic_write_text(out / "tables.csv", table_csv)
