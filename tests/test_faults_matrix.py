@@ -1,15 +1,23 @@
-"""Message faults on liveliness (issue 16).
+"""Message faults on liveliness and ``lcdm faults matrix`` (issue 16).
 
 The injector is checked on liveliness changes on its own and inside an Inbox over a real
-router (real tokens); the plan check on alive keys.
+router (real tokens); the plan check on alive keys; the matrix's grid (which cells its plan
+check skips); and ``lcdm faults matrix`` itself on one cell and the clean run, its table
+against the runs' own logs and metrics.
 """
 
 from __future__ import annotations
 
+import csv
+import json
 import logging
 import re
+import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
+from importlib import resources
 from pathlib import Path
 
 import pytest
@@ -20,7 +28,8 @@ from bus_schema.inbox import Inbox, Liveliness
 from bus_schema.jsonlog import read_log, setup_logging
 from bus_schema.session import Bus
 from deploy.acl import speakers
-from deploy.faults.plan import check_plan, parse_plan
+from deploy.faults.matrix import FAMILIES, Cell, Options, skip_reason, spot
+from deploy.faults.plan import MESSAGE_KINDS, check_plan, parse_plan
 from deploy.router import start_router_process
 from deploy.scenario import load_scenario
 from tests.bus_procs import Client
@@ -109,6 +118,18 @@ def test_the_plan_check_refuses_corrupt_liveliness(key: str, expected: str) -> N
         _check(f'[[fault]]\nkind = "corrupt"\nkeys = ["{key}"]\nprobability = 0.3')
 
 
+def test_the_matrix_skips_only_corrupt_liveliness() -> None:
+    opts = Options(scenario="ieee33", episodes=5, envs=2, seed=0, delay_ms=500, timeout_s=300)
+    skipped = {
+        (kind, family): skip_reason(spot(kind, family, 0.3, opts), opts)
+        for kind in MESSAGE_KINDS
+        for family in FAMILIES
+    }
+    refused = {cell: why for cell, why in skipped.items() if why is not None}
+    assert list(refused) == [("corrupt", "liveliness")]
+    assert "corrupt does not apply to a liveliness change" in refused[("corrupt", "liveliness")]
+
+
 @pytest.fixture
 def router(tmp_path: Path) -> Iterator[Path]:
     proc, _ = start_router_process(
@@ -157,3 +178,107 @@ def test_inbox_over_the_router_applies_faults_to_liveliness(router: Path) -> Non
     assert sorted(seen[3:]) == [("17", False), ("17", False), ("19", False)]
     injected = [e for e in read_log(router / "dso.jsonl") if e["event"] == "fault injected"]
     assert sorted(e["kind"] for e in injected) == ["drop", "drop", "duplicate", "duplicate"]
+
+
+def _fast_scenario(tmp: Path) -> Path:
+    """ieee33 with short deadlines: a dropped bid costs 1 s, not 10."""
+    timing = {
+        "start_deadline_s": 60.0,
+        "rejoin_deadline_s": 8.0,
+        "bid_deadline_s": 1.0,
+        "ready_deadline_s": 60.0,
+        "consensus_deadline_s": 5.0,
+    }
+    text = resources.files("deploy.scenarios").joinpath("ieee33.toml").read_text()
+    table = "[timing]\n" + "".join(f"{k} = {v}\n" for k, v in timing.items())
+    text, n = re.subn(r"\[timing\]\n(?:[a-z_]+ = [^\n]+\n)+", table, text)
+    assert n == 1
+    path = tmp / "ieee33-fast.toml"
+    path.write_text(text)
+    return path
+
+
+def _matrix(out: Path, scenario: Path, *extra: str) -> list[str]:
+    """``lcdm faults matrix`` on duplicated bids at 30% (and the clean run), 2 episodes of 1
+    day, seed 3."""
+    return [
+        sys.executable, "-m", "deploy.cli", "faults", "matrix", "--kinds", "duplicate",
+        "--families", "bids", "--rates", "0.3", "--episodes", "2", "--envs", "1",
+        "--seed", "3", "--scenario", str(scenario), "--out", str(out), *extra,
+    ]  # fmt: skip
+
+
+def _metrics(run_dir: Path) -> dict[str, list[dict[str, str]]]:
+    rows: dict[str, list[dict[str, str]]] = {}
+    for path in sorted((run_dir / "metrics").glob("*.csv")):
+        with path.open() as f:
+            for row in csv.DictReader(f):
+                rows.setdefault(row["agent"], []).append(row)
+    return rows
+
+
+@pytest.mark.integration  # two short trainings (router, DSO, five agents each)
+@pytest.mark.timeout(400)
+def test_faults_matrix_table_agrees_with_the_runs_logs(tmp_path: Path) -> None:
+    out = tmp_path / "matrix"
+    argv = _matrix(out, _fast_scenario(tmp_path))
+    first = subprocess.run(argv, capture_output=True, text=True, timeout=360)
+    assert first.returncode == 0, first.stderr[-4000:]
+    assert "[2/2 duplicate-bids-30] exit 0 in" in first.stderr
+    assert "estimate left" in first.stderr
+    with (out / "matrix.csv").open() as f:
+        table = list(csv.DictReader(f))
+    assert list(table[0]) == list(Cell.model_fields)
+    assert [r["cell"] for r in table] == ["clean", "duplicate-bids-30"]
+    cells = {c["cell"]: c for c in json.loads((out / "matrix.json").read_text())["cells"]}
+    medians = {}
+    for name, cell in cells.items():
+        run_dir = out / name
+        wall = json.loads((run_dir / "wall.json").read_text())
+        assert cell["exit_code"] == wall["rc"]
+        assert cell["status"] == ("ok" if wall["rc"] == 0 else "failed")
+        dso = read_log(run_dir / "logs" / "dso.jsonl")
+        done = [e for e in dso if e["event"] == "episode done"]
+        void = [e for e in dso if e["event"].startswith("episode void")]
+        medians[name] = statistics.median(e["wall_s"] for e in done) if done else None
+        assert cell["episodes_counted"] == len(done)
+        assert cell["median_episode_s"] == medians[name]
+        assert cell["imputed_hours"] == sum(e["imputed_hours"] for e in done)
+        assert cell["void"] == len(void)
+        assert cell["imputed_hours_void"] == sum(e["imputed_hours"] for e in void)
+        metrics = _metrics(run_dir)
+        assert cell["rows"] == {a: len(metrics.get(a, [])) for a in SCN.agent_ids}
+        counted = {e["episode"] for e in done}
+        assert cell["trained_through"] == (
+            all(counted <= {int(r["episode"]) for r in metrics.get(a, [])} for a in SCN.agent_ids)
+            if counted
+            else None
+        )
+    dup = cells["duplicate-bids-30"]
+    injected = json.loads((out / "duplicate-bids-30" / "faults.json").read_text())
+    assert dup["injected"] == injected["by_kind"]["duplicate"] == injected["total"] > 0
+    assert cells["clean"]["injected"] == 0 and cells["clean"]["metrics_equal"] is None
+    if medians["clean"] and medians["duplicate-bids-30"]:
+        assert dup["ratio"] == round(medians["duplicate-bids-30"] / medians["clean"], 3)
+    assert dup["metrics_equal"] == (_metrics(out / "clean") == _metrics(out / "duplicate-bids-30"))
+    md = (out / "matrix.md").read_text()
+    assert "| clean |" in md and "| duplicate bids 30% |" in md and first.stdout == md
+    # a re-run keeps both cells and writes the same table
+    again = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr[-4000:]
+    assert again.stderr.count("finished earlier, kept") == 2
+    assert (out / "matrix.md").read_text() == md
+
+
+@pytest.mark.integration  # two deployments started and stopped
+@pytest.mark.timeout(300)
+def test_a_cell_past_its_timeout_is_stopped_and_recorded(tmp_path: Path) -> None:
+    """A 3-s timeout stops both trainings during start-up; the matrix goes on and says so."""
+    out = tmp_path / "matrix"
+    argv = _matrix(out, _fast_scenario(tmp_path), "--timeout", "3")
+    run = subprocess.run(argv, capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stderr[-4000:]
+    assert run.stderr.count("timed out in") == 2
+    cells = json.loads((out / "matrix.json").read_text())["cells"]
+    assert [(c["status"], c["episodes_counted"]) for c in cells] == [("timeout", 0)] * 2
+    assert run.stdout.count("| timeout (3 s) |") == 2
