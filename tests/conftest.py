@@ -8,8 +8,12 @@ Zenoh router or a long training run, and the heavy ieee123 OPF validations;
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
+
+from bus_schema import ANY_RUN
+from tests.runs import REPLAY_RUN, SharedRouter
 
 
 @pytest.fixture
@@ -23,3 +27,40 @@ def one_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def bus_router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SharedRouter]:
+    """One router for the bus tests that only need one (not those about the router or its
+    ACL): the ieee33 roles (DSO, agents 12 17 19 22 25, recorder, and a replay role for
+    ``REPLAY_RUN``) under every run. Each test uses a run name of its own, so no message of
+    one test reaches another's subscribers."""
+    from deploy.acl import speakers
+    from deploy.router import start_router_process
+    from deploy.scenario import load_scenario
+
+    scn = load_scenario("ieee33")
+    run_dir = tmp_path_factory.mktemp("router")
+    proc, endpoint = start_router_process(
+        scn.agent_ids,
+        scn.edges,
+        run_dir,
+        speakers=speakers(scn.agent_ids),
+        run=ANY_RUN,
+        replay_run=REPLAY_RUN,
+    )
+    try:
+        yield SharedRouter(run_dir, endpoint)
+    finally:
+        proc.terminate()
+        assert proc.wait(15) == 0, "the shared router did not exit cleanly on SIGTERM"
+
+
+@pytest.fixture(scope="session")
+def baseline_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A fault-free ieee33 cmacpo run (FAST deadlines, E = 1, 3 episodes, seed 5, no eval):
+    what the faulty runs of test_fault_behaviours are compared with, and the first of the two
+    runs test_deployment's reproducibility test compares."""
+    from tests.runs import up
+
+    return up(tmp_path_factory.mktemp("baseline"), "run", 3, None)

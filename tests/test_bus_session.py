@@ -10,31 +10,23 @@ import subprocess
 import sys
 import textwrap
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from bus_schema import keys
-from deploy import router
 from tests.bus_procs import Client, digest
+from tests.runs import SharedRouter
 
 pytestmark = pytest.mark.integration  # OS processes over a real router
 
 RUN = "s1"
-AGENTS = ["12", "17", "19", "22", "25"]
-EDGES = [("12", "17"), ("17", "19"), ("19", "22"), ("22", "25"), ("25", "12")]
 
 
 @pytest.fixture(scope="module")
-def zdir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    run_dir = tmp_path_factory.mktemp("run")
-    proc, _ = router.start_router_process(AGENTS, EDGES, run_dir, run=RUN)
-    try:
-        yield run_dir / "zenoh"
-    finally:
-        proc.terminate()
-        assert proc.wait(10) == 0
+def zdir(bus_router: SharedRouter) -> Path:
+    """The clients' configs of the session's router (conftest.py)."""
+    return bus_router.zenoh
 
 
 def test_large_critic_and_a_burst_of_large_bids_arrive_complete_and_in_order(zdir: Path) -> None:

@@ -12,7 +12,6 @@ import json
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -21,11 +20,10 @@ import pytest
 from bus_schema import Bid, Ready, Signal, decode, encode, keys
 from bus_schema.jsonlog import read_log
 from bus_schema.timing import Timing
-from deploy.acl import speakers
-from deploy.router import start_router_process
 from deploy.scenario import load_scenario
 from dso_service.config import DSOConfig
 from tests.bus_procs import Client
+from tests.runs import SharedRouter
 
 pytestmark = pytest.mark.integration  # OS processes over a real router
 
@@ -48,18 +46,10 @@ def _signal(client: Client, t: int, timeout_s: float = 60.0) -> tuple[Signal, fl
     raise TimeoutError(f"no Signal({t})")
 
 
-@pytest.fixture
-def router(tmp_path: Path) -> Iterator[Path]:
-    proc, _ = start_router_process(
-        SCN.agent_ids, SCN.edges, tmp_path, speakers=speakers(SCN.agent_ids), run=RUN
-    )
-    yield tmp_path
-    proc.terminate()
-    proc.wait(10)
-
-
-def test_dso_rejects_imputes_and_stops_waiting_for_the_departed(router: Path) -> None:
-    zdir = router / "zenoh"
+def test_dso_rejects_imputes_and_stops_waiting_for_the_departed(
+    tmp_path: Path, bus_router: SharedRouter
+) -> None:
+    zdir = bus_router.zenoh
     agents = {a: Client(zdir / f"agent-{a}.json5") for a in ("12", "17", "19")}
     for a, c in agents.items():
         assert c.opened()
@@ -74,13 +64,13 @@ def test_dso_rejects_imputes_and_stops_waiting_for_the_departed(router: Path) ->
         n_envs=2,
         horizon=2,
         timing=Timing(start_deadline_s=5.0, bid_deadline_s=BID_DEADLINE_S, ready_deadline_s=30.0),
-        state_dir=router / "dso_state",
-        results_file=router / "results.jsonl",
-        log_file=router / "dso.jsonl",
+        state_dir=tmp_path / "dso_state",
+        results_file=tmp_path / "results.jsonl",
+        log_file=tmp_path / "dso.jsonl",
     )
-    (router / "dso.json").write_text(cfg.model_dump_json())
+    (tmp_path / "dso.json").write_text(cfg.model_dump_json())
     dso = subprocess.Popen(
-        [sys.executable, "-m", "dso_service", "--config", str(router / "dso.json")],
+        [sys.executable, "-m", "dso_service", "--config", str(tmp_path / "dso.json")],
         stderr=subprocess.PIPE,
         text=True,
     )
@@ -123,13 +113,13 @@ def test_dso_rejects_imputes_and_stops_waiting_for_the_departed(router: Path) ->
         for c in agents.values():
             c.close()
 
-    log = read_log(router / "dso.jsonl")
+    log = read_log(tmp_path / "dso.jsonl")
     rejected = [e for e in log if e["event"] == "rejected message"]
     assert rejected and rejected[0]["key"] == keys.bid_key(RUN, "17")
     assert rejected[0]["field"] == "payload"
-    state = json.loads((router / "dso_state" / "dso_state.json").read_text())
+    state = json.loads((tmp_path / "dso_state" / "dso_state.json").read_text())
     assert state["episode"] == 1
-    hours = [json.loads(line) for line in (router / "results.jsonl").read_text().splitlines()]
+    hours = [json.loads(line) for line in (tmp_path / "results.jsonl").read_text().splitlines()]
     assert [h["t"] for h in hours] == [0, 1]
     assert all(h["status"] == ["optimal"] for h in hours)
     assert max(h["gap"] for h in hours) < 1e-5

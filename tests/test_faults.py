@@ -12,7 +12,6 @@ import logging
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +25,9 @@ from bus_schema.session import Bus
 from deploy.acl import speakers
 from deploy.faults.evidence import fault_counts
 from deploy.faults.plan import check_plan, load_plan, message_faults, parse_plan
-from deploy.router import start_router_process
 from deploy.scenario import load_scenario
 from tests.bus_procs import Client
+from tests.runs import SharedRouter
 
 SCN = load_scenario("ieee33")
 PROCESSES = ["dso", *(f"agent-{a}" for a in SCN.agent_ids)]
@@ -188,16 +187,10 @@ def test_episode_window_and_cut(tmp_path: Path) -> None:
     assert delivered == [True, True, False, False, True, False, True]
 
 
-@pytest.fixture
-def router(tmp_path: Path) -> Iterator[Path]:
-    proc, _ = start_router_process(SCN.agent_ids, SCN.edges, tmp_path, speakers=SPEAKERS, run=RUN)
-    yield tmp_path / "zenoh"
-    proc.terminate()
-    proc.wait(10)
-
-
 @pytest.mark.integration
-def test_inbox_over_the_router_applies_faults_before_the_codec(router: Path) -> None:
+def test_inbox_over_the_router_applies_faults_before_the_codec(
+    tmp_path: Path, bus_router: SharedRouter
+) -> None:
     """The DSO's role receives 40 bids from each of three agents: 12's corrupted (every one
     rejected by the codec and counted), 17's duplicated, 19's half dropped."""
     n = 40
@@ -210,10 +203,10 @@ def test_inbox_over_the_router_applies_faults_before_the_codec(router: Path) -> 
             MessageRule(kind="drop", keys=[k19], probability=0.5),
         ],
     )
-    logger = setup_logging("dso", router / "dso.jsonl", logging.INFO)
-    agents = {a: Client(router / f"agent-{a}.json5") for a in ("12", "17", "19")}
+    logger = setup_logging("dso", tmp_path / "dso.jsonl", logging.INFO)
+    agents = {a: Client(bus_router.zenoh / f"agent-{a}.json5") for a in ("12", "17", "19")}
     got: dict[str, list[int]] = {a: [] for a in agents}
-    with Bus(router / "dso.json5") as bus:
+    with Bus(bus_router.zenoh / "dso.json5") as bus:
         inbox = Inbox(bus.session, logger, faults=Injector(faults, logger))
         inbox.subscribe(keys.bid_key(RUN, keys.ANY_AGENT))
         for a, c in agents.items():
@@ -234,7 +227,7 @@ def test_inbox_over_the_router_applies_faults_before_the_codec(router: Path) -> 
     assert got["12"] == [] and inbox.rejected[k12] == n
     assert got["17"] == [t % 24 for t in range(n) for _ in (0, 1)]
     assert 8 <= len(got["19"]) <= 32, len(got["19"])
-    counts = fault_counts(router)["by_target"]["dso"]
+    counts = fault_counts(tmp_path)["by_target"]["dso"]
     assert counts == {"corrupt": n, "duplicate": n, "drop": n - len(got["19"])}
-    rejected = [e for e in read_log(router / "dso.jsonl") if e["event"] == "rejected message"]
+    rejected = [e for e in read_log(tmp_path / "dso.jsonl") if e["event"] == "rejected message"]
     assert len(rejected) == n and all(e["reason"] for e in rejected)

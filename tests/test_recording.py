@@ -38,6 +38,7 @@ from deploy.recording import (
     read_recording,
     recover,
 )
+from tests.runs import SharedRouter
 
 RUN = "rec-1"
 
@@ -187,13 +188,9 @@ def _logged(log: Path, event: str) -> bool:
 
 
 @pytest.fixture
-def router(tmp_path: Path):  # noqa: ANN201
-    from deploy.router import start_router_process
-
-    proc, _ = start_router_process(["12", "17"], [("12", "17")], tmp_path, run=RUN)
-    yield tmp_path / "zenoh"
-    proc.terminate()
-    proc.wait(timeout=15)
+def router(bus_router: SharedRouter) -> Path:
+    """The clients' configs of the session's router (conftest.py)."""
+    return bus_router.zenoh
 
 
 @pytest.mark.integration

@@ -15,10 +15,11 @@ import pytest
 from bus_schema import ANY_RUN, Bid, bid_key, decode, encode, episode_key, everything, signal_key
 from bus_schema.session import declare_publisher, declare_subscriber, open_session
 from deploy.recording import Recorded, RecordingMeta, RecordingWriter
+from tests.runs import REPLAY_RUN, SharedRouter
 
 pytestmark = pytest.mark.integration
 
-RUN = "rp-1"
+RUN = REPLAY_RUN  # "rp-1": the shared router's replay role may publish under it only
 AGENTS = ["12", "17"]
 
 
@@ -80,26 +81,20 @@ def _replay(*args: str) -> subprocess.Popen:
 
 
 @pytest.fixture
-def router(tmp_path: Path):  # noqa: ANN201
-    """A router whose ACL has every run (``lcdm router``) and a replay role for RUN only."""
-    from deploy.router import start_router_process
-
-    proc, endpoint = start_router_process(
-        AGENTS, [("12", "17")], tmp_path, run=ANY_RUN, replay_run=RUN
-    )
-    yield endpoint
-    proc.terminate()
-    proc.wait(timeout=15)
+def router(bus_router: SharedRouter) -> SharedRouter:
+    """The session's router (conftest.py): its ACL has every run and a replay role for RUN
+    only."""
+    return bus_router
 
 
 def test_replay_keeps_order_bytes_and_timing_and_max_keeps_order(
-    tmp_path: Path, router: str
+    tmp_path: Path, router: SharedRouter
 ) -> None:
     rec = tmp_path / "a.mcap"
     messages = _recording(rec)
-    listener = _Listener(tmp_path / "zenoh" / "recorder.json5", everything(ANY_RUN))
+    listener = _Listener(router.zenoh / "recorder.json5", everything(ANY_RUN))
     try:
-        p = _replay(str(rec), "--connect", router, "--run-dir", str(tmp_path))
+        p = _replay(str(rec), "--connect", router.endpoint, "--run-dir", str(router.run_dir))
         got = listener.wait(len(messages), 30)
         assert p.wait(timeout=30) == 0, p.stderr.read()
         assert [(k, b) for k, b, _ in got] == [(m.key, m.payload) for m in messages]
@@ -111,7 +106,9 @@ def test_replay_keeps_order_bytes_and_timing_and_max_keeps_order(
 
         listener.got.clear()
         started = time.monotonic()
-        p = _replay(str(rec), "--connect", router, "--run-dir", str(tmp_path), "--max")
+        p = _replay(
+            str(rec), "--connect", router.endpoint, "--run-dir", str(router.run_dir), "--max"
+        )
         got = listener.wait(len(messages), 30)
         assert p.wait(timeout=30) == 0, p.stderr.read()
         assert [(k, b) for k, b, _ in got] == [(m.key, m.payload) for m in messages]
@@ -122,10 +119,10 @@ def test_replay_keeps_order_bytes_and_timing_and_max_keeps_order(
         listener.close()
 
 
-def test_the_replay_role_may_publish_only_under_its_run(tmp_path: Path, router: str) -> None:
-    listener = _Listener(tmp_path / "zenoh" / "recorder.json5", everything(ANY_RUN))
+def test_the_replay_role_may_publish_only_under_its_run(router: SharedRouter) -> None:
+    listener = _Listener(router.zenoh / "recorder.json5", everything(ANY_RUN))
     try:
-        with open_session(tmp_path / "zenoh" / "replay.json5") as s:
+        with open_session(router.zenoh / "replay.json5") as s:
             mine, other = (
                 declare_publisher(s, signal_key(RUN)),
                 declare_publisher(s, signal_key("x")),
