@@ -137,14 +137,17 @@ def metrics(run_dir: Path, process: str) -> list[dict[str, str]]:
 
 def trained_after(process: str, episode: int, n: int) -> Callable[[Path], bool]:
     """A condition for ``up_until``: ``process`` has trained ``n`` episodes after ``episode``
-    (its metrics are written before it logs an episode done)."""
+    and is in step with the DSO (its last one is at least the last the DSO has done: not an
+    agent still working through episodes the DSO ran without it). Its metrics are written
+    before it logs an episode done."""
 
     def met(run_dir: Path) -> bool:
         done = [
-            e
+            e["episode"]
             for e in events(run_dir, process, "episode done")
             if e["split"] == "train" and e["episode"] > episode
         ]
-        return len(done) >= n
+        dso = [e["episode"] for e in events(run_dir, "dso", "episode done")]
+        return len(done) >= n and max(done) >= max(dso, default=0)
 
     return met

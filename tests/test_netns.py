@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import ipaddress
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import pytest
 
 from bus_schema.jsonlog import read_log
 from deploy.netns import SUBNET, leftover, unavailable
-from tests.test_fault_behaviours import _scenario
+from tests.runs import fast_scenario, trained_after, up_until
 
 pytestmark = [
     pytest.mark.integration,
@@ -27,24 +26,26 @@ pytestmark = [
 ]
 
 CUT_S = 14.0  # longer than the 10 s lease: the cut is a departure, not a delay
+CUT_EPISODE = 2
+EPISODES = 40  # at most: the run is stopped once agent-17 has trained again after the cut
 
 
 def test_a_partitioned_agent_departs_and_rejoins_across_namespaces(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     plan = tmp_path / "plan.toml"
     plan.write_text(
-        '[[fault]]\nkind = "partition"\ntarget = "agent-17"\nat_episode = 2\n'
+        f'[[fault]]\nkind = "partition"\ntarget = "agent-17"\nat_episode = {CUT_EPISODE}\n'
         f"duration_s = {CUT_S}\n"
     )
     argv = [
-        sys.executable, "-m", "deploy.cli", "up", "--scenario", str(_scenario(tmp_path)),
-        "--episodes", "40", "--envs", "1", "--run-dir", str(run_dir), "--no-eval",
+        sys.executable, "-m", "deploy.cli", "up", "--scenario", str(fast_scenario(tmp_path)),
+        "--episodes", str(EPISODES), "--envs", "1", "--run-dir", str(run_dir), "--no-eval",
         "--hosts", "netns", "--faults", str(plan),
     ]  # fmt: skip
-    up = subprocess.run(argv, capture_output=True, text=True, timeout=400)
+    # stopped (SIGTERM, every process exiting 0) once agent-17 has trained again after the cut
+    up_until(argv, run_dir, trained_after("agent-17", CUT_EPISODE, 1))
     run = json.loads((run_dir / "run.json").read_text())["run"]
     assert leftover(run) == [], "namespaces left behind"
-    assert up.returncode == 0, up.stderr[-4000:]
 
     info = json.loads((run_dir / "deployment.json").read_text())
     hosts = [info["router"], *info["processes"]]
@@ -69,9 +70,12 @@ def test_a_partitioned_agent_departs_and_rejoins_across_namespaces(tmp_path: Pat
     assert back["time"] > healed["time"]
     with (run_dir / "metrics" / "agent-17.csv").open() as f:
         episodes = [int(r["episode"]) for r in csv.DictReader(f)]
-    assert episodes[-1] == 39, episodes  # it trained again after the link came back
+    again = [e for e in episodes if e > CUT_EPISODE]
+    assert again, episodes  # it trained again after the link came back
+    with (run_dir / "metrics" / "agent-12.csv").open() as f:
+        ran = max(int(r["episode"]) for r in csv.DictReader(f)) + 1  # episodes the others ran
     print(
         f"\nnetns partition of agent-17 for {CUT_S:g} s: departed after {departed:.1f} s, "
         f"back {back['time'] - healed['time']:.1f} s after the link; missed "
-        f"{40 - len(episodes)} episodes"
+        f"{ran - len(episodes)} of {ran} episodes, trained again in episode {again[0]}"
     )
