@@ -1,15 +1,16 @@
 """The whole deployment over a real router: real OS processes, real OPF, real training.
 
 One module-scoped training run (ieee33, cmacpo, 5 agent processes, E = 2, 3 episodes, with
-the recorder) followed by an evaluation serves the end-to-end and the privacy checks; the
-resume test runs its own short deployment and kills an agent between episodes.
+the recorder) followed by an evaluation serves the end-to-end, privacy, recording, verify,
+audit, replay and simulate checks. An agent killed and resumed from its checkpoint is
+test_fault_behaviours' (a kill plan); the reproducibility test reruns the session's baseline
+run (conftest.py).
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -40,21 +41,14 @@ from deploy.simulate import simulate
 from dso_service.config import DSOConfig
 from load_agent.config import AgentConfig
 from load_agent.loads import LoadParams
+from tests.runs import lcdm as _lcdm
+from tests.runs import up
 
 pytestmark = pytest.mark.integration  # OS processes over a real router
 
 SCENARIO = load_scenario("ieee33")
 AGENTS = [f"agent-{a}" for a in SCENARIO.agent_ids]
 EPISODES, ENVS = 3, 2
-
-
-def _lcdm(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "deploy.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -447,53 +441,6 @@ def test_simulate_gives_the_bus_runs_results(trained: Path) -> None:
     assert total["emission_t_per_day"] == pytest.approx(out["result"]["eval_emission"], rel=1e-9)
 
 
-def test_agent_killed_between_episodes_resumes_from_its_checkpoint(tmp_path: Path) -> None:
-    run_dir = tmp_path / "run"
-    episodes = 4
-    up = subprocess.Popen(
-        [
-            sys.executable, "-m", "deploy.cli", "up", "--episodes", str(episodes),
-            "--envs", "1", "--run-dir", str(run_dir), "--no-eval",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )  # fmt: skip
-    victim = "agent-17"
-    log = run_dir / "logs" / f"{victim}.jsonl"
-    try:
-        deadline = time.monotonic() + 300
-        saved = []
-        while time.monotonic() < deadline:
-            if log.exists():
-                saved = [e for e in read_log(log) if e["event"] == "checkpoint saved"]
-            if saved:
-                break
-            time.sleep(0.05)
-        assert saved, "the agent never saved a checkpoint"
-        info = json.loads((run_dir / "deployment.json").read_text())
-        pid = next(p["pid"] for p in info["processes"] if p["name"] == victim)
-        os.kill(pid, signal.SIGKILL)
-        _, err = up.communicate(timeout=600)
-    finally:
-        if up.poll() is None:
-            up.kill()
-    assert up.returncode == 0, err[-4000:]
-    entries = read_log(log)
-    loaded = [e for e in entries if e["event"] == "checkpoint loaded"]
-    assert loaded, "the restarted agent did not load its checkpoint"
-    saves_before = [
-        e for e in entries if e["event"] == "checkpoint saved" and e["time"] < loaded[0]["time"]
-    ]
-    assert loaded[0]["digest"] == saves_before[-1]["digest"]
-    assert loaded[0]["episodes_done"] == saves_before[-1]["episodes_done"]
-    result = json.loads((run_dir / "train_result.json").read_text())
-    assert result["restarts"][victim] == 1
-    with (run_dir / "metrics" / f"{victim}.csv").open() as f:
-        done = sorted({int(r["episode"]) for r in csv.DictReader(f)})
-    assert done[-1] == episodes - 1  # it went on learning after the restart
-
-
 def test_sigterm_to_lcdm_up_stops_every_process_it_started(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     up = subprocess.Popen(
@@ -546,24 +493,23 @@ def test_a_centralised_learner_runs_as_one_process_holding_every_load(tmp_path: 
     assert set(summary["agents"]) == set(SCENARIO.agent_ids)
 
 
-@pytest.mark.parametrize("envs, groups", [(1, 1), (2, 2)])
-def test_a_run_is_reproducible_from_its_seed(tmp_path: Path, envs: int, groups: int) -> None:
+@pytest.mark.parametrize("groups", [1, 2])
+def test_a_run_is_reproducible_from_its_seed(
+    tmp_path: Path, groups: int, request: pytest.FixtureRequest
+) -> None:
     """Same seed, same metrics to the last bit: nothing depends on process or message timing,
-    also when the DSO clears the days in groups (overlapping the agents' bids)."""
-    tables = []
-    for i in range(2):
-        run_dir = tmp_path / f"run{i}"
-        up = _lcdm(
-            "up", "--episodes", "3", "--envs", str(envs), "--clear-groups", str(groups),
-            "--seed", "5", "--run-dir", str(run_dir), "--no-eval",
-        )  # fmt: skip
-        assert up.returncode == 0, up.stderr[-4000:]
-        tables.append(
-            {p: (run_dir / "metrics" / f"{p}.csv").read_text().splitlines() for p in AGENTS}
-        )
+    also when the DSO clears the days in groups (overlapping the agents' bids). E = groups,
+    3 episodes, seed 5; with one group the first of the two runs is the session's baseline."""
+    if groups == 1:
+        first = request.getfixturevalue("baseline_run")
+    else:
+        first = up(tmp_path, "first", 3, None, groups=groups)
+    second = up(tmp_path, "second", 3, None, groups=groups)
     for process in AGENTS:
-        first, second = tables[0][process], tables[1][process]
-        assert len(first) == 4
+        rows = [
+            (d / "metrics" / f"{process}.csv").read_text().splitlines() for d in (first, second)
+        ]
+        assert len(rows[0]) == 4
         # episode .. loss_c: the learning itself; the consensus columns after them depend on
         # which neighbours were heard in time, which the end-to-end test checks on its own
-        assert [r.split(",")[:12] for r in first] == [r.split(",")[:12] for r in second]
+        assert [r.split(",")[:12] for r in rows[0]] == [r.split(",")[:12] for r in rows[1]]

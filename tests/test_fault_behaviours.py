@@ -7,14 +7,11 @@ processes' own logs and metrics. The recovery each one measured is printed (``-s
 
 from __future__ import annotations
 
-import csv
 import json
-import re
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -22,68 +19,29 @@ import pytest
 
 from bus_schema import Bid, Ready, Signal, decode, encode, keys
 from bus_schema.jsonlog import read_log
-from deploy.acl import speakers
-from deploy.router import start_router_process
 from deploy.scenario import load_scenario
 from dso_service.config import DSOConfig
 from tests.bus_procs import Client
+from tests.runs import (
+    FAST,
+    SharedRouter,
+    events,
+    fast_scenario,
+    log,
+    metrics,
+    trained_after,
+    up,
+    up_argv,
+    up_until,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(900)]  # whole runs, under load
 
 SCN = load_scenario("ieee33")
 AGENTS = [f"agent-{a}" for a in SCN.agent_ids]
-FAST = {
-    "start_deadline_s": 60.0,
-    "rejoin_deadline_s": 8.0,
-    "bid_deadline_s": 3.0,
-    "ready_deadline_s": 60.0,
-    "consensus_deadline_s": 5.0,
-    "dso_grace_s": 120.0,  # a DSO restart takes 10-45 s on a loaded machine
-}
 COMPARED = 12  # metrics columns episode .. loss_c: the learning itself (test_deployment)
-
-
-def _scenario(tmp: Path) -> Path:
-    """ieee33 with the FAST deadlines."""
-    text = resources.files("deploy.scenarios").joinpath("ieee33.toml").read_text()
-    table = "[timing]\n" + "".join(f"{k} = {v}\n" for k, v in FAST.items())
-    text, n = re.subn(r"\[timing\]\n(?:[a-z_]+ = [^\n]+\n)+", table, text)
-    assert n == 1
-    path = tmp / "ieee33.toml"
-    path.write_text(text)
-    return path
-
-
-def _up(
-    tmp: Path, name: str, episodes: int, plan: str | None, seed: int = 5, groups: int = 1
-) -> Path:
-    """``lcdm up`` (E = ``groups``, each day its own group of clearing; no eval) with
-    ``plan`` (TOML text); the run directory."""
-    run_dir = tmp / name
-    argv = [
-        sys.executable, "-m", "deploy.cli", "up", "--scenario", str(_scenario(tmp)),
-        "--episodes", str(episodes), "--envs", str(groups), "--clear-groups", str(groups),
-        "--seed", str(seed), "--run-dir", str(run_dir), "--no-eval",
-    ]  # fmt: skip
-    if plan is not None:
-        (tmp / f"{name}.toml").write_text(plan)
-        argv += ["--faults", str(tmp / f"{name}.toml")]
-    up = subprocess.run(argv, capture_output=True, text=True, timeout=400)
-    assert up.returncode == 0, up.stderr[-4000:]
-    return run_dir
-
-
-def _log(run_dir: Path, process: str) -> list[dict]:
-    return read_log(run_dir / "logs" / f"{process}.jsonl")
-
-
-def _events(run_dir: Path, process: str, event: str) -> list[dict]:
-    return [e for e in _log(run_dir, process) if e["event"] == event]
-
-
-def _metrics(run_dir: Path, process: str) -> list[dict[str, str]]:
-    with (run_dir / "metrics" / f"{process}.csv").open() as f:
-        return list(csv.DictReader(f))
+# the helpers' old names here (other modules import them from this one)
+_scenario, _up, _log, _events, _metrics = fast_scenario, up, log, events, metrics
 
 
 def _result(run_dir: Path) -> dict:
@@ -120,20 +78,16 @@ def test_an_agent_killed_mid_episode_is_left_out_then_resumes(tmp_path: Path) ->
     log = _log(run, "agent-17")
     loaded = next(e for e in log if e["event"] == "checkpoint loaded")
     saved = [e for e in log if e["event"] == "checkpoint saved" and e["time"] < loaded["time"]]
+    # the last checkpoint it saved, with its episode count (was test_deployment's resume test)
     assert loaded["digest"] == saved[-1]["digest"]
+    assert loaded["episodes_done"] == saved[-1]["episodes_done"]
     episodes = [int(r["episode"]) for r in _metrics(run, "agent-17")]
     assert episodes[:1] == [0] and 1 not in episodes and episodes[-1] == 3, episodes
     print(f"  agent-17 rejoined at episode {episodes[1]}")
 
 
-@pytest.fixture(scope="module")
-def baseline(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A fault-free run of 3 episodes with seed 5, to compare faulty runs with."""
-    return _up(tmp_path_factory.mktemp("baseline"), "run", 3, None)
-
-
 def test_the_dso_killed_mid_episode_reruns_it_and_changes_nothing(
-    tmp_path: Path, baseline: Path
+    tmp_path: Path, baseline_run: Path
 ) -> None:
     run = _up(
         tmp_path, "dso", 3, '[[fault]]\nkind = "kill"\ntarget = "dso"\nat_episode = 1\n'
@@ -151,7 +105,7 @@ def test_the_dso_killed_mid_episode_reruns_it_and_changes_nothing(
         # no half episode learnt from, and the re-run drew what a fault-free run draws (to
         # the last bits of the restarted DSO's fresh solver: ~1e-13 relative, measured)
         ours = [list(r.values())[:COMPARED] for r in _metrics(run, process)]
-        theirs = [list(r.values())[:COMPARED] for r in _metrics(baseline, process)]
+        theirs = [list(r.values())[:COMPARED] for r in _metrics(baseline_run, process)]
         assert [r[0] for r in ours] == ["0", "1", "2"]
         for mine, base in zip(ours, theirs, strict=True):
             assert mine[:2] == base[:2] and mine[6] == base[6], (process, mine, base)
@@ -186,42 +140,38 @@ def test_the_router_killed_is_restarted_and_every_process_reconnects(tmp_path: P
           f"{len(void)} void episode(s) re-run")  # fmt: skip
 
 
-def test_a_dso_without_agents_runs_no_episode_and_fails(tmp_path: Path) -> None:
+def test_a_dso_without_agents_runs_no_episode_and_fails(
+    tmp_path: Path, bus_router: SharedRouter
+) -> None:
     """No false success: episodes in which no agent took part are not counted; after three
     in a row the DSO exits 1 (so lcdm up fails) instead of reporting them done."""
     run = "tvoid"
-    proc, _ = start_router_process(
-        SCN.agent_ids, SCN.edges, tmp_path, speakers=speakers(SCN.agent_ids), run=run
+    cfg = DSOConfig(
+        run=run,
+        network="ieee33",
+        zenoh_config=bus_router.zenoh / "dso.json5",
+        agent_ids=SCN.agent_ids,
+        episodes=5,
+        n_envs=1,
+        horizon=2,
+        timing={**FAST, "start_deadline_s": 2.0, "rejoin_deadline_s": 1.0},
+        state_dir=tmp_path / "state",
+        results_file=tmp_path / "results.jsonl",
+        log_file=tmp_path / "dso.jsonl",
     )
-    try:
-        cfg = DSOConfig(
-            run=run,
-            network="ieee33",
-            zenoh_config=tmp_path / "zenoh" / "dso.json5",
-            agent_ids=SCN.agent_ids,
-            episodes=5,
-            n_envs=1,
-            horizon=2,
-            timing={**FAST, "start_deadline_s": 2.0, "rejoin_deadline_s": 1.0},
-            state_dir=tmp_path / "state",
-            results_file=tmp_path / "results.jsonl",
-            log_file=tmp_path / "dso.jsonl",
-        )
-        (tmp_path / "dso.json").write_text(cfg.model_dump_json())
-        argv = [sys.executable, "-m", "dso_service", "--config", str(tmp_path / "dso.json")]
-        assert subprocess.run(argv, capture_output=True, timeout=120).returncode == 1
-    finally:
-        proc.terminate()
-        proc.wait(10)
+    (tmp_path / "dso.json").write_text(cfg.model_dump_json())
+    argv = [sys.executable, "-m", "dso_service", "--config", str(tmp_path / "dso.json")]
+    assert subprocess.run(argv, capture_output=True, timeout=120).returncode == 1
     log = read_log(tmp_path / "dso.jsonl")
     assert not [e for e in log if e["event"] == "episode done"]
     assert len([e for e in log if e["event"].startswith("episode void")]) == 3
     assert not (tmp_path / "state" / "dso_state.json").exists()  # nothing was counted
 
 
-# episodes: the DSO does not wait for the stopped agent, so the run must outlast the 12 s stop
-# and the rejoin however fast it goes (0.5 s an episode seen with three test workers: 40 s)
-N_STOP = 80
+# the run ends when the stopped agent has trained this many episodes after the one it was
+# stopped in (at most N_STOP episodes: the DSO does not wait for it, so the run must outlast
+# the 12 s stop and the rejoin however fast it goes, 0.5 s an episode seen under load)
+AFTER_REJOIN, N_STOP = 3, 80
 
 
 @pytest.mark.parametrize("groups", [1, 2])
@@ -229,10 +179,11 @@ def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(
     tmp_path: Path, groups: int
 ) -> None:
     """Also with the days cleared in two groups: late for one slot, not waited for again."""
-    run = _up(
-        tmp_path, "stop", N_STOP, '[[fault]]\nkind = "stop"\ntarget = "agent-17"\nat_episode = 1\n'
-        "at_hour = 2\nduration_s = 12\n", groups=groups,
-    )  # fmt: skip
+    plan = '[[fault]]\nkind = "stop"\ntarget = "agent-17"\nat_episode = 1\nat_hour = 2\n'
+    plan += "duration_s = 12\n"
+    argv = up_argv(tmp_path, "stop", N_STOP, plan, groups=groups)
+    run = tmp_path / "stop"
+    up_until(argv, run, trained_after("agent-17", 1, AFTER_REJOIN))
     [stop] = _injected(run)
     deadlines = [e for e in _events(run, "dso", "bid deadline passed") if "17" in e["missing"]]
     liveliness = [e for e in _events(run, "dso", "agent liveliness") if e["agent"] == "17"]
@@ -244,12 +195,12 @@ def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(
     assert all(d["time"] > back["time"] for d in deadlines[1:]), deadlines
     assert gone["time"] - stop["time"] < 12.0  # departed while stopped (the lease ran out)
     walls = {e["episode"]: e["wall_s"] for e in _events(run, "dso", "episode done")}
-    assert sorted(walls) == list(range(N_STOP))
+    assert sorted(walls) == list(range(len(walls))), walls  # none skipped until the stop
     # the episode it was stopped in cost one deadline; later ones none (their learning
     # steps are what varies on a loaded machine, so they are not summed here)
     lost = walls[1] - float(np.median(list(walls.values())))
     print(f"\nstop agent-17 for 12 s: episode 1 took {lost:.1f} s longer than the median "
-          f"(bid deadline {FAST['bid_deadline_s']} s)")  # fmt: skip
+          f"of {len(walls)} (bid deadline {FAST['bid_deadline_s']} s)")  # fmt: skip
     assert lost < FAST["bid_deadline_s"] + 2.0
     waits = [
         e for e in _events(run, "dso", "agents live") if "17" in e["missing"]
@@ -262,11 +213,16 @@ def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(
     for h in hours:
         if h["episode"] == 1 and h["t"] > stop["hour"]:
             assert "17" in h["imputed"], h
+    # it rejoined: it trained AFTER_REJOIN episodes in a row after the one it was stopped in,
+    # every one an episode the DSO ran
     episodes = [int(r["episode"]) for r in _metrics(run, "agent-17")]
-    assert 1 not in episodes and episodes[-1] == N_STOP - 1, episodes  # it rejoined
-    print(f"  agent-17 rejoined at episode {min(e for e in episodes if e > 1)}")
+    rejoined = [e for e in episodes if e > 1]
+    assert 1 not in episodes and len(rejoined) >= AFTER_REJOIN, episodes
+    assert rejoined == list(range(rejoined[0], rejoined[0] + len(rejoined))), episodes
+    print(f"  agent-17 rejoined at episode {rejoined[0]}")
     dropped = [e for e in _log(run, "agent-17") if e["event"].startswith("episode abandoned")]
-    assert [e["episode"] for e in dropped] == [1]
+    # (not the episode the SIGTERM cut short: every agent abandons that one)
+    assert [e["episode"] for e in dropped if e["episode"] in walls] == [1]
 
 
 def test_duplicated_reordered_late_and_corrupted_messages(tmp_path: Path) -> None:
@@ -342,14 +298,13 @@ episodes = [1, 1]
           f"imputed, {len(late_22)} late bids ignored, {len(missed)} bid deadlines")  # fmt: skip
 
 
-def test_an_oversized_bid_is_cut_and_an_uncleared_hour_is_flagged(tmp_path: Path) -> None:
+def test_an_oversized_bid_is_cut_and_an_uncleared_hour_is_flagged(
+    tmp_path: Path, bus_router: SharedRouter
+) -> None:
     """Agent 12 bids 40 MW with a 0.5 MW connection limit (cut to it: the others' prices are
     physics), agent 17 bids 40 MW with none (the OPF cannot clear it: flagged, not values)."""
     run = "tbid"
-    proc, _ = start_router_process(
-        SCN.agent_ids, SCN.edges, tmp_path, speakers=speakers(SCN.agent_ids), run=run
-    )
-    zdir = tmp_path / "zenoh"
+    zdir = bus_router.zenoh
     agents = {a: Client(zdir / f"agent-{a}.json5") for a in ("12", "17")}
     dso = None
     try:
@@ -408,8 +363,6 @@ def test_an_oversized_bid_is_cut_and_an_uncleared_hour_is_flagged(tmp_path: Path
             dso.kill()
         for c in agents.values():
             c.close()
-        proc.terminate()
-        proc.wait(10)
     col = {a: s1.agent_ids.index(a) for a in SCN.agent_ids}
     assert s1.cleared is not None and s2.cleared is not None
     np.testing.assert_allclose(s1.cleared.demand_mw[:, col["12"]], 0.5)
