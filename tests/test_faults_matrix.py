@@ -16,7 +16,6 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
 
@@ -27,12 +26,11 @@ from bus_schema.faults import Hold, Injector, MessageFaults, MessageRule
 from bus_schema.inbox import Inbox, Liveliness
 from bus_schema.jsonlog import read_log, setup_logging
 from bus_schema.session import Bus
-from deploy.acl import speakers
 from deploy.faults.matrix import FAMILIES, Cell, Options, skip_reason, spot
 from deploy.faults.plan import MESSAGE_KINDS, check_plan, parse_plan
-from deploy.router import start_router_process
 from deploy.scenario import load_scenario
 from tests.bus_procs import Client
+from tests.runs import SharedRouter
 
 SCN = load_scenario("ieee33")
 PROCESSES = ["dso", *(f"agent-{a}" for a in SCN.agent_ids)]
@@ -130,18 +128,10 @@ def test_the_matrix_skips_only_corrupt_liveliness() -> None:
     assert "corrupt does not apply to a liveliness change" in refused[("corrupt", "liveliness")]
 
 
-@pytest.fixture
-def router(tmp_path: Path) -> Iterator[Path]:
-    proc, _ = start_router_process(
-        SCN.agent_ids, SCN.edges, tmp_path, speakers=speakers(SCN.agent_ids), run=RUN
-    )
-    yield tmp_path / "zenoh"
-    proc.terminate()
-    proc.wait(10)
-
-
 @pytest.mark.integration
-def test_inbox_over_the_router_applies_faults_to_liveliness(router: Path) -> None:
+def test_inbox_over_the_router_applies_faults_to_liveliness(
+    tmp_path: Path, bus_router: SharedRouter
+) -> None:
     """The DSO watches three agents' real tokens: 12's changes dropped, 17's duplicated; 19's
     pass. It sees 17 appear twice, 19 once, 12 never, then 17 and 19 go (17 twice)."""
     faults = MessageFaults(
@@ -151,8 +141,8 @@ def test_inbox_over_the_router_applies_faults_to_liveliness(router: Path) -> Non
             MessageRule(kind="duplicate", keys=[keys.alive_agent_key(RUN, "17")]),
         ],
     )
-    logger = setup_logging("dso", router / "dso.jsonl", logging.INFO)
-    agents = {a: Client(router / f"agent-{a}.json5") for a in ("12", "17", "19")}
+    logger = setup_logging("dso", tmp_path / "dso.jsonl", logging.INFO)
+    agents = {a: Client(bus_router.zenoh / f"agent-{a}.json5") for a in ("12", "17", "19")}
     seen: list[tuple[str | None, bool]] = []
 
     def drain(until: int) -> None:
@@ -163,7 +153,7 @@ def test_inbox_over_the_router_applies_faults_to_liveliness(router: Path) -> Non
         while isinstance(item := inbox.next(1.0), Liveliness):  # nothing more on its way
             seen.append((keys.alive_agent_of(item.key), item.alive))
 
-    with Bus(router / "dso.json5") as bus:
+    with Bus(bus_router.zenoh / "dso.json5") as bus:
         inbox = Inbox(bus.session, logger, faults=Injector(faults, logger))
         inbox.watch_liveliness(keys.alive_agent_key(RUN, keys.ANY_AGENT))
         for a, c in agents.items():
@@ -176,7 +166,7 @@ def test_inbox_over_the_router_applies_faults_to_liveliness(router: Path) -> Non
         inbox.close()
     assert sorted(seen[:3]) == [("17", True), ("17", True), ("19", True)]
     assert sorted(seen[3:]) == [("17", False), ("17", False), ("19", False)]
-    injected = [e for e in read_log(router / "dso.jsonl") if e["event"] == "fault injected"]
+    injected = [e for e in read_log(tmp_path / "dso.jsonl") if e["event"] == "fault injected"]
     assert sorted(e["kind"] for e in injected) == ["drop", "drop", "duplicate", "duplicate"]
 
 
