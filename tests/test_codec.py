@@ -36,7 +36,12 @@ FAST = settings(max_examples=40, deadline=None)
 
 
 def finite(dtype: str, shape: tuple[int, ...], lo: float = -1e6, hi: float = 1e6) -> Any:
-    return hnp.arrays(dtype, shape, elements=st.floats(lo, hi, allow_nan=False, width=64))
+    """Finite arrays of ``dtype``: elements drawn at the dtype's own width (a 64-bit draw is not
+    representable in float32), without subnormals (a NumPy built flush-to-zero turns them into 0,
+    which newer hypothesis rejects)."""
+    width = np.dtype(dtype).itemsize * 8
+    elements = st.floats(lo, hi, allow_nan=False, allow_subnormal=False, width=width)
+    return hnp.arrays(dtype, shape, elements=elements)
 
 
 @st.composite
