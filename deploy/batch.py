@@ -21,6 +21,7 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
+from bus_schema import children
 from bus_schema.files import atomic_write_text
 
 PROGRESS = re.compile(r"episode (\d+)/(\d+)")
@@ -82,7 +83,7 @@ class Batch:
         start, started_at = time.monotonic(), time.time()
         timed_out = threading.Event()
         with (run_dir / "up.log").open("a", encoding="utf-8") as up_log:
-            proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=up_log, text=True)
+            proc = children.spawn(argv, stderr=subprocess.PIPE, stdout=up_log, text=True)
             self._running.append(proc)
             timers = []
             if timeout_s is not None:
@@ -91,7 +92,7 @@ class Batch:
                     timed_out.set()
                     proc.terminate()
 
-                # SIGKILL last: it would leave the deployment's processes behind
+                # SIGKILL last: its deployment dies with it (bus_schema.children), unstopped
                 timers = [
                     threading.Timer(timeout_s, stop),
                     threading.Timer(timeout_s + STOP_GRACE_S, proc.kill),

@@ -21,7 +21,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from bus_schema import keys
+from bus_schema import children, keys
 from bus_schema.faults import MessageFaults
 from bus_schema.files import atomic_write_text
 from bus_schema.jsonlog import LogTail, read_log
@@ -249,7 +249,7 @@ class Supervised:
     def start(self) -> None:
         self.stderr_path.parent.mkdir(parents=True, exist_ok=True)
         with self.stderr_path.open("ab") as err:
-            self.proc = subprocess.Popen(
+            self.proc = children.spawn(
                 self.argv, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True
             )
 

@@ -31,7 +31,7 @@ from typing import Any
 import zenoh
 from pydantic import BaseModel
 
-from bus_schema import keys
+from bus_schema import children, keys
 from deploy import acl
 
 LOCALHOST = "127.0.0.1"
@@ -267,7 +267,7 @@ def start_router_process(
         host,
         replay_run,
     )
-    proc = subprocess.Popen(router_argv(files.router_config))
+    proc = children.spawn(router_argv(files.router_config))
     wait_until_listening(proc, files.listen, timeout_s)
     return proc, files.endpoint
 

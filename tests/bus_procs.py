@@ -34,6 +34,7 @@ from typing import Any
 
 import zenoh
 
+from bus_schema import children
 from bus_schema import session as bus
 
 _out = threading.Lock()
@@ -129,7 +130,7 @@ class Client:
 
     def __init__(self, config: Path) -> None:
         self.config = config
-        self.proc = subprocess.Popen(
+        self.proc = children.spawn(
             [sys.executable, __file__, str(config)],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+from bus_schema import children
 from bus_schema.jsonlog import read_log
 
 
@@ -51,7 +52,7 @@ FAST = {
 
 def lcdm(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
     """``lcdm ARGS`` in a subprocess, output captured."""
-    return subprocess.run(
+    return children.run(
         [sys.executable, "-m", "deploy.cli", *args], capture_output=True, text=True, timeout=timeout
     )
 
@@ -88,7 +89,7 @@ def up(
 ) -> Path:
     """``up_argv``'s run to the end; it must succeed. The run directory."""
     argv = up_argv(tmp, name, episodes, plan, seed, groups)
-    done = subprocess.run(argv, capture_output=True, text=True, timeout=400)
+    done = children.run(argv, capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stderr[-4000:]
     return tmp / name
 
@@ -99,7 +100,7 @@ def up_until(
     """Run ``lcdm up`` (``argv``, into ``run_dir``) until ``until(run_dir)`` holds, then stop it
     with SIGTERM and wait for it; fails if the condition never held. Its exit code: 1 when
     stopped (0 if its episodes ran out as the condition came true)."""
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = children.spawn(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + timeout_s
         met = False

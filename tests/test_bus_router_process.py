@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from bus_schema import children
 from deploy import router
 from tests.bus_procs import Client
 
@@ -37,7 +38,7 @@ def test_lcdm_router_writes_configs_serves_the_given_port_and_stops_on_sigterm(
 ) -> None:
     port = router.free_port()
     argv = ["router", "--scenario", "ieee33", "--port", str(port), "--run-dir", str(tmp_path)]
-    p = subprocess.Popen(
+    p = children.spawn(
         [sys.executable, "-m", "deploy.cli", *argv], stderr=subprocess.PIPE, text=True
     )
     try:

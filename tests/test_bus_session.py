@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from bus_schema import keys
+from bus_schema import children, keys
 from tests.bus_procs import Client, digest
 from tests.runs import SharedRouter
 
@@ -66,7 +66,7 @@ def test_sigterm_while_blocked_in_recv_runs_finally_and_exits_0(
             finally:
                 print("finally", flush=True)
     """)
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    p = children.spawn([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert p.stdout is not None and p.stdout.readline().strip() == "blocked"
         time.sleep(0.2)

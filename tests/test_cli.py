@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import deploy.faults
+from bus_schema import children
 from deploy.cli import main
 from load_agent.loads import LoadParams
 from load_agent.metrics_log import append_metrics
@@ -24,7 +25,7 @@ PLAN = Path(deploy.faults.__file__).parent / "combined.toml"
 
 
 def _lcdm(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
+    return children.run(
         [sys.executable, "-m", "deploy.cli", *args], capture_output=True, text=True, timeout=timeout
     )
 
@@ -57,7 +58,7 @@ def test_help_imports_neither_torch_nor_pandapower() -> None:
         "import sys; from deploy.cli import build_parser; build_parser(); "
         "print(sorted({'torch', 'pandapower', 'cvxpy', 'zenoh'} & set(sys.modules)))"
     )
-    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    out = children.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
 
@@ -137,7 +138,7 @@ def test_bench_scale_writes_its_table_json_and_plot(tmp_path: Path) -> None:
 
 @pytest.mark.integration
 def test_router_serves_until_sigterm_then_exits_zero(tmp_path: Path) -> None:
-    proc = subprocess.Popen(
+    proc = children.spawn(
         [sys.executable, "-m", "deploy.cli", "router", "--run-dir", str(tmp_path)],
         stderr=subprocess.PIPE,
         text=True,

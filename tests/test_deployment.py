@@ -27,6 +27,7 @@ from bus_schema import (
     Signal,
     alive_dso_key,
     bid_key,
+    children,
     critic_key,
     decode,
     dso_messages,
@@ -36,6 +37,8 @@ from bus_schema import (
 )
 from bus_schema.jsonlog import read_log
 from deploy.metrics import episode_totals
+from deploy.netns import leftover
+from deploy.netns import unavailable as netns_unavailable
 from deploy.scenario import load_scenario
 from deploy.simulate import simulate
 from dso_service.config import DSOConfig
@@ -370,14 +373,14 @@ def test_replaying_the_agents_side_into_a_fresh_dso_clears_the_same_bids(
     (tmp_path / "dso.json").write_text(cfg.model_dump_json())
     procs = []
     try:
-        dso = subprocess.Popen(
+        dso = children.spawn(
             [sys.executable, "-m", "dso_service", "--config", str(tmp_path / "dso.json")],
             stderr=subprocess.DEVNULL,
         )
         procs.append(dso)
         log = tmp_path / "recorder.log"
         procs.append(
-            subprocess.Popen(
+            children.spawn(
                 [
                     sys.executable,
                     "-m",
@@ -441,23 +444,31 @@ def test_simulate_gives_the_bus_runs_results(trained: Path) -> None:
     assert total["emission_t_per_day"] == pytest.approx(out["result"]["eval_emission"], rel=1e-9)
 
 
-def test_sigterm_to_lcdm_up_stops_every_process_it_started(tmp_path: Path) -> None:
-    run_dir = tmp_path / "run"
-    up = subprocess.Popen(
+def _start_up(run_dir: Path, *extra: str) -> tuple[subprocess.Popen, dict[str, int]]:
+    """A long ``lcdm up`` (1000 episodes, no eval) and, once its agents are live
+    (deployment.json), the pid of every process it started, by name."""
+    up = children.spawn(
         [
             sys.executable, "-m", "deploy.cli", "up", "--episodes", "1000", "--envs", "1",
-            "--run-dir", str(run_dir), "--no-eval",
+            "--run-dir", str(run_dir), "--no-eval", *extra,
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
     )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not (run_dir / "deployment.json").exists() and time.monotonic() < deadline:
+        assert up.poll() is None, up.communicate()[1][-4000:]
+        time.sleep(0.1)
+    info = json.loads((run_dir / "deployment.json").read_text())
+    return up, {"router": info["router"]["pid"]} | {p["name"]: p["pid"] for p in info["processes"]}
+
+
+def test_sigterm_to_lcdm_up_stops_every_process_it_started(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    up, started = _start_up(run_dir)
+    pids = list(started.values())
     try:
-        deadline = time.monotonic() + 120
-        while not (run_dir / "deployment.json").exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        info = json.loads((run_dir / "deployment.json").read_text())
-        pids = [info["router"]["pid"], *(p["pid"] for p in info["processes"])]
         up.send_signal(signal.SIGTERM)
         up.wait(60)
     finally:
@@ -465,12 +476,45 @@ def test_sigterm_to_lcdm_up_stops_every_process_it_started(tmp_path: Path) -> No
             up.kill()
     assert up.returncode == 1  # stopped before its episodes were done
     for pid in pids:
-        assert not Path(f"/proc/{pid}").exists() or _is_zombie(pid), f"pid {pid} still runs"
+        assert _ended(pid), f"pid {pid} still runs"
     result = json.loads((run_dir / "train_result.json").read_text())
     assert all(codes[-1] == 0 for codes in result["exit_codes"].values()), result
 
 
-def _is_zombie(pid: int) -> bool:
+@pytest.mark.parametrize(
+    "hosts",
+    [
+        "local",
+        pytest.param(
+            "netns", marks=pytest.mark.skipif(netns_unavailable() is not None, reason="no netns")
+        ),
+    ],
+)
+def test_sigkill_to_lcdm_up_leaves_no_process_it_started(tmp_path: Path, hosts: str) -> None:
+    """No chance to clean up: each child (router, DSO, agents, recorder; through ``ip netns
+    exec`` too) is killed by the kernel with its parent (``bus_schema.children``)."""
+    run_dir = tmp_path / "run"
+    up, started = _start_up(run_dir, "--record", str(tmp_path / "bus.mcap"), "--hosts", hosts)
+    pids = list(started.values())
+    try:
+        assert {"router", "dso", "recorder", *AGENTS} == set(started)
+        up.kill()
+        up.wait(10)
+        deadline = time.monotonic() + 5
+        while not all(_ended(pid) for pid in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert [pid for pid in pids if not _ended(pid)] == []
+    finally:
+        if up.poll() is None:
+            up.kill()
+        if hosts == "netns":  # the namespaces stay: only a living lcdm up removes them
+            run = json.loads((run_dir / "run.json").read_text())["run"]
+            for ns in leftover(run):
+                children.run(["ip", "netns", "del", ns], check=True)
+
+
+def _ended(pid: int) -> bool:
+    """Not running: gone, or a zombie (killed, not yet reaped by whoever adopted it)."""
     try:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
     except OSError:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bus_schema import Bid, Ready, Signal, decode, encode, keys
+from bus_schema import Bid, Ready, Signal, children, decode, encode, keys
 from bus_schema.jsonlog import read_log
 from bus_schema.timing import Timing
 from deploy.scenario import load_scenario
@@ -69,7 +69,7 @@ def test_dso_rejects_imputes_and_stops_waiting_for_the_departed(
         log_file=tmp_path / "dso.jsonl",
     )
     (tmp_path / "dso.json").write_text(cfg.model_dump_json())
-    dso = subprocess.Popen(
+    dso = children.spawn(
         [sys.executable, "-m", "dso_service", "--config", str(tmp_path / "dso.json")],
         stderr=subprocess.PIPE,
         text=True,

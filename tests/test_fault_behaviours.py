@@ -8,7 +8,6 @@ processes' own logs and metrics. The recovery each one measured is printed (``-s
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bus_schema import Bid, Ready, Signal, decode, encode, keys
+from bus_schema import Bid, Ready, Signal, children, decode, encode, keys
 from bus_schema.jsonlog import read_log
 from deploy.scenario import load_scenario
 from dso_service.config import DSOConfig
@@ -161,7 +160,7 @@ def test_a_dso_without_agents_runs_no_episode_and_fails(
     )
     (tmp_path / "dso.json").write_text(cfg.model_dump_json())
     argv = [sys.executable, "-m", "dso_service", "--config", str(tmp_path / "dso.json")]
-    assert subprocess.run(argv, capture_output=True, timeout=120).returncode == 1
+    assert children.run(argv, capture_output=True, timeout=120).returncode == 1
     log = read_log(tmp_path / "dso.jsonl")
     assert not [e for e in log if e["event"] == "episode done"]
     assert len([e for e in log if e["event"].startswith("episode void")]) == 3
@@ -327,7 +326,7 @@ def test_an_oversized_bid_is_cut_and_an_uncleared_hour_is_flagged(
             log_file=tmp_path / "dso.jsonl",
         )
         (tmp_path / "dso.json").write_text(cfg.model_dump_json())
-        dso = subprocess.Popen(
+        dso = children.spawn(
             [sys.executable, "-m", "dso_service", "--config", str(tmp_path / "dso.json")]
         )
 
@@ -395,12 +394,12 @@ def test_the_combined_plan_finishes_and_is_counted(combined: Path) -> None:
         episodes = [int(r["episode"]) for r in _metrics(run, p)]
         assert episodes[-1] == 6 and len(episodes) == len(set(episodes)), (p, episodes)
     assert 2 not in [int(r["episode"]) for r in _metrics(run, "agent-17")]
-    report = subprocess.run(
+    report = children.run(
         [sys.executable, "-m", "deploy.cli", "report", "--run-dir", str(run), "--no-figures"],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert report.returncode == 0 and "faults injected: drop" in report.stdout
-    ev = subprocess.run(
+    ev = children.run(
         [sys.executable, "-m", "deploy.cli", "eval", "--run-dir", str(run)],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bus_schema import Bid, SchemaError, decode, encode, keys
+from bus_schema import Bid, SchemaError, children, decode, encode, keys
 from bus_schema.faults import Hold, Injector, MessageFaults, MessageRule
 from bus_schema.inbox import Inbox, Received
 from bus_schema.jsonlog import read_log, setup_logging
@@ -82,7 +82,7 @@ def test_a_bad_plan_is_refused_naming_the_entry_and_field(text: str, expected: s
 def test_faults_check_accepts_the_example_and_refuses_a_bad_target(tmp_path: Path) -> None:
     def check(plan: Path, *extra: str) -> subprocess.CompletedProcess[str]:
         argv = [sys.executable, "-m", "deploy.cli", "faults", "check", str(plan), *extra]
-        return subprocess.run(argv, capture_output=True, text=True, timeout=60)
+        return children.run(argv, capture_output=True, text=True, timeout=60)
 
     ok = check(EXAMPLE, "--scenario", "ieee33")
     assert ok.returncode == 0, ok.stderr

@@ -21,6 +21,7 @@ from bus_schema import (
     SCHEMA_VERSION,
     Bid,
     bid_key,
+    children,
     decode,
     encode,
     episode_key,
@@ -172,7 +173,7 @@ def _wait_for(pred, timeout_s: float = 15.0) -> None:  # noqa: ANN001
 
 
 def _start_recorder(zdir: Path, out: Path, log: Path) -> subprocess.Popen:
-    return subprocess.Popen(
+    return children.spawn(
         [
             sys.executable, "-m", "deploy.recorder", "--zenoh-config", str(zdir / "recorder.json5"),
             "--run", RUN, "--out", str(out), "--log", str(log), "--scenario", "ieee33",

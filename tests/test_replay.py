@@ -12,7 +12,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bus_schema import ANY_RUN, Bid, bid_key, decode, encode, episode_key, everything, signal_key
+from bus_schema import (
+    ANY_RUN,
+    Bid,
+    bid_key,
+    children,
+    decode,
+    encode,
+    episode_key,
+    everything,
+    signal_key,
+)
 from bus_schema.session import declare_publisher, declare_subscriber, open_session
 from deploy.recording import Recorded, RecordingMeta, RecordingWriter
 from tests.runs import REPLAY_RUN, SharedRouter
@@ -73,7 +83,7 @@ class _Listener:
 
 
 def _replay(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
+    return children.spawn(
         [sys.executable, "-m", "deploy.cli", "replay", *args],
         stderr=subprocess.PIPE,
         text=True,

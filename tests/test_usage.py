@@ -7,20 +7,21 @@ import subprocess
 import sys
 import time
 
+from bus_schema import children
 from deploy.usage import UsageMeter, cpu_s, pss_kib
 
 
 def test_reads_this_process_and_none_for_an_ended_one() -> None:
     assert (pss := pss_kib(os.getpid())) is not None and pss > 1024  # an interpreter > 1 MiB
     assert (cpu := cpu_s(os.getpid())) is not None and cpu > 0
-    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child = children.spawn([sys.executable, "-c", "pass"])
     child.wait()
     assert pss_kib(child.pid) is None
     assert cpu_s(child.pid) is None
 
 
 def test_meter_keeps_the_peak_of_a_growing_process() -> None:
-    child = subprocess.Popen(
+    child = children.spawn(
         [sys.executable, "-c", "import sys; b = bytearray(64 << 20); sys.stdin.read()"],
         stdin=subprocess.PIPE,
     )
