@@ -331,18 +331,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
             run_dir = Path(
                 args.run_dir or Path("runs") / f"replay-{time.strftime('%Y%m%d-%H%M%S')}"
             )
-            router, endpoint = start_router_process(
+            router, _ = start_router_process(
                 scn.agent_ids,
                 scn.edges,
                 run_dir,
                 speakers=speakers(scn.agent_ids, meta.algo or None),
                 run=target,
                 replay_run=target,
-            )
-            print(
-                f"router listening on {endpoint}; client configs in {run_dir / 'zenoh'}",
-                file=sys.stderr,
-                flush=True,
             )
             config = run_dir / "zenoh" / "replay.json5"
         try:

@@ -30,7 +30,7 @@ from deploy.faults.evidence import fault_counts
 from deploy.faults.plan import FaultPlan, message_faults
 from deploy.faults.supervisor import FaultSchedule
 from deploy.netns import PORT, ROUTER, Hosts
-from deploy.router import router_argv, wait_until_listening, write_router_files
+from deploy.router import router_argv, wait_until_serving, write_router_files
 from deploy.scenario import Scenario, load_scenario
 from deploy.usage import ProcessUsage, UsageMeter
 from dso_service.config import DSOConfig
@@ -427,10 +427,7 @@ def run_phase(
             netns.create()
         router.start()
         assert router.proc is not None
-        if netns is None:
-            wait_until_listening(router.proc, rfiles.listen, 20.0)
-        else:
-            netns.wait_listening(router.proc, 20.0)
+        endpoint = wait_until_serving(router.proc, rfiles, 20.0)
         for name, s in sup.items():
             s.start()
             if name == "recorder":
@@ -449,7 +446,7 @@ def run_phase(
             now = pids()
             if live_seen and now != deployed and None not in now.values():
                 meter.sample(now)  # written at first and after every restart: pids current
-                _write_deployment(phase, run, rfiles.endpoint, now, scn, roles, meter, netns)
+                _write_deployment(phase, run, endpoint, now, scn, roles, meter, netns)
                 deployed = now
             if progress is not None and (line := progress()) and line != last_progress:
                 log(line)
@@ -460,9 +457,7 @@ def run_phase(
         meter.sample(pids())  # the DSO has ended: the others, at their peak, before they stop
         if deployed is not None:
             live = {name: pid for name, pid in pids().items() if pid is not None}
-            _write_deployment(
-                phase, run, rfiles.endpoint, {**deployed, **live}, scn, roles, meter, netns
-            )
+            _write_deployment(phase, run, endpoint, {**deployed, **live}, scn, roles, meter, netns)
     finally:
         if schedule is not None:
             schedule.finish()

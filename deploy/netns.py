@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-import time
 import zlib
 from pathlib import Path
 from types import TracebackType
@@ -118,23 +117,6 @@ class Hosts:
     def link(self, name: str, up: bool) -> None:
         """Take ``name``'s link to the bridge down or bring it back up (a partition)."""
         _ip("-n", self.namespace(name), "link", "set", self._veth[name], "up" if up else "down")
-
-    def wait_listening(self, proc: subprocess.Popen, timeout_s: float) -> None:
-        """Wait until the router accepts connections on its address inside its namespace."""
-        deadline = time.monotonic() + timeout_s
-        want = f"{self.address[ROUTER]}:{PORT}"
-        while time.monotonic() < deadline:
-            if proc.poll() is not None:
-                raise RuntimeError(f"router exited with code {proc.returncode} before listening")
-            ss = subprocess.run(
-                ["ip", "netns", "exec", self.namespace(ROUTER), "ss", "-Hltn"],
-                capture_output=True,
-                text=True,
-            )
-            if want in ss.stdout:
-                return
-            time.sleep(0.1)
-        raise TimeoutError(f"router not listening on {want} after {timeout_s} s")
 
 
 def leftover(run: str) -> list[str]:

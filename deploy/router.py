@@ -10,6 +10,11 @@
 
 The router is a Python Zenoh session in router mode (``serve``), run as its own OS process by
 ``start_router_process`` (``python -m deploy.router --config <run_dir>/zenoh/router.json5``).
+
+Without a given port the router binds port 0 itself (no port picked first and bound later, which
+two runs starting at once could both pick): once it listens, it writes the port the OS gave it
+into ``router.json5`` (a restart binds the same one) and into each client config, then
+``router.serving.json`` (its pid and endpoint), which its starter waits for.
 """
 
 from __future__ import annotations
@@ -19,7 +24,6 @@ import json
 import os
 import secrets
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -29,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from bus_schema import children, keys
 from deploy import acl
@@ -39,7 +43,8 @@ _ROUTER_USER = "router"
 
 
 class RouterFiles(BaseModel):
-    """Where ``write_router_files`` put everything, and the endpoint clients connect to."""
+    """Where ``write_router_files`` put everything, and the endpoint clients connect to (with
+    port 0 until the router serves: ``wait_until_serving`` returns the bound one)."""
 
     endpoint: str
     listen: str
@@ -48,11 +53,14 @@ class RouterFiles(BaseModel):
     clients: dict[str, Path]
 
 
-def free_port(host: str = LOCALHOST) -> int:
-    """A TCP port that is free right now on ``host`` (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
+SERVING_FILE = "router.serving.json"
+
+
+class Serving(BaseModel):
+    """What a router process writes next to its config once it listens."""
+
+    pid: int
+    listen: str = Field(description="the endpoint it bound, its real port for a configured 0")
 
 
 def _no_scouting() -> dict[str, Any]:
@@ -88,12 +96,14 @@ def router_config(
     listen: str, dictionary_file: Path, password: str, access_control: Mapping[str, Any]
 ) -> dict[str, Any]:
     """Config of the router: listens on ``listen`` only, no scouting, user/password auth, ACL,
-    and a client it cannot write to for ``BLOCKED_CLOSE_US`` is dropped."""
+    and a client it cannot write to for ``BLOCKED_CLOSE_US`` is dropped. Its admin space is on,
+    read-only, for ``serve`` to learn the port it bound (the ACL keeps clients out of it)."""
     return {
         "mode": "router",
         "listen": {"endpoints": [listen]},
         "connect": {"endpoints": []},
         "scouting": _no_scouting(),
+        "adminspace": {"enabled": True, "permissions": {"read": True, "write": False}},
         "transport": {
             "auth": {
                 "usrpwd": {
@@ -138,14 +148,14 @@ def write_router_files(
 ) -> RouterFiles:
     """Generate fresh credentials, the router config and one client config per process.
 
-    The router listens on ``tcp/<host>:<port>`` (a free port if ``port`` is None; ``host``
+    The router listens on ``tcp/<host>:<port>`` (the OS's pick if ``port`` is None; ``host``
     ``0.0.0.0`` to serve other machines); clients connect there, or to ``connect`` (e.g.
     ``tcp/HOST:PORT`` as seen from the clients' machine).
     Processes: ``dso``, ``recorder``, every key of ``speakers`` and, if ``replay_run`` is
     given, ``replay`` (see ``deploy.acl``).
     """
     policy = acl.access_control(speakers, edges, run, replay_run)
-    listen = f"tcp/{host}:{port if port is not None else free_port(host)}"
+    listen = f"tcp/{host}:{port if port is not None else 0}"
     endpoint = connect or listen
     zdir = Path(run_dir) / "zenoh"
     zdir.mkdir(parents=True, exist_ok=True)
@@ -171,12 +181,50 @@ def write_router_files(
     )
 
 
+def _bound(session: zenoh.Session, listen: str) -> str:
+    """``listen`` with the port the router bound (the OS's for port 0), from its admin space
+    (every locator it lists carries that port; clients cannot query it: the ACL denies)."""
+    head, port = listen.rsplit(":", 1)
+    if port != "0":
+        return listen
+    for reply in session.get(f"@/{session.info.zid()}/router", timeout=10.0):
+        if reply.ok is not None:
+            locators = json.loads(reply.ok.payload.to_string())["locators"]
+            return f"{head}:{locators[0].rsplit(':', 1)[1]}"
+    raise RuntimeError("router: its admin space did not answer with its locators")
+
+
+def _repoint(zdir: Path, placeholder: str, bound: str) -> None:
+    """Rewrite every config in ``zdir`` that listens or connects on ``placeholder``."""
+    for path in zdir.glob("*.json5"):
+        cfg = json.loads(path.read_text())
+        for side in ("listen", "connect"):
+            cfg[side]["endpoints"] = [
+                bound if e == placeholder else e for e in cfg[side]["endpoints"]
+            ]
+        _write_private(path, json.dumps(cfg, indent=2))
+
+
 def serve(config_path: Path) -> None:
-    """Run the router session from ``config_path`` until SIGTERM or SIGINT, then close it."""
+    """Run the router session from ``config_path`` until SIGTERM or SIGINT, then close it.
+
+    Once it listens: a configured port 0 is replaced by the bound port in every config beside
+    ``config_path``, then ``SERVING_FILE`` says where it listens."""
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    configured = json.loads(config_path.read_text())["listen"]["endpoints"][0]
     try:
-        with zenoh.open(zenoh.Config.from_file(str(config_path))):
+        with zenoh.open(zenoh.Config.from_file(str(config_path))) as session:
+            listen = _bound(session, configured)
+            if listen != configured:
+                _repoint(config_path.parent, configured, listen)
+            serving = Serving(pid=os.getpid(), listen=listen)
+            _write_private(config_path.parent / SERVING_FILE, serving.model_dump_json())
+            print(
+                f"router listening on {listen}; client configs in {config_path.parent}",
+                file=sys.stderr,
+                flush=True,
+            )
             while not stop.wait(1.0):
                 pass
     finally:
@@ -196,7 +244,8 @@ def run_router(
     replay_run: str | None = None,
 ) -> None:
     """``lcdm router``: write the client configs under ``run_dir/zenoh`` and serve until
-    SIGTERM/SIGINT. See ``write_router_files`` for the other arguments."""
+    SIGTERM/SIGINT (it says where it listens on stderr). See ``write_router_files`` for the
+    other arguments."""
     files = write_router_files(
         run_dir,
         speakers or acl.speakers(agent_ids),
@@ -207,11 +256,6 @@ def run_router(
         host,
         replay_run,
     )
-    print(
-        f"router listening on {files.listen}; client configs in {files.router_config.parent}",
-        file=sys.stderr,
-        flush=True,
-    )
     serve(files.router_config)
 
 
@@ -220,24 +264,25 @@ def router_argv(config_path: Path) -> list[str]:
     return [sys.executable, "-m", "deploy.router", "--config", str(config_path)]
 
 
-def wait_until_listening(proc: subprocess.Popen, listen: str, timeout_s: float) -> None:
-    """Wait until ``proc`` accepts TCP connections on ``listen``; kill it if it never does."""
-    host, port = listen.removeprefix("tcp/").rsplit(":", 1)
+def wait_until_serving(proc: subprocess.Popen, files: RouterFiles, timeout_s: float) -> str:
+    """Wait until the router process ``proc`` listens (its own ``SERVING_FILE``, not whoever
+    answers on the port); the endpoint clients connect to. Kill it if it never does."""
+    path = files.router_config.parent / SERVING_FILE
     deadline = time.monotonic() + timeout_s
     while True:
+        if path.exists():
+            serving = Serving.model_validate_json(path.read_text())
+            if serving.pid == proc.pid:  # clients given another endpoint (``connect``) keep it
+                return serving.listen if files.endpoint == files.listen else files.endpoint
         if proc.poll() is not None:
-            raise RuntimeError(f"router exited with code {proc.returncode} before listening")
-        try:
-            with socket.create_connection((host, int(port)), timeout=0.2):
-                return
-        except OSError:
-            if time.monotonic() > deadline:
-                proc.kill()
-                proc.wait()
-                raise TimeoutError(
-                    f"router not listening on {listen} after {timeout_s} s"
-                ) from None
-            time.sleep(0.05)
+            raise RuntimeError(
+                f"router exited with code {proc.returncode} before listening on {files.listen}"
+            )
+        if time.monotonic() > deadline:
+            proc.kill()
+            proc.wait()
+            raise TimeoutError(f"router not listening on {files.listen} after {timeout_s} s")
+        time.sleep(0.05)
 
 
 def start_router_process(
@@ -268,8 +313,7 @@ def start_router_process(
         replay_run,
     )
     proc = children.spawn(router_argv(files.router_config))
-    wait_until_listening(proc, files.listen, timeout_s)
-    return proc, files.endpoint
+    return proc, wait_until_serving(proc, files, timeout_s)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
