@@ -32,7 +32,14 @@ def _checked_plan(path: Path, scenario: str, algo: str) -> FaultPlan:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from deploy.launcher import Phase, RunSpec, check_learner_overrides, parse_settings, run_phase
+    from deploy.launcher import (
+        Phase,
+        RunSpec,
+        check_learner_overrides,
+        load_run_spec,
+        parse_settings,
+        run_phase,
+    )
     from deploy.metrics import progress_line
     from deploy.scenario import load_scenario
 
@@ -50,7 +57,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     spec_path = run_dir / "run.json"
     if spec_path.exists():
-        spec = RunSpec.model_validate_json(spec_path.read_text())
+        spec = load_run_spec(spec_path)
         print(f"resuming {run_dir} (run {spec.run})", file=sys.stderr)
         if args.set and learner != spec.learner:
             raise ValueError(f"--set: {run_dir} was started with {spec.learner}; keep them")
@@ -95,7 +102,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def _evaluate(run_dir: Path, n_envs: int) -> int:
-    from deploy.launcher import Phase, RunSpec, run_phase
+    from deploy.launcher import Phase, load_run_spec, run_phase
     from deploy.metrics import eval_table, summarize_eval
     from dso_service.days import eval_episodes
     from dso_service.profiles import load_profiles
@@ -104,7 +111,7 @@ def _evaluate(run_dir: Path, n_envs: int) -> int:
     if not spec_path.exists():
         print(f"error: --run-dir {run_dir}: no run.json (not a run directory)", file=sys.stderr)
         return 2
-    spec = RunSpec.model_validate_json(spec_path.read_text())
+    spec = load_run_spec(spec_path)
     n_test = len(load_profiles().test_days)
     n_envs = n_envs or n_test
     episodes = eval_episodes(n_envs)

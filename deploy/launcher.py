@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 
 from bus_schema import children, keys
 from bus_schema.faults import MessageFaults
@@ -35,7 +35,9 @@ from deploy.scenario import Scenario, load_scenario
 from deploy.usage import ProcessUsage, UsageMeter
 from dso_service.config import DSOConfig
 from dso_service.grid import load_grid
+from dso_service.state import STATE_FILE, DSOState
 from load_agent.algos import ALGOS, Algo
+from load_agent.checkpoint import check_checkpoint
 from load_agent.config import AgentConfig
 from load_agent.consensus import weights_row
 from load_agent.learners import LearnerConfig
@@ -61,10 +63,53 @@ class RunSpec(BaseModel):
         1, ge=1, le=365, description="groups of days the DSO clears apart each hour (overlap)"
     )
 
-    @model_validator(mode="after")
-    def _learner_fields(self) -> RunSpec:
-        check_learner_overrides(self.algo, self.learner)
-        return self
+    @field_validator("learner")
+    @classmethod
+    def _learner_fields(cls, learner: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
+        if "algo" in info.data:  # else the algo's own error is the one to show
+            check_learner_overrides(info.data["algo"], learner)
+        return learner
+
+
+NEW_RUN_DIR = "written by another version of lcdm or with other settings: use a new --run-dir"
+
+
+def _field_errors(err: ValidationError, what: str) -> list[str]:
+    """Each error of ``err`` as ``"<field>: <why>"``, ``what`` naming the model."""
+
+    def line(e: Any) -> str:
+        field = ".".join(str(p) for p in e["loc"]) or "(the file)"
+        why = f"not a {what} field" if e["type"] == "extra_forbidden" else e["msg"]
+        return f"{field}: {why.removeprefix('Value error, ')}"
+
+    return [line(e) for e in err.errors()]
+
+
+def load_run_spec(path: Path) -> RunSpec:
+    """``DIR/run.json``; ValueError naming the file, the field and why it does not fit."""
+    try:
+        return RunSpec.model_validate_json(path.read_text())
+    except ValidationError as err:
+        why = "; ".join(_field_errors(err, "run.json"))
+        raise ValueError(f"{path}: {why} ({NEW_RUN_DIR})") from None
+
+
+def check_resumable(phase: Phase, agent_configs: Sequence[Path]) -> None:
+    """ValueError naming the file, the field and why, unless every agent checkpoint (and the
+    DSO's state) in the run directory loads into the process about to be started on it: else
+    each would crash at start and be restarted in vain."""
+    try:
+        for path in agent_configs:
+            check_checkpoint(AgentConfig.model_validate_json(path.read_text()))
+        dso_state = phase.dso_state / STATE_FILE
+        if dso_state.exists():
+            try:
+                DSOState.model_validate_json(dso_state.read_text())
+            except ValidationError as err:
+                why = "; ".join(_field_errors(err, "DSO state"))
+                raise ValueError(f"{dso_state}: {why}") from None
+    except ValueError as err:
+        raise ValueError(f"{err} ({NEW_RUN_DIR})") from None
 
 
 def learner_config(algo: Algo, seed: int, k: int, overrides: Mapping[str, Any]) -> LearnerConfig:
@@ -97,10 +142,7 @@ def check_learner_overrides(algo: Algo, overrides: Mapping[str, Any]) -> None:
     try:
         LearnerConfig(algo=algo, **overrides)
     except ValidationError as err:
-        first = err.errors()[0]
-        field = ".".join(str(p) for p in first["loc"])
-        reason = "not a LearnerConfig field" if first["type"] == "extra_forbidden" else first["msg"]
-        raise ValueError(f"--set {field}: {reason}") from None
+        raise ValueError(f"--set {_field_errors(err, 'LearnerConfig')[0]}") from None
 
 
 @dataclass(frozen=True)
@@ -364,6 +406,7 @@ def run_phase(
     names = ["dso", *procs_of, *(["recorder"] if record is not None else [])]
     netns = Hosts(run, names) if hosts == "netns" else None
     files = write_private_files(spec, scn, phase, episodes, n_envs, run, plan, netns is not None)
+    check_resumable(phase, [files[process] for process in procs_of])
     if netns is None:
         rfiles = write_router_files(phase.dir, procs_of, scn.edges, run)
     else:

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 
 from bus_schema.files import atomic_write_bytes
+from load_agent.config import AgentConfig
+from load_agent.learners import Learner
 
 CHECKPOINT_FILE = "checkpoint.pt"
 
@@ -59,9 +61,24 @@ def save_checkpoint(checkpoint_dir: Path, ckpt: Checkpoint) -> None:
 
 
 def load_checkpoint(checkpoint_dir: Path) -> Checkpoint | None:
-    """The checkpoint in ``checkpoint_dir``, or None when there is none yet."""
+    """The checkpoint in ``checkpoint_dir``, or None when there is none yet; ValueError naming
+    the file and the field when one is missing."""
     path = checkpoint_dir / CHECKPOINT_FILE
     if not path.exists():
         return None
     raw = torch.load(path, map_location="cpu", weights_only=False)
+    if missing := sorted({"learner", "episodes_done"} - set(raw)):
+        raise ValueError(f"{path}: {missing[0]}: missing")
     return Checkpoint(learner=raw["learner"], episodes_done=int(raw["episodes_done"]))
+
+
+def check_checkpoint(cfg: AgentConfig) -> None:
+    """ValueError ``"<file>: learner.<field>: <why>"`` unless the checkpoint of ``cfg``'s process
+    (if it has one) loads into the learner ``cfg`` describes, as the process would load it: what
+    the launcher checks before it starts the process on an existing run directory."""
+    if (ckpt := load_checkpoint(cfg.checkpoint_dir)) is None:
+        return
+    try:
+        Learner(cfg.learner, cfg.loads, len(cfg.agent_ids), cfg.n_res).load_state_dict(ckpt.learner)
+    except ValueError as err:
+        raise ValueError(f"{cfg.checkpoint_dir / CHECKPOINT_FILE}: learner.{err}") from None

@@ -27,7 +27,8 @@ from __future__ import annotations
 import copy
 import math
 import zlib
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -139,6 +140,18 @@ class _Group:
     rng: np.random.Generator
     not_started: np.ndarray  # [n, n_loads] carried by the deterministic start rule
     hours: list[_Hour]
+
+
+@contextmanager
+def _field(name: str) -> Iterator[None]:
+    """Re-raise what goes wrong loading state field ``name`` as ``ValueError("name: why")``."""
+    try:
+        yield
+    except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as err:
+        why = (
+            f"missing {err.args[0]!r}" if isinstance(err, KeyError) else " ".join(str(err).split())
+        )
+        raise ValueError(f"{name}: {why}") from None
 
 
 def _flat(tensors: Sequence[Tensor]) -> Tensor:
@@ -374,19 +387,31 @@ class Learner:
         return copy.deepcopy(state)
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
-        if d["algo"] != self.cfg.algo:
-            raise ValueError(f"state of a {d['algo']} learner, this one is {self.cfg.algo}")
+        """Resume from ``state_dict()``'s output; ValueError ``"<field>: <why>"`` when it is not
+        this learner's (another algorithm, network size or version of the code)."""
+        if d.get("algo") != self.cfg.algo:
+            raise ValueError(
+                f"algo: state of a {d.get('algo')} learner, this one is {self.cfg.algo}"
+            )
         d = copy.deepcopy(d)
-        self.episode = int(d["episode"])
-        self.multiplier = float(d["multiplier"])
-        self._exo_cost_sum, self._exo_days = float(d["exo_cost"][0]), int(d["exo_cost"][1])
-        self.rng.bit_generator.state = d["rng"]
-        self.actor.load_state_dict(d["actor"])
-        for module, sd in zip(self._critics(), d["critics"], strict=True):
-            module.load_state_dict(sd)
-        self.critic_opt.load_state_dict(d["critic_opt"])
+        with _field("episode"):
+            self.episode = int(d["episode"])
+        with _field("multiplier"):
+            self.multiplier = float(d["multiplier"])
+        with _field("exo_cost"):
+            self._exo_cost_sum, self._exo_days = float(d["exo_cost"][0]), int(d["exo_cost"][1])
+        with _field("rng"):
+            self.rng.bit_generator.state = d["rng"]
+        with _field("actor"):
+            self.actor.load_state_dict(d["actor"])
+        with _field("critics"):
+            for module, sd in zip(self._critics(), d["critics"], strict=True):
+                module.load_state_dict(sd)
+        with _field("critic_opt"):
+            self.critic_opt.load_state_dict(d["critic_opt"])
         if self.actor_opt is not None:
-            self.actor_opt.load_state_dict(d["actor_opt"])
+            with _field("actor_opt"):
+                self.actor_opt.load_state_dict(d["actor_opt"])
 
     # ----------------------------------------------------------------- internals
 

@@ -17,6 +17,11 @@ import pytest
 import deploy.faults
 from bus_schema import children
 from deploy.cli import main
+from deploy.launcher import Phase, RunSpec, write_private_files
+from deploy.scenario import load_scenario
+from load_agent.checkpoint import Checkpoint, save_checkpoint
+from load_agent.config import AgentConfig
+from load_agent.learners import Learner
 from load_agent.loads import LoadParams
 from load_agent.metrics_log import append_metrics
 
@@ -71,6 +76,53 @@ def test_bad_input_exits_two_naming_the_problem(
     assert "no run.json" in capsys.readouterr().err
     assert main(["report", "--run-dir", str(tmp_path), "--no-figures"]) == 2
     assert "no training metrics" in capsys.readouterr().err
+
+
+def _run_json(run_dir: Path, **change: object) -> Path:
+    """A run directory whose run.json is a valid one with ``change`` (None: field removed)."""
+    run_dir.mkdir(parents=True)
+    spec = RunSpec(scenario="ieee33", algo="cmacpo", episodes=1, n_envs=1, seed=0, run="r0")
+    fields = spec.model_dump() | change
+    (run_dir / "run.json").write_text(
+        json.dumps({k: v for k, v in fields.items() if v is not None})
+    )
+    return run_dir
+
+
+def test_an_old_run_json_exits_two_naming_the_file_and_the_field(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    renamed = _run_json(tmp_path / "renamed", n_envs=None, envs=1)  # n_envs once was envs
+    gone = _run_json(tmp_path / "gone", learner={"old_setting": 1})  # a setting since removed
+    cases = [
+        (renamed, "envs: not a run.json field; n_envs: Field required"),
+        (gone, "learner: --set old_setting: not a LearnerConfig field"),
+    ]
+    for run_dir, why in cases:
+        for verb in (["up", "--episodes", "1"], ["eval"]):
+            assert main([*verb, "--run-dir", str(run_dir)]) == 2
+            err = capsys.readouterr().err
+            assert f"error: {run_dir / 'run.json'}: {why} (" in err and "new --run-dir" in err
+
+
+def test_a_checkpoint_of_another_learner_exits_two_naming_the_file_and_the_field(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before any process starts (each would crash on it and be restarted in vain)."""
+    run_dir = _run_json(tmp_path / "run")
+    spec = RunSpec.model_validate_json((run_dir / "run.json").read_text())
+    phase = Phase(run_dir, "train")
+    files = write_private_files(spec, load_scenario("ieee33"), phase, 1, 1, spec.run)
+    cfg = AgentConfig.model_validate_json(files["agent-12"].read_text())
+    other = cfg.learner.model_copy(update={"hidden": (16,)})  # written with other layers
+    learner = Learner(other, cfg.loads, len(cfg.agent_ids), cfg.n_res)
+    save_checkpoint(cfg.checkpoint_dir, Checkpoint(learner.state_dict(), 1))
+    for verb in (["up", "--episodes", "2"], ["eval"]):
+        assert main([*verb, "--run-dir", str(run_dir)]) == 2
+        err = capsys.readouterr().err
+        assert f"error: {cfg.checkpoint_dir / 'checkpoint.pt'}: learner.actor: " in err
+        assert "size mismatch" in err and "new --run-dir" in err
+    assert not (run_dir / "deployment.json").exists()  # nothing was started
 
 
 def test_faults_check_validates_the_packaged_plan(capsys: pytest.CaptureFixture[str]) -> None:

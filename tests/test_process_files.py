@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from dso_service.grid import load_grid
@@ -49,6 +51,30 @@ def test_a_checkpoint_loads_back_to_the_same_digest_and_episode(tmp_path: Path) 
     assert state_digest(fresh.state_dict()) != state_digest(state)
     fresh.load_state_dict(ckpt.learner)
     assert state_digest(fresh.state_dict()) == state_digest(state)
+
+
+@pytest.mark.parametrize(
+    "tamper, message",
+    [
+        (lambda d: d.pop("multiplier"), "multiplier: missing 'multiplier'"),
+        (lambda d: d.update(algo="ppo-lag"), "algo: state of a ppo-lag learner, this one is cpo"),
+        (lambda d: d["critics"].pop(), "critics: zip"),
+        (lambda d: d.update(actor=_other_hidden().state_dict()["actor"]), "actor: .*size mismatch"),
+    ],
+    ids=["missing", "algo", "critics", "shape"],
+)
+def test_a_state_that_does_not_fit_the_learner_names_the_field(
+    tamper: Callable[[dict], object], message: str
+) -> None:
+    learner = Learner(LearnerConfig(algo="cpo"), LOADS, 2, 2)
+    state = learner.state_dict()
+    tamper(state)
+    with pytest.raises(ValueError, match=message):
+        Learner(LearnerConfig(algo="cpo"), LOADS, 2, 2).load_state_dict(state)
+
+
+def _other_hidden() -> Learner:
+    return Learner(LearnerConfig(algo="cpo", hidden=(16,)), LOADS, 2, 2)
 
 
 def test_state_digest_sees_every_element_and_key() -> None:
