@@ -13,7 +13,6 @@ import json
 import logging
 import re
 import statistics
-import subprocess
 import sys
 import time
 from importlib import resources
@@ -21,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from bus_schema import keys
+from bus_schema import children, keys
 from bus_schema.faults import Hold, Injector, MessageFaults, MessageRule
 from bus_schema.inbox import Inbox, Liveliness
 from bus_schema.jsonlog import read_log, setup_logging
@@ -212,7 +211,7 @@ def _metrics(run_dir: Path) -> dict[str, list[dict[str, str]]]:
 def test_faults_matrix_table_agrees_with_the_runs_logs(tmp_path: Path) -> None:
     out = tmp_path / "matrix"
     argv = _matrix(out, _fast_scenario(tmp_path))
-    first = subprocess.run(argv, capture_output=True, text=True, timeout=360)
+    first = children.run(argv, capture_output=True, text=True, timeout=360)
     assert first.returncode == 0, first.stderr[-4000:]
     assert "[2/2 duplicate-bids-30] exit 0 in" in first.stderr
     assert "estimate left" in first.stderr
@@ -254,7 +253,7 @@ def test_faults_matrix_table_agrees_with_the_runs_logs(tmp_path: Path) -> None:
     md = (out / "matrix.md").read_text()
     assert "| clean |" in md and "| duplicate bids 30% |" in md and first.stdout == md
     # a re-run keeps both cells and writes the same table
-    again = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    again = children.run(argv, capture_output=True, text=True, timeout=120)
     assert again.returncode == 0, again.stderr[-4000:]
     assert again.stderr.count("finished earlier, kept") == 2
     assert (out / "matrix.md").read_text() == md
@@ -266,7 +265,7 @@ def test_a_cell_past_its_timeout_is_stopped_and_recorded(tmp_path: Path) -> None
     """A 3-s timeout stops both trainings during start-up; the matrix goes on and says so."""
     out = tmp_path / "matrix"
     argv = _matrix(out, _fast_scenario(tmp_path), "--timeout", "3")
-    run = subprocess.run(argv, capture_output=True, text=True, timeout=240)
+    run = children.run(argv, capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stderr[-4000:]
     assert run.stderr.count("timed out in") == 2
     cells = json.loads((out / "matrix.json").read_text())["cells"]
