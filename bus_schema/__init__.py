@@ -48,6 +48,7 @@ from bus_schema.messages import (
     Ready,
     Signal,
     SignalCleared,
+    group_starts,
 )
 
 __all__ = [
@@ -85,6 +86,7 @@ __all__ = [
     "dso_messages",
     "decode",
     "encode",
+    "group_starts",
     "episode_key",
     "everything",
     "everything_alive",

@@ -17,7 +17,8 @@ Kinds (each rule: key expressions, a probability, an optional episode window):
   that msgpack always detects (the contract carries no checksum, so a bit flip inside an
   array's data would decode as another valid value: that is not what this kind tests);
 - ``cut``: every payload on the keys is dropped, with probability 1, for ``duration_s`` from
-  the first payload of episode ``at_episode`` (hour ``at_hour``) on: one side of a partition.
+  the first message of episode ``at_episode`` (hour ``at_hour``) this process decodes, on any
+  key: one side of a partition.
 
 Rules on liveliness keys (``alive/**``) act on the liveliness changes a process watches too
 (a token appearing or going): ``drop`` loses the change, ``delay``, ``duplicate`` and ``reorder``
@@ -149,12 +150,23 @@ class Injector:
         self._cut_started: dict[int, float] = {}
 
     def observe(self, episode: int | None, hour: int | None) -> None:
+        """The episode and hour of a decoded message. A cut begins as soon as this process
+        has seen its hour, whatever the message's key, so both sides of a partition begin it
+        at about the same moment."""
         if episode is not None and episode >= self.episode:
             if episode > self.episode:
                 self.hour = -1
             self.episode = episode
             if hour is not None:
                 self.hour = max(self.hour, hour)
+        for i, rule in enumerate(self.rules):
+            if (
+                rule.kind == "cut"
+                and i not in self._cut_started
+                and (self.episode, self.hour) >= (rule.at_episode, rule.at_hour)
+            ):
+                self._cut_started[i] = time.monotonic()
+                self._event("cut begins", key=",".join(rule.keys), duration_s=rule.duration_s)
 
     def _rules_for(self, key: str) -> list[int]:
         found = self._matches.get(key)
@@ -170,12 +182,7 @@ class Injector:
         rule = self.rules[i]
         if rule.kind == "cut":
             started = self._cut_started.get(i)
-            if started is None:
-                if (self.episode, self.hour) < (rule.at_episode, rule.at_hour):
-                    return False
-                started = self._cut_started[i] = now
-                self._event("cut begins", key=",".join(rule.keys), duration_s=rule.duration_s)
-            return now - started < rule.duration_s
+            return started is not None and now - started < rule.duration_s
         if rule.episodes is not None and not rule.episodes[0] <= self.episode <= rule.episodes[1]:
             return False
         return rule.probability >= 1.0 or self.rng.random() < rule.probability

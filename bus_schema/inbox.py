@@ -132,6 +132,12 @@ class Inbox:
                 continue
             self._delivered.extend(self.faults.admit(item, self._hold))
 
+    def __enter__(self) -> Inbox:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def close(self) -> None:
         for handle in self._handles:
             handle.undeclare()

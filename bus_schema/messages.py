@@ -28,10 +28,13 @@ from pydantic import (
 
 from bus_schema.keys import check_agent, check_run
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Version of this contract; a message with any other ``schema`` is rejected (2: a cleared
 hour says which days the OPF did not clear, ``not_cleared``; 3: the days are cleared in groups,
-``EpisodeStart.group_sizes``, ``Signal.start`` and ``Bid.start``)."""
+``EpisodeStart.group_sizes``, ``Signal.start`` and ``Bid.start``; 4: every episode message
+names its ``attempt``, a repeated Signal names whom the DSO still waits for
+(``Signal.waiting_for``), the last Signal says whether the attempt is ``void``, and an agent
+that cannot follow an attempt says so, ``Ready.withdrawn``)."""
 
 MAX_DEMAND_MW = 50.0
 """Upper bound of one agent's demand in one day-hour, MW (the ieee33 agents peak near 1 MW,
@@ -50,6 +53,11 @@ WIRE_DTYPES = ("float32", "float64", "int64", "bool")
 """The only dtypes an array may have on the wire."""
 
 _INT64_MAX = 2**63 - 1
+
+
+def group_starts(sizes: list[int]) -> list[int]:
+    """First day (index into E) of each consecutive group of days of the given sizes."""
+    return [int(a) for a in np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)]
 
 
 class FieldError(ValueError):
@@ -187,6 +195,15 @@ class Message(_Model):
 
 
 Episode = Annotated[int, Field(ge=0, le=_INT64_MAX, description="episode counter, from 0")]
+Attempt = Annotated[
+    int,
+    Field(
+        ge=0,
+        le=_INT64_MAX,
+        description="run of the episode: the DSO's starts of it so far, from 0; a higher "
+        "attempt of the same episode replaces a lower one",
+    ),
+]
 Hour = Annotated[int, Field(ge=0, le=MAX_HORIZON_H, description="hour index within an episode")]
 Horizon = Annotated[int, Field(ge=1, le=MAX_HORIZON_H, description="hours per episode (24)")]
 
@@ -195,6 +212,7 @@ class EpisodeStart(Message):
     """``dso/episode``: the DSO starts an episode of E parallel days."""
 
     episode: Episode
+    attempt: Attempt = 0
     split: Literal["train", "eval"] = Field(description="training days or held-out test days")
     days: ndarray("int64", 1, ge=0, le=DAYS_PER_YEAR - 1, min_len=1) = Field(
         description="[E] day-of-year indices 0..364 of the E parallel days"
@@ -223,8 +241,7 @@ class EpisodeStart(Message):
     def groups(self) -> list[tuple[int, int]]:
         """(start, size) of every group of days, in day order."""
         sizes = self.group_sizes or [self.n_envs]
-        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-        return [(int(a), int(n)) for a, n in zip(starts, sizes, strict=True)]
+        return list(zip(group_starts(sizes), sizes, strict=True))
 
     envs_field: ClassVar[str] = "days"
 
@@ -296,6 +313,7 @@ class Signal(Message):
     of days that begins at ``start`` (all E days with one group)."""
 
     episode: Episode
+    attempt: Attempt = 0
     t: Hour
     horizon: Horizon
     start: int = Field(
@@ -314,6 +332,15 @@ class Signal(Message):
     forecast: Forecast | None = Field(
         description="forecast for hour t; None exactly when t == horizon"
     )
+    waiting_for: list[str] = Field(
+        default_factory=list,
+        description="a repeat of this signal: the agents the DSO still waits for in its slot "
+        "(their bid for hour t, or their Ready after the last hour); empty on the first put",
+    )
+    void: bool = Field(
+        False,
+        description="last signal only (t == horizon): the attempt is void, learn nothing from it",
+    )
 
     @field_validator("agent_ids")
     @classmethod
@@ -325,6 +352,14 @@ class Signal(Message):
         if len(set(v)) != len(v):
             raise ValueError(f"duplicate agent ids in {v}")
         return v
+
+    @model_validator(mode="after")
+    def _waiting_for_known(self) -> Signal:
+        if unknown := sorted(set(self.waiting_for) - set(self.agent_ids)):
+            raise FieldError("waiting_for", f"agents {unknown} are not in agent_ids")
+        if self.void and self.t != self.horizon:
+            raise FieldError("void", f"only the last signal (t == horizon) can void, t = {self.t}")
+        return self
 
     @model_validator(mode="after")
     def _consistent(self) -> Signal:
@@ -374,6 +409,7 @@ class Bid(Message):
     begins at ``start`` (all E days with one group)."""
 
     episode: Episode
+    attempt: Attempt = 0
     t: Annotated[int, Field(ge=0, lt=MAX_HORIZON_H, description="hour index of the bid")]
     start: int = Field(
         0, ge=0, lt=DAYS_PER_YEAR, description="first day of the group (as Signal.start)"
@@ -390,9 +426,12 @@ class Bid(Message):
 
 
 class Ready(Message):
-    """``agent/<id>/ready``: the agent finished its update and consensus for the episode."""
+    """``agent/<id>/ready``: the agent finished its update and consensus for the attempt, or
+    (``withdrawn``) it cannot follow the attempt and is not to be waited for in it."""
 
     episode: Episode
+    attempt: Attempt = 0
+    withdrawn: bool = Field(False, description="not in this attempt: do not wait for it")
 
 
 class Critic(Message):

@@ -10,7 +10,7 @@ docs/experiments.md#zenoh-behaviour):
   interrupted); join any thread reading a subscriber after the close, since a daemon thread
   still printing at interpreter shutdown aborts the process;
 - publish reliably with congestion control BLOCK (DROP, the default, loses large messages in
-  a burst);
+  a burst), except what is re-sent until it is heard (critics);
 - a put right after a remote subscriber appears can be lost: ``wait_for_subscriber`` first;
 - if the router restarts, clients reconnect and re-declare on their own.
 """
@@ -75,11 +75,15 @@ def _exit_on_sigterm(_signum: int, _frame: FrameType | None) -> None:
     raise SystemExit(0)
 
 
-def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher with reliable delivery and congestion control BLOCK (nothing is dropped)."""
+def declare_publisher(session: zenoh.Session, key: str, droppable: bool = False) -> zenoh.Publisher:
+    """A publisher with reliable delivery and congestion control BLOCK (nothing is dropped), or
+    DROP when ``droppable``: for payloads that are re-sent anyway (critics), so a receiver with
+    a full queue (a cut link) never holds up the router's other traffic."""
     return session.declare_publisher(
         key,
-        congestion_control=zenoh.CongestionControl.BLOCK,
+        congestion_control=(
+            zenoh.CongestionControl.DROP if droppable else zenoh.CongestionControl.BLOCK
+        ),
         reliability=zenoh.Reliability.RELIABLE,
     )
 

@@ -6,6 +6,8 @@ to every agent, so who waits how long for whom is defined here once.
 
 from __future__ import annotations
 
+import time
+
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -24,3 +26,33 @@ class Timing(BaseModel):
     dso_grace_s: float = Field(
         60.0, gt=0, description="an agent exits when the DSO is gone this long"
     )
+
+
+class Deadline:
+    """A deadline ``seconds`` from now that does not run while this process is stopped.
+
+    Between two calls of :meth:`left`, time beyond the wait the caller announced with
+    :meth:`waiting` plus ``stall_s`` is taken as a stall (SIGSTOP, a frozen VM) and moves the
+    deadline by it: a process that wakes after a stop does not find every peer late at once.
+    """
+
+    def __init__(self, seconds: float, stall_s: float = 1.0) -> None:
+        self._mark = time.monotonic()
+        self.at = self._mark + seconds
+        self.stall_s = stall_s
+        self.last_stall_s = 0.0
+        self._asked = 0.0
+
+    def left(self) -> float:
+        """Seconds left (<= 0: passed); sets ``last_stall_s`` to the stall found, if any."""
+        now = time.monotonic()
+        gap = now - self._mark - self._asked
+        self.last_stall_s = gap if gap > self.stall_s else 0.0
+        self.at += self.last_stall_s
+        self._mark, self._asked = now, 0.0
+        return self.at - now
+
+    def waiting(self, timeout_s: float) -> float:
+        """Announce a wait of ``timeout_s`` before the next :meth:`left`; returns it."""
+        self._asked = max(0.0, timeout_s)
+        return self._asked

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus_schema import group_starts
 from dso_service.carbon import nodal_intensity
 from dso_service.grid import Grid
 from dso_service.opf import OPF, OPFResult
@@ -78,8 +79,7 @@ def groups_of(n_envs: int, n_groups: int) -> list[tuple[int, int]]:
     be (larger first); at most E groups."""
     k = max(1, min(n_groups, n_envs))
     sizes = [n_envs // k + (g < n_envs % k) for g in range(k)]
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    return [(int(a), n) for a, n in zip(starts, sizes, strict=True)]
+    return list(zip(group_starts(sizes), sizes, strict=True))
 
 
 def rows(inputs: HourInputs, start: int, size: int) -> HourInputs:

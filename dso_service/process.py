@@ -1,17 +1,22 @@
 """The DSO process: the clock of every episode (docs/design.md#episode-protocol), wired to the bus.
 
-Per episode: publish EpisodeStart, then for t = 0..T and each group of days publish
-Signal(t) (cleared results of hour t-1, forecast for hour t), collect the live agents' bids
-for the group's hour t until a deadline, impute the missing ones, clear the group's days in
-one batched OPF; the next group's bids arrive meanwhile (docs/design.md#overlapped-clearing).
-After hour T-1, wait for every live agent's Ready, then checkpoint. All the physics is in
-``market``; this file only moves bytes and keeps time.
+Per attempt of an episode: publish EpisodeStart, then for t = 0..T and each group of days
+publish Signal(t) (cleared results of hour t-1, forecast for hour t), collect the expected
+agents' bids for the group's hour t, re-publishing the Signal to those still missing (a lost
+bid or signal costs a short retry, not the deadline), impute what the deadline leaves missing,
+and clear the group's days in one batched OPF. After hour T-1 decide whether the attempt
+counts (:data:`VOID_IMPUTED_SHARE`), say so in the last Signal, and wait for the Ready of the
+agents still in it. All the physics is in ``market``, who is waited for in ``attendance``; this
+file only moves bytes and keeps time.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
+from contextlib import ExitStack
+from dataclasses import dataclass, field
 from typing import TextIO
 
 import numpy as np
@@ -40,6 +45,8 @@ from bus_schema.faults import Injector
 from bus_schema.inbox import Inbox, Liveliness, Received
 from bus_schema.jsonlog import log_event, setup_logging
 from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_subscriber
+from bus_schema.timing import Deadline
+from dso_service.attendance import Attendance
 from dso_service.config import DSOConfig
 from dso_service.days import draw_episode
 from dso_service.grid import load_grid
@@ -57,8 +64,50 @@ from dso_service.profiles import load_profiles
 from dso_service.results import hour_result, write_result
 from dso_service.state import load_state, save_state
 
+VOID_IMPUTED_SHARE = 0.5
+"""An attempt is void (run again, learnt from by nobody) when more than this share of its
+agent-hours (agents x hours x groups of days) was imputed."""
 MAX_VOID_EPISODES = 3
-"""The DSO gives up (exit 1) after this many episodes in a row in which no agent took part."""
+"""The DSO gives up (exit 1) after this many void attempts in a row in which some agent bid."""
+MAX_EMPTY_ATTEMPTS = 10
+"""... or after this many attempts in a row in which no agent bid at all."""
+RETRY_MIN_S = 0.05
+"""Shortest wait before a Signal is re-published to the agents whose bid is missing."""
+RETRY_MAX_S = 1.0
+"""Longest wait between two re-publications (they back off by doubling up to it)."""
+
+
+@dataclass
+class Slot:
+    """One open bid slot: hour ``t`` of the group of days beginning at ``signal.start``, the
+    Signal that opened it (re-published with ``waiting_for`` while bids are missing)."""
+
+    signal: Signal
+    opened: float = field(default_factory=time.monotonic)
+
+
+@dataclass
+class Publishers:
+    episode: zenoh.Publisher
+    signal: zenoh.Publisher
+
+
+@dataclass
+class Attempt:
+    """What one attempt of an episode adds up while it runs."""
+
+    start: EpisodeStart
+    imputed: int = 0  # agent-hours imputed (per group of days)
+    slots: int = 0  # agent-hours in all
+    imputed_agents: set[str] = field(default_factory=set)
+    opf_s: float = 0.0  # time clearing
+    bids_s: float = 0.0  # time waiting for each slot's last bid
+    retries: int = 0  # signals re-published
+    aborted: bool = False  # no agent left to wait for
+
+    @property
+    def void(self) -> bool:
+        return self.aborted or self.imputed > VOID_IMPUTED_SHARE * self.slots
 
 
 class DSOService:
@@ -75,17 +124,12 @@ class DSOService:
         self.book = BidBook(cfg.agent_ids, cfg.n_envs, cfg.horizon)
         if self.state.bid_book is not None:
             self.book.load_state(self.state.bid_book)
-        self.live: set[str] = set()
-        # agents that already cost a full wait (a bid deadline or a rejoin wait) during their
-        # current absence: not waited for again until they are back
-        self.waited: set[str] = set()
-        self.late: set[str] = set()  # let a bid deadline pass and has not bid in time since
-        self.returned: set[str] = set()  # token came back since: not late from the next episode
+        self.attendance = Attendance(cfg.agent_ids)
         self.limit_mw = np.array(
             [cfg.connection_limit_mw.get(a, MAX_DEMAND_MW) for a in cfg.agent_ids]
         )
-        self.announced = False
         self.groups = groups_of(cfg.n_envs, cfg.clear_groups)  # (start, size) of each
+        self.bid_latency_s = 0.1  # running estimate of a slot's time to its last bid
 
     # --- bus plumbing -------------------------------------------------------------------
     def _handle(self, item: Received | Liveliness | None) -> Received | None:
@@ -93,78 +137,150 @@ class DSOService:
         if isinstance(item, Liveliness):
             agent_id = alive_agent_of(item.key)
             if agent_id in self.cfg.agent_ids:
-                (self.live.add if item.alive else self.live.discard)(agent_id)
-                if item.alive:  # back: waited for again, for bids from the next episode on
-                    self.waited.discard(agent_id)
-                    self.returned.add(agent_id)
+                self.attendance.token(agent_id, item.alive)
                 log_event(self.logger, "agent liveliness", agent=agent_id, alive=item.alive)
             return None
         return item
 
+    def _next(self, inbox: Inbox, deadline: Deadline, until: float = math.inf) -> Received | None:
+        """The next message before ``deadline`` (and the monotonic time ``until``), liveliness
+        handled on the way."""
+        now = time.monotonic()
+        item = self._handle(inbox.next(deadline.waiting(min(deadline.at, until) - now)))
+        return item
+
+    def _left(self, deadline: Deadline) -> float:
+        """Seconds left before ``deadline``; a stall of this process (stopped) is logged."""
+        left = deadline.left()
+        if deadline.last_stall_s:
+            stall = round(deadline.last_stall_s, 3)
+            log_event(self.logger, "dso stalled", logging.WARNING, stalled_s=stall)
+        return left
+
     def _wait_for_agents(self, inbox: Inbox, timeout_s: float) -> None:
-        """Wait until every agent is live (its token is up), at most ``timeout_s``; say who is
-        live the first time and whenever someone was missing. An agent that already cost a
-        full wait in its current absence is not waited for again."""
-        if self.announced and set(self.cfg.agent_ids) <= self.live:
+        """Wait up to ``timeout_s`` until every agent is live, except those that already cost a
+        wait in their current absence; say who is live whenever someone was missing."""
+        if not self.attendance.to_rejoin():
             return
-        self.announced = True
-        deadline = time.monotonic() + timeout_s
-        while set(self.cfg.agent_ids) - self.live - self.waited and time.monotonic() < deadline:
-            item = self._handle(inbox.next(min(0.5, max(0.0, deadline - time.monotonic()))))
-            if item is not None and isinstance(item.message, Bid):  # of an episode gone by
-                self._take_bid(item.message, agent_of(item.key), self.state.episode, -1)
-        missing = sorted(set(self.cfg.agent_ids) - self.live)
-        self.waited |= set(missing)
+        deadline = Deadline(timeout_s)
+        while self.attendance.to_rejoin() and self._left(deadline) > 0:
+            self._next(inbox, deadline, time.monotonic() + 0.5)
+        missing = sorted(self.attendance.to_rejoin())
+        self.attendance.rejoin_waited(missing)
         log_event(
             self.logger,
             "agents live",
             level=logging.WARNING if missing else logging.INFO,
-            live=sorted(self.live),
+            live=sorted(self.attendance.live()),
             missing=missing,
         )
 
-    def _collect_bids(self, inbox: Inbox, episode: int, t: int, start: int) -> None:
-        """Take bids for slot (t, start) of the episode until every live agent has bid or the
-        deadline passes; bids for the other open slots are taken on the way.
+    def _await_return(self, inbox: Inbox, run: Attempt, t: int) -> None:
+        """Every agent's token went at once: most likely this process's own link went (a
+        router restart, this process stopped), and they come back together. Give them one
+        bid deadline to return before the attempt goes on without them."""
+        deadline = Deadline(self.cfg.timing.bid_deadline_s)
+        log_event(self.logger, "every agent gone: waiting for them to return", t=t)
+        while not self.attendance.live() and self._left(deadline) > 0:
+            item = self._next(inbox, deadline, time.monotonic() + 0.5)
+            if item is not None:
+                self._take(item, run, t)
 
-        An agent that lets the deadline pass is not waited for again (for bids or Ready) until
-        it bids in time or rejoins (its bids are still taken while others are awaited): a
-        stopped agent costs one deadline, not one per hour. A bid above the agent's connection
-        limit is cut to it (the excess logged).
+    def _retry_after(self, k: int) -> float:
+        """Wait before the k-th re-publication of a slot's Signal (k = 0: the first): a few
+        times the usual time to a slot's last bid, doubling, within RETRY_MIN_S..RETRY_MAX_S."""
+        base = min(max(RETRY_MIN_S, 3.0 * self.bid_latency_s), RETRY_MAX_S)
+        return min(base * 2.0**k, RETRY_MAX_S)
+
+    def _missing_bids(self, slot: Slot) -> set[str]:
+        return {
+            a
+            for a in self.attendance.expected()
+            if not self.book.has(a, slot.signal.t, slot.signal.start)
+        }
+
+    def _collect_bids(self, inbox: Inbox, pubs: Publishers, run: Attempt, slot: Slot) -> None:
+        """Take bids for ``slot`` until every expected agent has bid or the deadline passes;
+        bids for the other open slots are taken on the way.
+
+        While bids are missing the slot's Signal is re-published naming the missing agents
+        (an agent that has bid re-sends its bid; one that lost the Signal steps it now), and
+        at hour 0 the EpisodeStart with it. If every agent's token goes at once, they get one
+        bid deadline to return. An agent that lets the deadline pass is late: not
+        waited for again until it bids in time (a stopped agent costs one deadline, not one
+        per hour). A bid above the agent's connection limit is cut to it (the excess logged).
         """
-        deadline = time.monotonic() + self.cfg.timing.bid_deadline_s
-        while any(not self.book.has(a, t, start) for a in self.live - self.late):
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                missed = sorted(a for a in self.live - self.late if not self.book.has(a, t, start))
-                self.late |= set(missed)
-                self.waited |= set(missed)
+        t, start = slot.signal.t, slot.signal.start
+        deadline = Deadline(self.cfg.timing.bid_deadline_s)
+        retries = 0
+        next_retry = slot.opened + self._retry_after(0)
+        awaited = False
+        while True:
+            if not self.attendance.live() and not awaited:
+                awaited = True
+                self._await_return(inbox, run, t)
+                deadline.left()  # the return wait was no stall
+            if not (missing := self._missing_bids(slot)):
+                break
+            if self._left(deadline) <= 0:
+                self.attendance.missed(missing)
                 log_event(
                     self.logger,
                     "bid deadline passed",
                     logging.WARNING,
-                    episode=episode,
+                    episode=run.start.episode,
+                    attempt=run.start.attempt,
                     t=t,
                     start=start,
-                    missing=missed,
+                    missing=sorted(missing),
                 )
                 break
-            item = self._handle(inbox.next(remaining))
-            if item is None or not isinstance(item.message, Bid):
-                continue
-            self._take_bid(item.message, agent_of(item.key), episode, t)
+            if (now := time.monotonic()) >= next_retry:
+                if t == 0:
+                    pubs.episode.put(encode(run.start))
+                repeat = slot.signal.model_copy(update={"waiting_for": sorted(missing)})
+                pubs.signal.put(encode(repeat))
+                run.retries += 1
+                retries += 1
+                next_retry = now + self._retry_after(retries)
+            item = self._next(inbox, deadline, next_retry)
+            if item is not None:
+                self._take(item, run, t)
+        if retries == 0:
+            latency = time.monotonic() - slot.opened
+            self.bid_latency_s += 0.2 * (latency - self.bid_latency_s)
 
-    def _take_bid(self, bid: Bid, agent_id: str | None, episode: int, t: int) -> None:
-        """Offer a bid to its open slot of ``episode`` (``t``: the hour being collected)."""
-        if agent_id is None or agent_id not in self.cfg.agent_ids:
+    def _take(self, item: Received, run: Attempt, t: int) -> None:
+        """A message while collecting bids or Ready: a bid is offered, a withdrawal noted."""
+        agent_id = agent_of(item.key)
+        if agent_id not in self.cfg.agent_ids:
             return
-        if bid.episode != episode or not self.book.is_open(bid.t, bid.start):
-            why = "late: its hour has closed" if (bid.episode, bid.t) < (episode, t) else "early"
+        msg = item.message
+        current = (msg.episode, msg.attempt) == (run.start.episode, run.start.attempt)
+        if isinstance(msg, Ready) and current and msg.withdrawn:
+            self.attendance.withdrew(agent_id)
+            log_event(self.logger, "agent withdrew", agent=agent_id, episode=msg.episode, t=t)
+        elif isinstance(msg, Bid):
+            self._take_bid(msg, agent_id, run, t)
+
+    def _take_bid(self, bid: Bid, agent_id: str, run: Attempt, t: int) -> None:
+        """Offer a bid to its open slot of the attempt (``t``: the hour being collected)."""
+        episode, attempt = run.start.episode, run.start.attempt
+        current = (bid.episode, bid.attempt) == (episode, attempt)
+        if current:
+            self.attendance.bid(agent_id, in_time=self.book.is_open(bid.t, bid.start))
+        if not current or not self.book.is_open(bid.t, bid.start):
+            why = (
+                "late: its hour has closed"
+                if (bid.episode, bid.attempt, bid.t) < (episode, attempt, t)
+                else "early"
+            )
             log_event(
                 self.logger,
                 f"bid ignored ({why})",
                 agent=agent_id,
                 bid_episode=bid.episode,
+                bid_attempt=bid.attempt,
                 bid_t=bid.t,
                 bid_start=bid.start,
                 episode=episode,
@@ -189,44 +305,66 @@ class DSOService:
             log_event(
                 self.logger,
                 "bid ignored (duplicate)",
+                logging.DEBUG,
                 agent=agent_id,
                 episode=episode,
                 t=bid.t,
                 start=bid.start,
             )
-            return
-        self.late.discard(agent_id)
 
-    def _wait_ready(self, inbox: Inbox, episode: int) -> set[str]:
-        """Ready from every agent live when the episode's last signal went out and not late.
+    def _wait_ready(
+        self, inbox: Inbox, pubs: Publishers, run: Attempt, last: list[Signal]
+    ) -> set[str]:
+        """Ready from every agent still expected after the last hour; the last Signals are
+        re-published every RETRY_MAX_S to those missing (a lost Signal or Ready costs that).
 
-        An agent that (re)joins after that never saw the episode end and is not waited for;
-        one whose token disappears is dropped at once.
+        Waited for: the agents in the attempt (expected, or gone after they bid in it: a gone
+        one is waited for again if it comes back, and a restarted process withdraws). One
+        whose token disappears, or that withdraws, is dropped at once; if every token went at
+        once, they get one bid deadline to return.
         """
-        expected = self.live - self.late
+        expected = self.attendance.expected() | self.attendance.gone(self.attendance.took_part)
         ready: set[str] = set()
-        deadline = time.monotonic() + self.cfg.timing.ready_deadline_s
-        while (expected & self.live) - ready:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+        deadline = Deadline(self.cfg.timing.ready_deadline_s)
+        next_retry = time.monotonic() + RETRY_MAX_S
+        awaited = False
+        while True:
+            missing = (expected & self.attendance.expected()) - ready
+            if not missing and not awaited and not self.attendance.live():
+                awaited = True
+                self._await_return(inbox, run, self.cfg.horizon)
+                deadline.left()  # the return wait was no stall
+                missing = (expected & self.attendance.expected()) - ready
+            if not missing:
+                break
+            if self._left(deadline) <= 0:
                 log_event(
                     self.logger,
                     "ready deadline passed",
                     logging.WARNING,
-                    episode=episode,
-                    missing=sorted((expected & self.live) - ready),
+                    episode=run.start.episode,
+                    missing=sorted(missing),
                 )
                 break
-            item = self._handle(inbox.next(remaining))
-            if item is not None and isinstance(item.message, Bid):
-                self._take_bid(item.message, agent_of(item.key), episode, self.cfg.horizon)
-            elif (
-                item is not None
-                and isinstance(item.message, Ready)
-                and item.message.episode == episode
+            if (now := time.monotonic()) >= next_retry:
+                for signal in last:
+                    repeat = signal.model_copy(update={"waiting_for": sorted(missing)})
+                    pubs.signal.put(encode(repeat))
+                run.retries += 1
+                next_retry = now + RETRY_MAX_S
+            item = self._next(inbox, deadline, next_retry)
+            if item is None:
+                continue
+            msg = item.message
+            if (
+                isinstance(msg, Ready)
+                and not msg.withdrawn
+                and (msg.episode, msg.attempt) == (run.start.episode, run.start.attempt)
                 and (agent_id := agent_of(item.key))
             ):
                 ready.add(agent_id)
+            else:
+                self._take(item, run, self.cfg.horizon)
         return ready
 
     # --- the clock ----------------------------------------------------------------------
@@ -242,112 +380,120 @@ class DSOService:
             n_envs=cfg.n_envs,
             resume_episode=self.state.episode,
         )
-        with Bus(cfg.zenoh_config) as bus:
+        with Bus(cfg.zenoh_config) as bus, ExitStack() as wiring:
             session = bus.session
             faults = Injector(cfg.faults, self.logger) if cfg.faults else None
-            inbox = Inbox(
-                session,
-                self.logger,
-                n_envs=cfg.n_envs,
-                faults=faults,
-                groups=dict(self.groups),
+            inbox = wiring.enter_context(
+                Inbox(
+                    session, self.logger, n_envs=cfg.n_envs, faults=faults, groups=dict(self.groups)
+                )
             )
             inbox.subscribe(bid_key(cfg.run, ANY_AGENT))
             inbox.subscribe(ready_key(cfg.run, ANY_AGENT))
             inbox.watch_liveliness(alive_agent_key(cfg.run, ANY_AGENT))
-            pub_episode = declare_publisher(session, episode_key(cfg.run))
-            pub_signal = declare_publisher(session, signal_key(cfg.run))
-            token = declare_token(session, alive_dso_key(cfg.run))
-            try:
-                self._wait_for_agents(inbox, cfg.timing.start_deadline_s)
-                for pub in (pub_episode, pub_signal):
-                    wait_for_subscriber(pub, cfg.timing.start_deadline_s)
-                with cfg.results_file.open("a", encoding="utf-8") as results:
-                    void = 0
-                    while self.state.episode < cfg.episodes:
-                        # a crashed agent being restarted joins at the next episode start
-                        self._wait_for_agents(inbox, cfg.timing.rejoin_deadline_s)
-                        if not self._run_episode(inbox, pub_episode, pub_signal, results):
-                            # the same days and seed again, as if it had not happened
-                            self.rng.bit_generator.state = self.state.rng
-                            if self.state.bid_book is not None:
-                                self.book.load_state(self.state.bid_book)
-                            void += 1
-                            if void >= MAX_VOID_EPISODES:
-                                log_event(
-                                    self.logger,
-                                    "no agent took part in the last episodes: giving up",
-                                    logging.ERROR,
-                                    episode=self.state.episode,
-                                    void_episodes=void,
-                                )
-                                return 1
-                            continue
-                        void = 0
-                        self.state.episode += 1
-                        self.state.rng = self.rng.bit_generator.state
-                        self.state.bid_book = self.book.state()
-                        save_state(cfg.state_dir, self.state)
-            finally:
-                token.undeclare()
-                inbox.close()
+            pubs = Publishers(
+                episode=wiring.enter_context(declare_publisher(session, episode_key(cfg.run))),
+                signal=wiring.enter_context(declare_publisher(session, signal_key(cfg.run))),
+            )
+            wiring.enter_context(declare_token(session, alive_dso_key(cfg.run)))
+            self._wait_for_agents(inbox, cfg.timing.start_deadline_s)
+            for pub in (pubs.episode, pubs.signal):
+                wait_for_subscriber(pub, cfg.timing.start_deadline_s)
+            with cfg.results_file.open("a", encoding="utf-8") as results:
+                code = self._episodes(inbox, pubs, results)
         log_event(
             self.logger,
-            "dso done",
+            "dso done" if code == 0 else "dso gave up",
+            logging.INFO if code == 0 else logging.ERROR,
             episodes=self.state.episode,
             rejected=sum(inbox.rejected.values()),
         )
+        return code
+
+    def _episodes(self, inbox: Inbox, pubs: Publishers, results: TextIO) -> int:
+        """Every remaining episode, each attempt of it until one counts; 1 on giving up."""
+        void = empty = 0  # void attempts in a row with some agent's bid / with none
+        while self.state.episode < self.cfg.episodes:
+            # a crashed agent being restarted joins at the next attempt's start
+            self._wait_for_agents(inbox, self.cfg.timing.rejoin_deadline_s)
+            run = self._run_attempt(inbox, pubs, results)
+            if not run.void:
+                void = empty = 0
+                continue
+            # the same days and seed again, as if it had not happened
+            self.rng.bit_generator.state = self.state.rng
+            if self.state.bid_book is not None:
+                self.book.load_state(self.state.bid_book)
+            if self.attendance.took_part:
+                void += 1
+            else:
+                empty += 1
+            if void >= MAX_VOID_EPISODES or empty >= MAX_EMPTY_ATTEMPTS:
+                reason = (
+                    f"{void} void attempts in a row although agents bid"
+                    if void >= MAX_VOID_EPISODES
+                    else f"{empty} attempts in a row in which no agent bid"
+                )
+                log_event(
+                    self.logger,
+                    f"giving up: {reason}",
+                    logging.ERROR,
+                    episode=self.state.episode,
+                    void_attempts=void,
+                    empty_attempts=empty,
+                )
+                return 1
         return 0
 
-    def _run_episode(
-        self,
-        inbox: Inbox,
-        pub_episode: zenoh.Publisher,
-        pub_signal: zenoh.Publisher,
-        results: TextIO,
-    ) -> bool:
-        """One episode; False (void: to be run again) when no agent bid in every hour."""
+    def _begin_attempt(self, pubs: Publishers) -> Attempt:
+        """Number and persist a new attempt of the current episode, then announce it."""
         cfg = self.cfg
-        episode = self.state.episode
-        draw = draw_episode(cfg.split, cfg.n_envs, episode, self.rng)
-        days, seed = draw.days, draw.seed
-        started = time.monotonic()
-        pub_episode.put(
-            encode(
-                EpisodeStart(
-                    run=cfg.run,
-                    episode=episode,
-                    split=cfg.split,
-                    days=days,
-                    seed=seed,
-                    horizon=cfg.horizon,
-                    group_sizes=[n for _, n in self.groups] if len(self.groups) > 1 else None,
-                )
-            )
+        attempt = self.state.attempt
+        self.state.attempt += 1  # a restarted DSO starts the next attempt, never this one
+        save_state(cfg.state_dir, self.state)
+        draw = draw_episode(cfg.split, cfg.n_envs, self.state.episode, self.rng)
+        start = EpisodeStart(
+            run=cfg.run,
+            episode=self.state.episode,
+            attempt=attempt,
+            split=cfg.split,
+            days=draw.days,
+            seed=draw.seed,
+            horizon=cfg.horizon,
+            group_sizes=[n for _, n in self.groups] if len(self.groups) > 1 else None,
         )
-        n_imputed = 0
-        took_part = np.ones(len(cfg.agent_ids), dtype=bool)
-        self.late -= self.returned
-        self.returned.clear()
-        opf_s = bids_s = 0.0  # time clearing; time waiting for each slot's last bid
+        self.attendance.begin_attempt()
+        pubs.episode.put(encode(start))
+        return Attempt(start)
+
+    def _run_attempt(self, inbox: Inbox, pubs: Publishers, results: TextIO) -> Attempt:
+        """One attempt of the current episode; counted unless void (then to be run again)."""
+        cfg = self.cfg
+        run = self._begin_attempt(pubs)
+        started = time.monotonic()
+        days = run.start.days
         inputs = hour_inputs(self.grid, self.profiles, days, 0)
-        for start, size in self.groups:
-            self._signal(pub_signal, episode, 0, start, None, rows(inputs, start, size))
+        slots = [self._signal(pubs, run, 0, start, None, rows(inputs, start, size))
+                 for start, size in self.groups]  # fmt: skip
+        last: list[Signal] = []
         for t in range(cfg.horizon):
-            log_event(self.logger, "hour open", episode=episode, t=t)
+            log_event(self.logger, "hour open", episode=run.start.episode, t=t)
             following = (
                 hour_inputs(self.grid, self.profiles, days, t + 1) if t + 1 < cfg.horizon else None
             )
             parts: list[MarketClearing] = []
-            imputed_agents: set[str] = set()
-            for start, size in self.groups:
+            hour_imputed: set[str] = set()
+            for g, (start, size) in enumerate(self.groups):
+                if not self.attendance.expected():
+                    run.aborted = True
+                    break
                 tic = time.perf_counter()
-                self._collect_bids(inbox, episode, t, start)
-                bids_s += time.perf_counter() - tic
+                self._collect_bids(inbox, pubs, run, slots[g])
+                run.bids_s += time.perf_counter() - tic
                 demand, imputed = self.book.close_hour(t, start)
-                n_imputed += int(imputed[0].sum())
-                took_part &= ~imputed[0]
-                imputed_agents |= {cfg.agent_ids[a] for a in np.flatnonzero(imputed[0])}
+                run.imputed += int(imputed[0].sum())
+                run.slots += len(cfg.agent_ids)
+                hour_imputed |= {cfg.agent_ids[a] for a in np.flatnonzero(imputed[0])}
                 tic = time.perf_counter()
                 part = clear_hour(
                     self.opf,
@@ -357,7 +503,7 @@ class DSOService:
                     demand,
                     cfg.agent_power_factor,
                 )
-                opf_s += time.perf_counter() - tic
+                run.opf_s += time.perf_counter() - tic
                 parts.append(part)
                 cleared = SignalCleared(
                     dlmp_usd_per_mwh=part.dlmp_usd_per_mwh,
@@ -368,68 +514,106 @@ class DSOService:
                     shed_mw=part.shed_mw,
                     v_pu_min=part.v_pu_min,
                 )
-                nxt = None if following is None else rows(following, start, size)
-                self._signal(pub_signal, episode, t + 1, start, cleared, nxt)
+                if following is not None:
+                    slots[g] = self._signal(
+                        pubs, run, t + 1, start, cleared, rows(following, start, size)
+                    )
+                else:  # the last signals wait for the verdict on the whole attempt
+                    last.append(self._last_signal(run, start, cleared))
+            if run.aborted:
+                break
+            run.imputed_agents |= hour_imputed
             hour = MarketClearing.concat(parts)
-            row = hour_result(cfg.split, episode, t, days, hour, sorted(imputed_agents))
+            row = hour_result(cfg.split, run.start.episode, t, days, hour, sorted(hour_imputed))
             write_result(results, row)
             if not hour.ok:
                 log_event(
                     self.logger,
                     "opf not optimal",
                     logging.WARNING,
-                    episode=episode,
+                    episode=run.start.episode,
                     t=t,
                     status=row.status,
                 )
             if following is not None:
                 inputs = following
         results.flush()
-        ready = self._wait_ready(inbox, episode)
-        counted = bool(took_part.any())
+        ready: set[str] = set()
+        if not run.void:  # counted: the DSO moves on even if it dies before the Ready wait
+            self.state.episode += 1
+            self.state.attempt = 0
+            self.state.rng = self.rng.bit_generator.state
+            self.state.bid_book = self.book.state()
+            save_state(cfg.state_dir, self.state)
+        if not run.aborted:
+            last = [s.model_copy(update={"void": run.void}) for s in last]
+            for signal in last:
+                pubs.signal.put(encode(signal))
+            if not run.void:
+                ready = self._wait_ready(inbox, pubs, run, last)
+        self.attendance.end_attempt()
+        self._log_attempt(run, ready, time.monotonic() - started)
+        return run
+
+    def _log_attempt(self, run: Attempt, ready: set[str], wall_s: float) -> None:
+        why = "no agent left to wait for" if run.aborted else "over half the agent-hours imputed"
         log_event(
             self.logger,
-            "episode done" if counted else "episode void: no agent took part in every hour",
-            logging.INFO if counted else logging.WARNING,
-            episode=episode,
-            split=cfg.split,
-            days=days.tolist(),
-            imputed_hours=n_imputed,
+            f"episode void: {why}" if run.void else "episode done",
+            logging.WARNING if run.void else logging.INFO,
+            episode=run.start.episode,
+            attempt=run.start.attempt,
+            split=self.cfg.split,
+            days=run.start.days.tolist(),
+            imputed_hours=run.imputed,
+            took_part=sorted(self.attendance.took_part),
             ready=sorted(ready),
-            opf_s=round(opf_s, 3),
-            bids_s=round(bids_s, 3),
-            wall_s=round(time.monotonic() - started, 3),
+            retries=run.retries,
+            opf_s=round(run.opf_s, 3),
+            bids_s=round(run.bids_s, 3),
+            wall_s=round(wall_s, 3),
         )
-        return counted
 
     def _signal(
         self,
-        pub_signal: zenoh.Publisher,
-        episode: int,
+        pubs: Publishers,
+        run: Attempt,
         t: int,
         start: int,
         cleared: SignalCleared | None,
-        inputs: HourInputs | None,
-    ) -> None:
-        """Publish Signal(t) of the group that begins at ``start`` (the results of its hour
-        t-1, the forecast of its hour t) and open its hour t for bids first, so that no bid
-        answering it comes before its slot."""
-        if inputs is not None:
-            size = inputs.price_usd_per_mwh.shape[0]
-            self.book.open_hour(t, start, size)
-        forecast = (
-            None
-            if inputs is None
-            else Forecast(
-                hour_of_day=t % 24,
-                price_usd_per_mwh=inputs.price_usd_per_mwh,
-                grid_ci_t_per_mwh=inputs.grid_ci_t_per_mwh,
-                res_avail_mw=inputs.res_avail_mw,
-            )
+        inputs: HourInputs,
+    ) -> Slot:
+        """Open slot (t, start) for bids, then publish its Signal (the results of the group's
+        hour t-1, the forecast of its hour t), so that no bid answering it comes before it."""
+        size = inputs.price_usd_per_mwh.shape[0]
+        self.book.open_hour(t, start, size)
+        forecast = Forecast(
+            hour_of_day=t % 24,
+            price_usd_per_mwh=inputs.price_usd_per_mwh,
+            grid_ci_t_per_mwh=inputs.grid_ci_t_per_mwh,
+            res_avail_mw=inputs.res_avail_mw,
         )
-        signal = Signal(
+        signal = self._make_signal(run, t, start, cleared, forecast)
+        slot = Slot(signal)
+        pubs.signal.put(encode(signal))
+        return slot
+
+    def _last_signal(self, run: Attempt, start: int, cleared: SignalCleared) -> Signal:
+        """Signal(T) of a group: its last hour's results, no forecast."""
+        return self._make_signal(run, self.cfg.horizon, start, cleared, None)
+
+    def _make_signal(
+        self,
+        run: Attempt,
+        t: int,
+        start: int,
+        cleared: SignalCleared | None,
+        forecast: Forecast | None,
+    ) -> Signal:
+        return Signal(
             run=self.cfg.run,
-            episode=episode,
+            episode=run.start.episode,
+            attempt=run.start.attempt,
             t=t,
             horizon=self.cfg.horizon,
             start=start,
@@ -437,4 +621,3 @@ class DSOService:
             cleared=cleared,
             forecast=forecast,
         )
-        pub_signal.put(encode(signal))

@@ -1,7 +1,8 @@
 """The DSO's resumable state: episode counter, RNG state and bid book, one JSON file.
 
-Written atomically after every episode, so a restarted DSO continues with the same day draws
-and imputation history it would have had.
+Written atomically at every attempt's start and after every counted episode, so a restarted
+DSO continues with the same day draws and imputation history it would have had, and numbers
+its next attempt above every one it announced before.
 """
 
 from __future__ import annotations
@@ -17,9 +18,11 @@ STATE_FILE = "dso_state.json"
 
 
 class DSOState(BaseModel):
-    """What the DSO needs to resume exactly: the episode counter, its RNG and the bid book."""
+    """What the DSO needs to resume exactly: the episode counter, its RNG and the bid book
+    (as at the episode's start), and how many attempts of the episode it has started."""
 
     episode: int = 0
+    attempt: int = 0
     rng: dict
     bid_book: dict | None = None
 

@@ -37,6 +37,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
+from bus_schema import group_starts
 from load_agent import cpo, ppo
 from load_agent.adam import Adam
 from load_agent.algos import ALGOS, Algo
@@ -213,6 +214,7 @@ class Learner:
         self._exo_days = 0
         self.episode = 0
         self._groups: list[_Group] = []
+        self._rng_before = self.rng.bit_generator.state
         self._train = False
 
     # ----------------------------------------------------------------- episode protocol
@@ -232,6 +234,7 @@ class Learner:
         ``group_sizes`` (default one group of E) splits the days into consecutive groups that
         ``act``/``settle`` step apart; group 0 samples from the learner's generator, group
         g > 0 from its own generator seeded by (learner seed, ``seed``, g)."""
+        self._rng_before = self.rng.bit_generator.state
         if seed is not None:
             self.rng = np.random.default_rng([self._sampling_seed, seed])
         uc = np.asarray(uc_mw, dtype=float)
@@ -242,7 +245,7 @@ class Learner:
             raise ValueError(f"group_sizes {sizes} must be positive and sum to E = {uc.shape[0]}")
         if len(sizes) > 1 and seed is None:
             raise ValueError("group_sizes: more than one group needs the episode seed")
-        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)
+        starts = group_starts(sizes)
         self._groups = [
             _Group(
                 int(start),
@@ -255,6 +258,14 @@ class Learner:
             for g, (start, n) in enumerate(zip(starts, sizes, strict=True))
         ]
         self._train = train
+
+    def discard_episode(self) -> None:
+        """Forget the episode in progress as if it had not begun (a void or superseded attempt):
+        nothing of it is learnt and the sampling generator is as it was before it."""
+        self._group(0)
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = self._rng_before
+        self._groups = []
 
     def act(self, inp: PublicInputs, deterministic: bool, group: int = 0) -> np.ndarray:
         """Demand (MW) of every load for the group's current hour, [n, n_loads] (n = the

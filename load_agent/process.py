@@ -1,11 +1,13 @@
 """The agent process: acts for E days each hour, settles privately, learns, runs consensus.
 
 The episode protocol (docs/design.md#episode-protocol) from the agent's side. On EpisodeStart
-it begins E days of its own meter data; on Signal(t) of a group of days it settles the group's
-hour t-1 from the cleared DLMP and carbon intensity at its bus, then bids for the group's hour
-t (docs/design.md#overlapped-clearing); after hour T-1 of every group it updates its learner,
-averages its critic with the neighbours heard from before a deadline (53), checkpoints
-atomically and says Ready.
+of a new attempt it begins E days of its own meter data (dropping any attempt it was in); on
+Signal(t) of a group of days it settles the group's hour t-1 from the cleared DLMP and carbon
+intensity at its bus, then bids for the group's hour t (docs/design.md#overlapped-clearing);
+a repeated Signal that names it gets its bid again. After hour T-1 of every group it updates
+its learner, averages its critic with the neighbours heard from before a deadline (53),
+checkpoints atomically and says Ready; from a void attempt it learns nothing at all. An
+attempt it cannot follow it withdraws from (``Ready.withdrawn``).
 Everything private (rewards, costs, parameters) stays in this process and its run files.
 """
 
@@ -14,7 +16,8 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from contextlib import ExitStack
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -50,7 +53,8 @@ from load_agent.learners import Learner
 from load_agent.metrics_log import append_metrics
 from load_agent.observation import ObservedClearing, public_inputs
 
-CRITIC_REPEAT_S = 1.0
+CRITIC_REPEAT_S = 0.25
+"""An agent re-puts its critic this often until the consensus deadline (critics are droppable)."""
 
 
 def _observed(cleared: SignalCleared) -> ObservedClearing:
@@ -89,6 +93,44 @@ class Publishers:
     bid_matched: bool = False
 
 
+AttemptKey = tuple[int, int]
+"""(episode, attempt): attempts are ordered by it; a higher one replaces a lower one."""
+
+
+@dataclass
+class EpisodeRun:
+    """The attempt this process follows: all of its per-episode state, dropped as a whole when
+    the next attempt begins."""
+
+    start: EpisodeStart
+    next_t: dict[int, int]  # group start -> its next hour to step
+    rewards: dict[int, list[np.ndarray]]  # group start -> hourly [n, own]
+    costs: dict[int, list[np.ndarray]]
+    bids: dict[tuple[int, int], list[bytes]] = field(default_factory=dict)  # (t, start) -> puts
+    imputed_hours: int = 0
+    void: bool = False  # a last signal said so
+    finished: bool = False  # over: every group's last hour settled, or left
+    left: bool = False  # dropped before its end (withdrawn, or replaced by a newer attempt)
+
+    @classmethod
+    def begin(cls, start: EpisodeStart) -> EpisodeRun:
+        groups = [g for g, _ in start.groups]
+        return cls(
+            start,
+            next_t=dict.fromkeys(groups, 0),
+            rewards={g: [] for g in groups},
+            costs={g: [] for g in groups},
+        )
+
+    @property
+    def key(self) -> AttemptKey:
+        return (self.start.episode, self.start.attempt)
+
+    def stepped(self, signal: Signal) -> bool:
+        """This signal's hour was stepped already (the signal is a repeat or a duplicate)."""
+        return signal.t < self.next_t[signal.start]
+
+
 class AgentProcess:
     def __init__(self, cfg: AgentConfig) -> None:
         torch.set_num_threads(1)
@@ -108,22 +150,30 @@ class AgentProcess:
                 episodes_done=self.episodes_done,
                 digest=state_digest(self.learner.state_dict()),
             )
-        self.episode: EpisodeStart | None = None
-        self.next_t: dict[int, int] = {}  # group start -> its next hour
-        self.rewards: dict[int, list[np.ndarray]] = {}  # group start -> hourly [n, own]
-        self.costs: dict[int, list[np.ndarray]] = {}
-        self.imputed_hours = 0
+        self.episode_run: EpisodeRun | None = None  # the attempt followed (kept to answer repeats)
+        self.latest: AttemptKey | None = None  # the latest attempt begun or withdrawn from
+        self.pending: dict[tuple[AttemptKey, int, int], Signal] = {}  # (key, t, start)
         self.dso_gone_since: float | None = None
-        self.dso_epoch = 0  # times the DSO's token went away: a re-run episode follows
-        self.started: tuple[int, int] | None = None  # (episode, dso_epoch) last begun
-        self.pending: dict[tuple[int, int, int], Signal] = {}  # (episode, t, start)
         self.outgoing_critic: OutgoingCritic | None = None
         # neighbours whose token is up: consensus waits for these only (a dead one is skipped)
         self.neighbours_live: set[str] = set()
         self.absent: set[str] = set()  # agents whose bids the DSO imputed in the last hour
+        self.pubs: dict[str, Publishers] = {}
+        self.critics: Inbox | None = None
+
+    @property
+    def following(self) -> EpisodeRun | None:
+        """The attempt in progress (begun, not finished)."""
+        return (
+            self.episode_run
+            if self.episode_run is not None and not self.episode_run.finished
+            else None
+        )
 
     # --- episode steps ------------------------------------------------------------------
     def _begin(self, start: EpisodeStart) -> None:
+        if (run := self.following) is not None:
+            self._drop(run, f"superseded by attempt {start.attempt} of episode {start.episode}")
         uc = self.uc_mw[:, start.days, : start.horizon]  # [n_loads, E, T]
         self.learner.begin_episode(
             np.transpose(uc, (1, 2, 0)),
@@ -131,30 +181,51 @@ class AgentProcess:
             seed=start.seed,
             group_sizes=[n for _, n in start.groups],
         )
-        self.episode = start
-        self.next_t = {g: 0 for g, _ in start.groups}
-        self.started = (start.episode, self.dso_epoch)
+        self.episode_run = EpisodeRun.begin(start)
+        self.latest = self.episode_run.key
         self.outgoing_critic = None  # a new episode: the last one's critic is of no use now
-        self.rewards = {g: [] for g, _ in start.groups}
-        self.costs = {g: [] for g, _ in start.groups}
-        self.imputed_hours = 0
         log_event(
             self.logger,
             "episode begins",
             episode=start.episode,
+            attempt=start.attempt,
             split=start.split,
             n_envs=start.n_envs,
         )
 
-    def _group(self, signal: Signal) -> int:
-        assert self.episode is not None
-        return [g for g, _ in self.episode.groups].index(signal.start)
+    def _drop(self, run: EpisodeRun, why: str) -> None:
+        """Leave the attempt in progress: the learner forgets it (nothing learnt, no metrics,
+        no checkpoint, sampling as before it)."""
+        self.learner.discard_episode()
+        run.finished = run.left = True
+        log_event(
+            self.logger,
+            f"episode dropped: {why}",
+            logging.WARNING,
+            episode=run.start.episode,
+            attempt=run.start.attempt,
+            t=min(run.next_t.values()),
+        )
 
-    def _settle(self, signal: Signal) -> None:
+    def _withdraw(self, key: AttemptKey, why: str) -> None:
+        """Tell the DSO this process cannot follow attempt ``key`` (not to be waited for)."""
+        if (run := self.following) is not None and run.key == key:
+            self._drop(run, why)
+        if self.latest is None or key > self.latest:
+            self.latest = key
+        log_event(self.logger, "withdrawn", episode=key[0], attempt=key[1], why=why)
+        self._say_ready(key, withdrawn=True)
+
+    def _group(self, run: EpisodeRun, signal: Signal) -> int:
+        return [g for g, _ in run.start.groups].index(signal.start)
+
+    def _settle(self, run: EpisodeRun, signal: Signal) -> None:
         cleared = signal.cleared
         assert cleared is not None
-        # an imputed bid, or a day the OPF did not clear, stays out of learning
-        valid = ~cleared.imputed[:, self.cols] & ~cleared.not_cleared[:, None]
+        # an imputed bid, or a day the OPF did not clear, stays out of learning; a day not
+        # cleared has no prices, so it stays out of the return and the cost too
+        cleared_days = ~cleared.not_cleared[:, None]
+        valid = ~cleared.imputed[:, self.cols] & cleared_days
         # who did not bid in this hour, for consensus (such a neighbour is not waited for)
         self.absent = {a for j, a in enumerate(signal.agent_ids) if cleared.imputed[:, j].all()}
         reward, cost = self.learner.settle(
@@ -162,13 +233,13 @@ class AgentProcess:
             cleared.ci_t_per_mwh[:, self.cols],
             valid,
             _observed(cleared),
-            group=self._group(signal),
+            group=self._group(run, signal),
         )
-        self.rewards[signal.start].append(reward)
-        self.costs[signal.start].append(cost)
-        self.imputed_hours += int((~valid).any(axis=0).sum())
+        run.rewards[signal.start].append(np.where(cleared_days, reward, 0.0))
+        run.costs[signal.start].append(np.where(cleared_days, cost, 0.0))
+        run.imputed_hours += int((~valid).any(axis=0).sum())
 
-    def _act(self, signal: Signal, pubs: dict[str, Publishers]) -> None:
+    def _act(self, run: EpisodeRun, signal: Signal) -> None:
         fc = signal.forecast
         assert fc is not None
         last = None if signal.cleared is None else _observed(signal.cleared)
@@ -180,27 +251,44 @@ class AgentProcess:
             last,
             len(signal.agent_ids),
         )
-        assert self.episode is not None
         demand = self.learner.act(
-            inputs, deterministic=self.episode.split == "eval", group=self._group(signal)
+            inputs, deterministic=run.start.split == "eval", group=self._group(run, signal)
         )
-        for i, agent_id in enumerate(self.own):
-            pub = pubs[agent_id]
+        payloads = [
+            encode(
+                Bid(
+                    run=self.cfg.run,
+                    episode=signal.episode,
+                    attempt=signal.attempt,
+                    t=signal.t,
+                    start=signal.start,
+                    demand_mw=demand[:, i],
+                )
+            )
+            for i in range(len(self.own))
+        ]
+        run.bids[(signal.t, signal.start)] = payloads
+        self._put_bids(payloads)
+
+    def _put_bids(self, payloads: list[bytes]) -> None:
+        for agent_id, payload in zip(self.own, payloads, strict=True):
+            pub = self.pubs[agent_id]
             if not pub.bid_matched:
                 pub.bid_matched = wait_for_subscriber(pub.bid, 10.0)
-            bid = Bid(
-                run=self.cfg.run,
-                episode=signal.episode,
-                t=signal.t,
-                start=signal.start,
-                demand_mw=demand[:, i],
-            )
-            pub.bid.put(encode(bid))
+            pub.bid.put(payload)
 
-    def _finish(self, pubs: dict[str, Publishers], critics: Inbox) -> None:
-        """After hour T-1: learn (train) or record (eval), then Ready."""
-        start = self.episode
-        assert start is not None
+    def _finish(self, run: EpisodeRun) -> None:
+        """After hour T-1 of every group: learn (train) or record (eval), then Ready; from a
+        void attempt nothing at all."""
+        start = run.start
+        run.finished = True
+        if run.void:
+            self.learner.discard_episode()
+            log_event(
+                self.logger, "episode void: nothing learnt", episode=start.episode,
+                attempt=start.attempt,
+            )  # fmt: skip
+            return
 
         def total(hourly: dict[int, list[np.ndarray]]) -> np.ndarray:  # [E, own] over hours
             return np.concatenate(
@@ -208,13 +296,13 @@ class AgentProcess:
                  for g, n in start.groups]
             )  # fmt: skip
 
-        ret, cost = total(self.rewards), total(self.costs)
+        ret, cost = total(run.rewards), total(run.costs)
         timing: dict[str, float] = {}  # seconds learning and in the consensus round (train)
         if start.split == "train":
             tic = time.perf_counter()
             diag = self.learner.update()
             timing["update_s"] = round(time.perf_counter() - tic, 3)
-            distance, heard = self._consensus(start.episode, pubs, critics)
+            distance, heard = self._consensus(start.episode)
             timing["consensus_s"] = round(time.perf_counter() - tic - timing["update_s"], 3)
             self.episodes_done = start.episode + 1
             state = self.learner.state_dict()
@@ -234,7 +322,7 @@ class AgentProcess:
                 diag,
                 distance,
                 heard,
-                self.imputed_hours,
+                run.imputed_hours,
             )
         else:
             append_eval(
@@ -245,30 +333,29 @@ class AgentProcess:
                 cost,
                 self.learner.episode_loads(),
             )
-        self._say_ready(start.episode, pubs)
+        self._say_ready(run.key)
         log_event(
             self.logger,
             "episode done",
             episode=start.episode,
+            attempt=start.attempt,
             split=start.split,
             mean_return=float(ret.mean()),
             mean_cost_t=float(cost.mean()),
             **timing,
         )
-        self.episode = None
 
-    def _consensus(
-        self, episode: int, pubs: dict[str, Publishers], critics: Inbox
-    ) -> tuple[float, int]:
+    def _consensus(self, episode: int) -> tuple[float, int]:
         """Average the shared critic with the neighbours heard from before the deadline (53).
 
         Waits only for live neighbours that bid in the episode's last hour; a critic that
         arrives from another one in time is still mixed in."""
         if not (self.learner.shares_critic and self.cfg.neighbours):
             return math.nan, 0
+        assert self.critics is not None
         own_id = self.own[0]
         own = self.learner.critic_vector()
-        pub = pubs[own_id].critic
+        pub = self.pubs[own_id].critic
         wait_for_subscriber(pub, self.cfg.timing.consensus_deadline_s)
         deadline = time.monotonic() + self.cfg.timing.consensus_deadline_s
         self.outgoing_critic = OutgoingCritic(
@@ -290,12 +377,12 @@ class AgentProcess:
                 ):
                     received[sender] = item.message.params
 
-        while (item := critics.next(0.0)) is not None:  # what arrived while learning
+        while (item := self.critics.next(0.0)) is not None:  # what arrived while learning
             absorb(item)
         # a live neighbour that did not bid in the last hour is stopped or dropped the episode
         while self.neighbours_live - self.absent - set(received) and time.monotonic() < deadline:
             self.outgoing_critic.put_due()
-            absorb(critics.next(min(CRITIC_REPEAT_S, max(0.0, deadline - time.monotonic()))))
+            absorb(self.critics.next(min(CRITIC_REPEAT_S, max(0.0, deadline - time.monotonic()))))
         if len(received) < len(self.cfg.neighbours):
             log_event(
                 self.logger,
@@ -321,36 +408,35 @@ class AgentProcess:
             algo=cfg.learner.algo,
             resume_episodes_done=self.episodes_done,
         )
-        with Bus(cfg.zenoh_config) as bus:
+        with Bus(cfg.zenoh_config) as bus, ExitStack() as wiring:
             session = bus.session
             # one injector for both inboxes: one seed, one view of the current episode
             faults = Injector(cfg.faults, self.logger) if cfg.faults else None
-            inbox = Inbox(session, self.logger, faults=faults)
+            inbox = wiring.enter_context(Inbox(session, self.logger, faults=faults))
             inbox.subscribe(episode_key(cfg.run))
             inbox.subscribe(signal_key(cfg.run))
             inbox.watch_liveliness(alive_dso_key(cfg.run))
-            critics = Inbox(session, self.logger, faults=faults)
+            self.critics = wiring.enter_context(Inbox(session, self.logger, faults=faults))
             for neighbour in cfg.neighbours:
-                critics.subscribe(critic_key(cfg.run, neighbour))
-                critics.watch_liveliness(alive_agent_key(cfg.run, neighbour))
-            pubs = {
+                self.critics.subscribe(critic_key(cfg.run, neighbour))
+                self.critics.watch_liveliness(alive_agent_key(cfg.run, neighbour))
+
+            def publisher(key: str, droppable: bool = False) -> zenoh.Publisher:
+                return wiring.enter_context(declare_publisher(session, key, droppable))
+
+            self.pubs = {
                 a: Publishers(
-                    bid=declare_publisher(session, bid_key(cfg.run, a)),
-                    ready=declare_publisher(session, ready_key(cfg.run, a)),
-                    critic=declare_publisher(session, critic_key(cfg.run, a)),
+                    bid=publisher(bid_key(cfg.run, a)),
+                    ready=publisher(ready_key(cfg.run, a)),
+                    critic=publisher(critic_key(cfg.run, a), droppable=True),
                 )
                 for a in self.own
             }
-            tokens = [declare_token(session, alive_agent_key(cfg.run, a)) for a in self.own]
-            try:
-                return self._loop(inbox, critics, pubs)
-            finally:
-                for token in tokens:
-                    token.undeclare()
-                inbox.close()
-                critics.close()
+            for a in self.own:
+                wiring.enter_context(declare_token(session, alive_agent_key(cfg.run, a)))
+            return self._loop(inbox)
 
-    def _loop(self, inbox: Inbox, critics: Inbox, pubs: dict[str, Publishers]) -> int:
+    def _loop(self, inbox: Inbox) -> int:
         dso_key = alive_dso_key(self.cfg.run)
         while True:
             if self.outgoing_critic is not None:
@@ -374,19 +460,22 @@ class AgentProcess:
                 continue
             msg = item.message
             if isinstance(msg, EpisodeStart):
-                if self._seen(msg):
+                key = (msg.episode, msg.attempt)
+                if self.latest is not None and key <= self.latest:
                     log_event(
-                        self.logger, "episode start ignored (already begun)", episode=msg.episode
-                    )
+                        self.logger, "episode start ignored (already seen)", episode=msg.episode,
+                        attempt=msg.attempt,
+                    )  # fmt: skip
                     continue
                 self._begin(msg)
             elif isinstance(msg, Signal):
-                self.pending[(msg.episode, msg.t, msg.start)] = msg
-            self._drain(pubs, critics)
+                self._on_signal(msg)
+            self._drain()
 
     def _dso_liveliness(self, alive: bool) -> None:
-        """The DSO's token: when it goes, the episode in progress is abandoned (the DSO runs
-        it again, from its start, when it is back), so no half episode is learnt from."""
+        """The DSO's token. While it is gone the attempt in progress is kept: a DSO that was
+        only cut off or stopped continues it, a restarted one begins a new attempt, which
+        replaces it."""
         if alive:
             if self.dso_gone_since is not None:
                 gone_s = round(time.monotonic() - self.dso_gone_since, 3)
@@ -394,88 +483,78 @@ class AgentProcess:
             self.dso_gone_since = None
             return
         self.dso_gone_since = time.monotonic()
-        self.dso_epoch += 1
         log_event(self.logger, "dso gone", logging.WARNING, episodes_done=self.episodes_done)
-        if self.episode is not None:
-            log_event(
-                self.logger,
-                "episode abandoned: the DSO went away",
-                logging.WARNING,
-                episode=self.episode.episode,
-                t=min(self.next_t.values()),
-            )
-            self.episode = None
 
-    def _seen(self, start: EpisodeStart) -> bool:
-        """An EpisodeStart already begun (a duplicate) or older than that; the same episode
-        after the DSO went away and came back is a re-run, not a duplicate."""
-        if self.started is None:
-            return False
-        episode, epoch = self.started
-        return start.episode < episode or (start.episode == episode and self.dso_epoch == epoch)
+    def _on_signal(self, signal: Signal) -> None:
+        """Buffer a signal to be stepped in hour order, or answer it if it is a repeat that
+        names this process: with the bid it already sent, its Ready, or its withdrawal."""
+        key = (signal.episode, signal.attempt)
+        asked = not set(self.own).isdisjoint(signal.waiting_for)
+        run = self.episode_run
+        if run is not None and run.key == key:
+            if run.finished or run.stepped(signal):
+                if asked:
+                    self._answer(run, signal)
+                return
+        elif self.latest is not None and key <= self.latest:
+            if asked:  # an attempt this process left or never began: it is not in it
+                self._withdraw(key, "not in this attempt")
+            return
+        elif signal.t > 0:  # a newer attempt whose start this process missed
+            self._withdraw(key, "its start was not seen")
+            return
+        self.pending[(key, signal.t, signal.start)] = signal
 
-    def _drain(self, pubs: dict[str, Publishers], critics: Inbox) -> None:
-        """Step through buffered signals in hour order, each group of days on its own.
+    def _answer(self, run: EpisodeRun, signal: Signal) -> None:
+        """A repeated signal names this process: what it sent was lost (or is still on its
+        way). The DSO waits for no Ready of a void attempt."""
+        if run.left:
+            self._withdraw(run.key, "not in this attempt")
+        elif signal.t < signal.horizon:
+            self._put_bids(run.bids[(signal.t, signal.start)])
+        elif run.finished and not run.void:
+            self._say_ready(run.key)
 
-        Signals and EpisodeStart come from different publishers, so a Signal may arrive
-        before its EpisodeStart; it waits here. An episode this process cannot follow (it
-        joined late, or an hour's signal was lost) is abandoned when a last signal arrives
-        that it cannot step, with a Ready so the DSO does not wait for it.
+    def _drain(self) -> None:
+        """Step the buffered signals of the attempt followed in hour order, each group of days
+        on its own. Signals and EpisodeStart come from different publishers, so a Signal may
+        arrive before its EpisodeStart; it waits here. A signal past the next hour means the
+        DSO closed that hour without this process: it cannot follow the attempt and withdraws.
         """
         stepped = True
-        while stepped and self.episode is not None:
+        while stepped and (run := self.following) is not None:
             stepped = False
-            for g, t in list(self.next_t.items()):
-                key = (self.episode.episode, t, g)
-                if self.episode is not None and key in self.pending:
-                    self._step(self.pending.pop(key), pubs, critics)
+            for g, t in list(run.next_t.items()):
+                signal = self.pending.pop((run.key, t, g), None)
+                if signal is not None and self.following is run:
+                    self._step(run, signal)
                     stepped = True
-        current = self.episode.episode if self.episode is not None else None
-        for (episode, t, _), signal in sorted(self.pending.items()):
-            if t != signal.horizon:
-                continue
-            if episode == current:
-                log_event(
-                    self.logger,
-                    "episode abandoned: a signal was lost",
-                    logging.WARNING,
-                    episode=episode,
-                    expected_t=min(self.next_t.values()),
-                )
-                self.episode = None
-            elif self.started is None or episode > self.started[0]:
-                log_event(
-                    self.logger,
-                    "episode skipped: its start was not seen",
-                    logging.WARNING,
-                    episode=episode,
-                )
-            self._say_ready(episode, pubs)
-            self.pending = {k: v for k, v in self.pending.items() if k[0] > episode}
-        if current is not None:
-            self.pending = {k: v for k, v in self.pending.items() if k[0] >= current}
+        if (run := self.following) is not None and any(
+            key == run.key and t > run.next_t[g] for key, t, g in self.pending
+        ):
+            self._withdraw(run.key, "a signal was lost")
+        self.pending = {
+            k: v for k, v in self.pending.items() if self.latest is None or k[0] >= self.latest
+        }
 
-    def _say_ready(self, episode: int, pubs: dict[str, Publishers]) -> None:
+    def _say_ready(self, key: AttemptKey, withdrawn: bool = False) -> None:
+        episode, attempt = key
+        payload = encode(
+            Ready(run=self.cfg.run, episode=episode, attempt=attempt, withdrawn=withdrawn)
+        )
         for agent_id in self.own:
-            pubs[agent_id].ready.put(encode(Ready(run=self.cfg.run, episode=episode)))
+            self.pubs[agent_id].ready.put(payload)
 
-    def _step(self, signal: Signal, pubs: dict[str, Publishers], critics: Inbox) -> None:
-        assert self.episode is not None
-        if signal.n_envs != dict(self.episode.groups)[signal.start]:
-            log_event(
-                self.logger,
-                "episode abandoned: signal E differs from EpisodeStart",
-                logging.WARNING,
-                episode=signal.episode,
-                t=signal.t,
-                start=signal.start,
-            )
-            self.episode = None
+    def _step(self, run: EpisodeRun, signal: Signal) -> None:
+        if signal.n_envs != dict(run.start.groups)[signal.start]:
+            self._withdraw(run.key, "signal E differs from EpisodeStart")
             return
-        self.next_t[signal.start] += 1
+        run.next_t[signal.start] += 1
         if signal.cleared is not None:
-            self._settle(signal)
+            self._settle(run, signal)
         if signal.forecast is not None:
-            self._act(signal, pubs)
-        elif all(t > signal.horizon for t in self.next_t.values()):
-            self._finish(pubs, critics)
+            self._act(run, signal)
+            return
+        run.void |= signal.void
+        if all(t > signal.horizon for t in run.next_t.values()):
+            self._finish(run)
