@@ -26,6 +26,13 @@ class Timing(BaseModel):
     dso_grace_s: float = Field(
         60.0, gt=0, description="an agent exits when the DSO is gone this long"
     )
+    void_imputed_share: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="DSO voids an attempt (runs it again, nobody learns from it) when more "
+        "than this share of its agent-hours was imputed",
+    )
 
 
 class Deadline:

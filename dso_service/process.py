@@ -5,7 +5,7 @@ publish Signal(t) (cleared results of hour t-1, forecast for hour t), collect th
 agents' bids for the group's hour t, re-publishing the Signal to those still missing (a lost
 bid or signal costs a short retry, not the deadline), impute what the deadline leaves missing,
 and clear the group's days in one batched OPF. After hour T-1 decide whether the attempt
-counts (:data:`VOID_IMPUTED_SHARE`), say so in the last Signal, and wait for the Ready of the
+counts (``Timing.void_imputed_share``), say so in the last Signal, and wait for the Ready of the
 agents still in it. All the physics is in ``market``, who is waited for in ``attendance``; this
 file only moves bytes and keeps time.
 """
@@ -64,9 +64,6 @@ from dso_service.profiles import load_profiles
 from dso_service.results import hour_result, write_result
 from dso_service.state import load_state, save_state
 
-VOID_IMPUTED_SHARE = 0.5
-"""An attempt is void (run again, learnt from by nobody) when more than this share of its
-agent-hours (agents x hours x groups of days) was imputed."""
 MAX_VOID_EPISODES = 3
 """The DSO gives up (exit 1) after this many void attempts in a row in which some agent bid."""
 MAX_EMPTY_ATTEMPTS = 10
@@ -97,6 +94,7 @@ class Attempt:
     """What one attempt of an episode adds up while it runs."""
 
     start: EpisodeStart
+    void_share: float  # Timing.void_imputed_share
     imputed: int = 0  # agent-hours imputed (per group of days)
     slots: int = 0  # agent-hours in all
     imputed_agents: set[str] = field(default_factory=set)
@@ -107,7 +105,9 @@ class Attempt:
 
     @property
     def void(self) -> bool:
-        return self.aborted or self.imputed > VOID_IMPUTED_SHARE * self.slots
+        """Aborted, or more than ``void_share`` of its agent-hours (agents x hours x groups of
+        days) imputed: run again, learnt from by nobody."""
+        return self.aborted or self.imputed > self.void_share * self.slots
 
 
 class DSOService:
@@ -464,7 +464,7 @@ class DSOService:
         )
         self.attendance.begin_attempt()
         pubs.episode.put(encode(start))
-        return Attempt(start)
+        return Attempt(start, cfg.timing.void_imputed_share)
 
     def _run_attempt(self, inbox: Inbox, pubs: Publishers, results: TextIO) -> Attempt:
         """One attempt of the current episode; counted unless void (then to be run again)."""

@@ -149,7 +149,13 @@ def test_critic_roundtrip(params: np.ndarray, rnd: int) -> None:
 def test_ready_roundtrip_and_wire_names() -> None:
     msg = Ready(run=RUN, episode=7)
     wire = msgpack.unpackb(encode(msg))
-    assert wire == {"schema": bs.SCHEMA_VERSION, "run": RUN, "episode": 7}
+    assert wire == {
+        "schema": bs.SCHEMA_VERSION,
+        "run": RUN,
+        "episode": 7,
+        "attempt": 0,
+        "withdrawn": False,
+    }
     roundtrip(bs.ready_key(RUN, "12"), msg)
 
 

@@ -63,7 +63,12 @@ def test_dso_rejects_imputes_and_stops_waiting_for_the_departed(
         episodes=1,
         n_envs=2,
         horizon=2,
-        timing=Timing(start_deadline_s=5.0, bid_deadline_s=BID_DEADLINE_S, ready_deadline_s=30.0),
+        timing=Timing(
+            start_deadline_s=5.0,
+            bid_deadline_s=BID_DEADLINE_S,
+            ready_deadline_s=30.0,
+            void_imputed_share=1.0,  # 8 of the 10 agent-hours are imputed: still counted
+        ),
         state_dir=tmp_path / "dso_state",
         results_file=tmp_path / "results.jsonl",
         log_file=tmp_path / "dso.jsonl",
