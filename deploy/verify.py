@@ -7,12 +7,14 @@ its own data (the network and profiles in ``dso_service``), so this is run by wh
 the DSO's data. The result of hour t is compared with what ``Signal(t + 1).cleared`` carried.
 
 Which bids the DSO took is read off the recording the way the DSO takes them: the bids of
-(episode, t) that arrived after ``Signal(t)`` and before ``Signal(t + 1)`` of the same group of
-days (``start``; one group of all E days unless the DSO clears in groups), the first valid
-one of each agent, cut to the agent's connection limit as the DSO cuts it. A DSO that
-re-runs an episode (restarted mid-episode, or a void episode) re-runs it from the bid book of
-its last checkpoint; a repeated ``EpisodeStart`` restores the book as it was when that episode
-first started. Differences are relative to the recorded signal's largest magnitude that hour.
+(episode, attempt, t) that arrived after ``Signal(t)`` and before ``Signal(t + 1)`` of the same
+group of days (``start``; one group of all E days unless the DSO clears in groups), the first
+valid one of each agent, cut to the agent's connection limit as the DSO cuts it. Repeats of a
+Signal or an EpisodeStart (the DSO re-publishes them while bids are missing) are read once. A
+DSO that runs an episode again (a new attempt: restarted mid-episode, or a void attempt) runs
+it from the bid book of its last checkpoint, so a new attempt restores the book as it was when
+the episode's first attempt started. Differences are relative to the recorded signal's
+largest magnitude that hour.
 """
 
 from __future__ import annotations
@@ -85,9 +87,11 @@ def verify(
     profiles = load_profiles()
     agent_bus = np.array([grid.bus_index(a) for a in scn.agent_ids])
     limit_mw = {a.agent_id: a.connection_limit_mw for a in scn.agents}
-    days: dict[int, np.ndarray] = {}
-    starts: dict[int, dict] = {}
-    pending: dict[tuple[int, int, int], dict[str, np.ndarray]] = {}  # (episode, t, start)
+    days: dict[tuple[int, int], np.ndarray] = {}  # (episode, attempt) -> its days
+    starts: dict[int, dict] = {}  # episode -> the bid book at its first attempt's start
+    seen: set[tuple[int, int, int, int]] = set()  # signals read: (episode, attempt, t, start)
+    # (episode, attempt, t, start) -> the bids taken for that slot
+    pending: dict[tuple[int, int, int, int], dict[str, np.ndarray]] = {}
     book: BidBook | None = None
     n_envs: int | None = None
     groups: dict[int, int] | None = None
@@ -106,6 +110,9 @@ def verify(
         except SchemaError:
             continue  # the DSO rejects it too
         if isinstance(msg, EpisodeStart):
+            run = (msg.episode, msg.attempt)
+            if run in days:
+                continue  # a repeat
             if book is None:
                 n_envs, groups = msg.n_envs, dict(msg.groups)
                 book = BidBook(scn.agent_ids, msg.n_envs, msg.horizon)
@@ -113,21 +120,25 @@ def verify(
                 book.load_state(starts[msg.episode])
             else:
                 starts[msg.episode] = book.state()
-            days[msg.episode] = msg.days
+            days[run] = msg.days
             unmatched += len([k for k in pending if k[0] == msg.episode])
             pending = {k: v for k, v in pending.items() if k[0] != msg.episode}
-        elif isinstance(msg, Signal) and book is not None and msg.episode in days:
+        elif isinstance(msg, Signal) and book is not None and (msg.episode, msg.attempt) in days:
+            run = (msg.episode, msg.attempt)
+            if (*run, msg.t, msg.start) in seen:
+                continue  # a repeat
+            seen.add((*run, msg.t, msg.start))
             if msg.agent_ids != scn.agent_ids:
                 raise ValueError(
                     f"{sample.key}: agent_ids {msg.agent_ids} differ from scenario "
                     f"{scenario}'s {scn.agent_ids}"
                 )
-            slot = (msg.episode, msg.t - 1, msg.start)
+            slot = (*run, msg.t - 1, msg.start)
             if msg.t > 0 and slot in pending and msg.cleared is not None:
                 bids = pending.pop(slot)
                 checks.append(
                     _check(opf, grid, profiles, agent_bus, scn.agent_power_factor, book,
-                           days[msg.episode], msg, bids)
+                           days[run], msg, bids)
                 )  # fmt: skip
                 if msg.t == msg.horizon and groups and msg.start == max(groups):
                     h = [c for c in checks if c.episode == msg.episode]
@@ -137,9 +148,9 @@ def verify(
                         f"{max(c.ci_rel for c in h):.2e} (relative)"
                     )
             if msg.t < msg.horizon:
-                pending[(msg.episode, msg.t, msg.start)] = {}
+                pending[(*run, msg.t, msg.start)] = {}
         elif isinstance(msg, Bid) and parsed.agent_id is not None:
-            hour = pending.get((msg.episode, msg.t, msg.start))
+            hour = pending.get((msg.episode, msg.attempt, msg.t, msg.start))
             if hour is not None and parsed.agent_id in limit_mw and parsed.agent_id not in hour:
                 hour[parsed.agent_id] = np.minimum(msg.demand_mw, limit_mw[parsed.agent_id])
     unmatched += len(pending)

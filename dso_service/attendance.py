@@ -88,10 +88,12 @@ class Attendance:
             self.status[agent_id] = Status.IN
 
     def missed(self, agent_ids: Iterable[str]) -> None:
-        """They let a bid deadline pass."""
+        """They let a bid deadline pass: that was their full wait for this absence (if they
+        go, the next attempt's start does not wait for them again)."""
         for a in agent_ids:
             if self.status[a] is Status.IN:
                 self.status[a] = Status.LATE
+            self.waited.add(a)
 
     def withdrew(self, agent_id: str) -> None:
         """It said it cannot follow the current attempt."""

@@ -66,8 +66,9 @@ from dso_service.state import load_state, save_state
 
 MAX_VOID_EPISODES = 3
 """The DSO gives up (exit 1) after this many void attempts in a row in which some agent bid."""
-MAX_EMPTY_ATTEMPTS = 10
-"""... or after this many attempts in a row in which no agent bid at all."""
+MAX_EMPTY_ATTEMPTS = 5
+"""... or after this many attempts in a row in which no agent bid at all (each after a rejoin
+wait for every absent agent)."""
 RETRY_MIN_S = 0.05
 """Shortest wait before a Signal is re-published to the agents whose bid is missing."""
 RETRY_MAX_S = 1.0
@@ -305,7 +306,6 @@ class DSOService:
             log_event(
                 self.logger,
                 "bid ignored (duplicate)",
-                logging.DEBUG,
                 agent=agent_id,
                 episode=episode,
                 t=bid.t,
@@ -428,6 +428,7 @@ class DSOService:
                 void += 1
             else:
                 empty += 1
+                self.attendance.waited.clear()  # wait for the absent again before the next
             if void >= MAX_VOID_EPISODES or empty >= MAX_EMPTY_ATTEMPTS:
                 reason = (
                     f"{void} void attempts in a row although agents bid"
@@ -475,85 +476,103 @@ class DSOService:
         inputs = hour_inputs(self.grid, self.profiles, days, 0)
         slots = [self._signal(pubs, run, 0, start, None, rows(inputs, start, size))
                  for start, size in self.groups]  # fmt: skip
-        last: list[Signal] = []
+        last: list[Signal] = []  # the last signals wait for the verdict on the whole attempt
         for t in range(cfg.horizon):
             log_event(self.logger, "hour open", episode=run.start.episode, t=t)
             following = (
                 hour_inputs(self.grid, self.profiles, days, t + 1) if t + 1 < cfg.horizon else None
             )
-            parts: list[MarketClearing] = []
-            hour_imputed: set[str] = set()
+            parts: list[tuple[MarketClearing, np.ndarray]] = []
             for g, (start, size) in enumerate(self.groups):
                 if not self.attendance.expected():
                     run.aborted = True
                     break
-                tic = time.perf_counter()
-                self._collect_bids(inbox, pubs, run, slots[g])
-                run.bids_s += time.perf_counter() - tic
-                demand, imputed = self.book.close_hour(t, start)
-                run.imputed += int(imputed[0].sum())
-                run.slots += len(cfg.agent_ids)
-                hour_imputed |= {cfg.agent_ids[a] for a in np.flatnonzero(imputed[0])}
-                tic = time.perf_counter()
-                part = clear_hour(
-                    self.opf,
-                    self.grid,
-                    rows(inputs, start, size),
-                    self.agent_bus,
-                    demand,
-                    cfg.agent_power_factor,
+                part, cleared = self._clear_slot(
+                    inbox, pubs, run, slots[g], rows(inputs, start, size)
                 )
-                run.opf_s += time.perf_counter() - tic
-                parts.append(part)
-                cleared = SignalCleared(
-                    dlmp_usd_per_mwh=part.dlmp_usd_per_mwh,
-                    ci_t_per_mwh=part.ci_t_per_mwh,
-                    demand_mw=demand,
-                    imputed=imputed,
-                    not_cleared=np.array([r.status != "optimal" for r in part.results]),
-                    shed_mw=part.shed_mw,
-                    v_pu_min=part.v_pu_min,
-                )
-                if following is not None:
-                    slots[g] = self._signal(
-                        pubs, run, t + 1, start, cleared, rows(following, start, size)
-                    )
-                else:  # the last signals wait for the verdict on the whole attempt
-                    last.append(self._last_signal(run, start, cleared))
+                parts.append((part, cleared.imputed[0]))
+                if following is None:
+                    last.append(self._make_signal(run, cfg.horizon, start, cleared, None))
+                else:
+                    nxt = rows(following, start, size)
+                    slots[g] = self._signal(pubs, run, t + 1, start, cleared, nxt)
             if run.aborted:
                 break
-            run.imputed_agents |= hour_imputed
-            hour = MarketClearing.concat(parts)
-            row = hour_result(cfg.split, run.start.episode, t, days, hour, sorted(hour_imputed))
-            write_result(results, row)
-            if not hour.ok:
-                log_event(
-                    self.logger,
-                    "opf not optimal",
-                    logging.WARNING,
-                    episode=run.start.episode,
-                    t=t,
-                    status=row.status,
-                )
+            self._write_hour(results, run, t, parts)
             if following is not None:
                 inputs = following
         results.flush()
-        ready: set[str] = set()
-        if not run.void:  # counted: the DSO moves on even if it dies before the Ready wait
+        ready = self._conclude(inbox, pubs, run, last)
+        self.attendance.end_attempt()
+        self._log_attempt(run, ready, time.monotonic() - started)
+        return run
+
+    def _clear_slot(
+        self, inbox: Inbox, pubs: Publishers, run: Attempt, slot: Slot, inputs: HourInputs
+    ) -> tuple[MarketClearing, SignalCleared]:
+        """Collect the slot's bids, impute the missing ones and clear its days (OPF, CEF)."""
+        t, start = slot.signal.t, slot.signal.start
+        tic = time.perf_counter()
+        self._collect_bids(inbox, pubs, run, slot)
+        run.bids_s += time.perf_counter() - tic
+        demand, imputed = self.book.close_hour(t, start)
+        run.imputed += int(imputed[0].sum())
+        run.slots += len(self.cfg.agent_ids)
+        tic = time.perf_counter()
+        part = clear_hour(
+            self.opf, self.grid, inputs, self.agent_bus, demand, self.cfg.agent_power_factor
+        )
+        run.opf_s += time.perf_counter() - tic
+        cleared = SignalCleared(
+            dlmp_usd_per_mwh=part.dlmp_usd_per_mwh,
+            ci_t_per_mwh=part.ci_t_per_mwh,
+            demand_mw=demand,
+            imputed=imputed,
+            not_cleared=np.array([r.status != "optimal" for r in part.results]),
+            shed_mw=part.shed_mw,
+            v_pu_min=part.v_pu_min,
+        )
+        return part, cleared
+
+    def _write_hour(
+        self, results: TextIO, run: Attempt, t: int, parts: list[tuple[MarketClearing, np.ndarray]]
+    ) -> None:
+        """The results line of hour t (every group's days), and a warning if it did not clear."""
+        imputed = {a for _, mask in parts for a, out in zip(self.cfg.agent_ids, mask, strict=True)
+                   if out}  # fmt: skip
+        run.imputed_agents |= imputed
+        hour = MarketClearing.concat([part for part, _ in parts])
+        row = hour_result(
+            self.cfg.split, run.start.episode, t, run.start.days, hour, sorted(imputed)
+        )
+        write_result(results, row)
+        if not hour.ok:
+            log_event(
+                self.logger,
+                "opf not optimal",
+                logging.WARNING,
+                episode=run.start.episode,
+                t=t,
+                status=row.status,
+            )
+
+    def _conclude(
+        self, inbox: Inbox, pubs: Publishers, run: Attempt, last: list[Signal]
+    ) -> set[str]:
+        """Count the attempt unless void (the state saved before anyone hears of it, so a DSO
+        that dies in the Ready wait moves on), publish the verdict, wait for Ready."""
+        if not run.void:
             self.state.episode += 1
             self.state.attempt = 0
             self.state.rng = self.rng.bit_generator.state
             self.state.bid_book = self.book.state()
-            save_state(cfg.state_dir, self.state)
-        if not run.aborted:
-            last = [s.model_copy(update={"void": run.void}) for s in last]
-            for signal in last:
-                pubs.signal.put(encode(signal))
-            if not run.void:
-                ready = self._wait_ready(inbox, pubs, run, last)
-        self.attendance.end_attempt()
-        self._log_attempt(run, ready, time.monotonic() - started)
-        return run
+            save_state(self.cfg.state_dir, self.state)
+        if run.aborted:
+            return set()
+        last = [s.model_copy(update={"void": run.void}) for s in last]
+        for signal in last:
+            pubs.signal.put(encode(signal))
+        return set() if run.void else self._wait_ready(inbox, pubs, run, last)
 
     def _log_attempt(self, run: Attempt, ready: set[str], wall_s: float) -> None:
         why = "no agent left to wait for" if run.aborted else "over half the agent-hours imputed"
@@ -597,10 +616,6 @@ class DSOService:
         slot = Slot(signal)
         pubs.signal.put(encode(signal))
         return slot
-
-    def _last_signal(self, run: Attempt, start: int, cleared: SignalCleared) -> Signal:
-        """Signal(T) of a group: its last hour's results, no forecast."""
-        return self._make_signal(run, self.cfg.horizon, start, cleared, None)
 
     def _make_signal(
         self,

@@ -285,9 +285,12 @@ class AgentProcess:
         if run.void:
             self.learner.discard_episode()
             log_event(
-                self.logger, "episode void: nothing learnt", episode=start.episode,
+                self.logger,
+                "episode void: nothing learnt",
+                episode=start.episode,
                 attempt=start.attempt,
-            )  # fmt: skip
+                digest=state_digest(self.learner.state_dict()),  # as at its last checkpoint
+            )
             return
 
         def total(hourly: dict[int, list[np.ndarray]]) -> np.ndarray:  # [E, own] over hours

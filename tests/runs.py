@@ -57,10 +57,11 @@ def lcdm(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
     )
 
 
-def fast_scenario(tmp: Path) -> Path:
-    """ieee33 with the FAST deadlines, written under ``tmp``."""
+def fast_scenario(tmp: Path, timing: dict[str, float] | None = None) -> Path:
+    """ieee33 with the FAST deadlines (and ``timing`` over them), written under ``tmp``."""
     text = resources.files("deploy.scenarios").joinpath("ieee33.toml").read_text()
-    table = "[timing]\n" + "".join(f"{k} = {v}\n" for k, v in FAST.items())
+    fields = {**FAST, **(timing or {})}
+    table = "[timing]\n" + "".join(f"{k} = {v}\n" for k, v in fields.items())
     text, n = re.subn(r"\[timing\]\n(?:[a-z_]+ = [^\n]+\n)+", table, text)
     assert n == 1
     path = tmp / "ieee33.toml"
@@ -69,12 +70,19 @@ def fast_scenario(tmp: Path) -> Path:
 
 
 def up_argv(
-    tmp: Path, name: str, episodes: int, plan: str | None, seed: int = 5, groups: int = 1
+    tmp: Path,
+    name: str,
+    episodes: int,
+    plan: str | None,
+    seed: int = 5,
+    groups: int = 1,
+    timing: dict[str, float] | None = None,
 ) -> list[str]:
-    """``lcdm up`` on the FAST scenario (E = ``groups``, each day its own group of clearing; no
-    eval) into ``tmp/name``, with fault plan ``plan`` (TOML text) if given."""
+    """``lcdm up`` on the FAST scenario (``timing`` over it; E = ``groups``, each day its own
+    group of clearing; no eval) into ``tmp/name``, with fault plan ``plan`` (TOML text) if
+    given."""
     argv = [
-        sys.executable, "-m", "deploy.cli", "up", "--scenario", str(fast_scenario(tmp)),
+        sys.executable, "-m", "deploy.cli", "up", "--scenario", str(fast_scenario(tmp, timing)),
         "--episodes", str(episodes), "--envs", str(groups), "--clear-groups", str(groups),
         "--seed", str(seed), "--run-dir", str(tmp / name), "--no-eval",
     ]  # fmt: skip
@@ -85,10 +93,16 @@ def up_argv(
 
 
 def up(
-    tmp: Path, name: str, episodes: int, plan: str | None, seed: int = 5, groups: int = 1
+    tmp: Path,
+    name: str,
+    episodes: int,
+    plan: str | None,
+    seed: int = 5,
+    groups: int = 1,
+    timing: dict[str, float] | None = None,
 ) -> Path:
     """``up_argv``'s run to the end; it must succeed. The run directory."""
-    argv = up_argv(tmp, name, episodes, plan, seed, groups)
+    argv = up_argv(tmp, name, episodes, plan, seed, groups, timing)
     done = children.run(argv, capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stderr[-4000:]
     return tmp / name

@@ -20,6 +20,7 @@ from bus_schema import Bid, Ready, Signal, children, decode, encode, keys
 from bus_schema.jsonlog import read_log
 from deploy.scenario import load_scenario
 from dso_service.config import DSOConfig
+from dso_service.process import MAX_EMPTY_ATTEMPTS
 from tests.bus_procs import Client
 from tests.runs import (
     FAST,
@@ -99,8 +100,9 @@ def test_the_dso_killed_mid_episode_reruns_it_and_changes_nothing(
     done = [e["episode"] for e in _events(run, "dso", "episode done")]
     assert done == [0, 1, 2]
     for process in AGENTS:
-        [abandoned] = _events(run, process, "episode abandoned: the DSO went away")
-        assert abandoned["episode"] == 1
+        # the restarted DSO ran episode 1 again as attempt 1, which replaced attempt 0
+        dropped = [e for e in _log(run, process) if e["event"].startswith("episode dropped")]
+        assert [(e["episode"], e["attempt"]) for e in dropped] == [(1, 0)], (process, dropped)
         # no half episode learnt from, and the re-run drew what a fault-free run draws (to
         # the last bits of the restarted DSO's fresh solver: ~1e-13 relative, measured)
         ours = [list(r.values())[:COMPARED] for r in _metrics(run, process)]
@@ -129,7 +131,7 @@ def test_the_router_killed_is_restarted_and_every_process_reconnects(tmp_path: P
     assert all(e["ready"] for e in done)  # no episode without its agents counts
     for process in AGENTS:
         assert [int(r["episode"]) for r in _metrics(run, process)][-1] == 2
-    void = _events(run, "dso", "episode void: no agent took part in every hour")
+    void = [e for e in _log(run, "dso") if e["event"].startswith("episode void")]
     [kill] = _injected(run)
     back = [
         next(e for e in _events(run, p, "dso back") if e["time"] > kill["time"]) for p in AGENTS
@@ -142,8 +144,9 @@ def test_the_router_killed_is_restarted_and_every_process_reconnects(tmp_path: P
 def test_a_dso_without_agents_runs_no_episode_and_fails(
     tmp_path: Path, bus_router: SharedRouter
 ) -> None:
-    """No false success: episodes in which no agent took part are not counted; after three
-    in a row the DSO exits 1 (so lcdm up fails) instead of reporting them done."""
+    """No false success: attempts in which no agent took part are not counted; after
+    MAX_EMPTY_ATTEMPTS in a row the DSO exits 1 (so lcdm up fails) instead of reporting them
+    done, saying why."""
     run = "tvoid"
     cfg = DSOConfig(
         run=run,
@@ -163,8 +166,10 @@ def test_a_dso_without_agents_runs_no_episode_and_fails(
     assert children.run(argv, capture_output=True, timeout=120).returncode == 1
     log = read_log(tmp_path / "dso.jsonl")
     assert not [e for e in log if e["event"] == "episode done"]
-    assert len([e for e in log if e["event"].startswith("episode void")]) == 3
-    assert not (tmp_path / "state" / "dso_state.json").exists()  # nothing was counted
+    assert len([e for e in log if e["event"].startswith("episode void")]) == MAX_EMPTY_ATTEMPTS
+    assert [e for e in log if e["event"].startswith("giving up: ")]
+    state = json.loads((tmp_path / "state" / "dso_state.json").read_text())
+    assert state["episode"] == 0  # nothing was counted
 
 
 # the run ends when the stopped agent has trained this many episodes after the one it was
@@ -219,8 +224,8 @@ def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(
     assert 1 not in episodes and len(rejoined) >= AFTER_REJOIN, episodes
     assert rejoined == list(range(rejoined[0], rejoined[0] + len(rejoined))), episodes
     print(f"  agent-17 rejoined at episode {rejoined[0]}")
-    dropped = [e for e in _log(run, "agent-17") if e["event"].startswith("episode abandoned")]
-    # (not the episode the SIGTERM cut short: every agent abandons that one)
+    dropped = [e for e in _log(run, "agent-17") if e["event"].startswith("episode dropped")]
+    # (not the episode the SIGTERM cut short: every agent drops that one)
     assert [e["episode"] for e in dropped if e["episode"] in walls] == [1]
 
 
@@ -270,23 +275,26 @@ episodes = [1, 1]
         corrupt = [e for e in injected if e["kind"] == "corrupt"]
         assert len(_events(run, process, "rejected message")) == len(corrupt), process
         starts = [e for e in injected if e["kind"] == "duplicate" and e["key"].endswith("episode")]
-        if process != "dso":
-            ignored = _events(run, process, "episode start ignored (already begun)")
-            assert len(ignored) == len(starts), process
+        if process != "dso":  # also the DSO's own repeats of an EpisodeStart are ignored
+            ignored = _events(run, process, "episode start ignored (already seen)")
+            assert len(ignored) >= len(starts), process
     dso = _events(run, "dso", "fault injected")
     # a duplicated bid: the second copy is ignored (in its hour as a duplicate, else as late)
     dup_bids = [e for e in dso if e["kind"] == "duplicate"]
     late = _events(run, "dso", "bid ignored (late: its hour has closed)")
     ignored = _events(run, "dso", "bid ignored (duplicate)")
-    assert dup_bids and len(ignored) + sum(e["agent"] in ("17", "25") for e in late) == len(
+    # (at least: a repeated Signal also brings a copy from an agent slower than the repeat)
+    assert dup_bids and len(ignored) + sum(e["agent"] in ("17", "25") for e in late) >= len(
         dup_bids
     )
-    # dropped bids are imputed and flagged; the agent counts them out of its learning
+    # a dropped bid costs a repeat of the Signal, which 19 answers with the same bid: nothing
+    # of 19's is imputed (the deadline is 3 s, a repeat comes within 1 s)
     dropped = len([e for e in dso if e["kind"] == "drop"])
     hours = [json.loads(line) for line in (run / "dso_results.jsonl").read_text().splitlines()]
-    imputed_19 = sum("19" in h["imputed"] for h in hours)
-    assert imputed_19 >= dropped > 0
-    assert sum(int(r["imputed_hours"]) for r in _metrics(run, "agent-19")) == imputed_19
+    assert dropped > 0 and not any("19" in h["imputed"] for h in hours)
+    assert sum(int(r["imputed_hours"]) for r in _metrics(run, "agent-19")) == 0
+    retries = sum(e["retries"] for e in _events(run, "dso", "episode done"))
+    assert retries >= dropped
     # 22's bids of episode 1 came after their hour: imputed, ignored as late, one deadline
     late_22 = [e for e in late if e["agent"] == "22"]
     assert len(late_22) >= 20
@@ -406,3 +414,87 @@ def test_the_combined_plan_finishes_and_is_counted(combined: Path) -> None:
     assert ev.returncode == 0, ev.stderr[-3000:]
     print(f"\ncombined: {drops} critics dropped, {partial} of {rounds} consensus rounds with "
           f"fewer neighbours; restarts {_result(run)['restarts']}")  # fmt: skip
+
+
+def test_a_void_attempt_leaves_every_agent_as_it_was(tmp_path: Path, baseline_run: Path) -> None:
+    """agent-17 killed at hour 12 of episode 1 with a void share of 5%: its 12 imputed hours
+    void attempt 0, which every other agent drops entirely (no update, metrics row or
+    checkpoint; learner digest as at its last checkpoint); attempt 1 runs the episode again
+    with 17 back, and every agent's metrics equal the fault-free run's."""
+    run = _up(
+        tmp_path, "void", 3, '[[fault]]\nkind = "kill"\ntarget = "agent-17"\nat_episode = 1\n'
+        "at_hour = 12\n", timing={"void_imputed_share": 0.05},
+    )  # fmt: skip
+    dso = _log(run, "dso")
+    void = [e for e in dso if e["event"].startswith("episode void")]
+    assert [(e["episode"], e["attempt"]) for e in void] == [(1, 0)], void
+    done = [(e["episode"], e["attempt"]) for e in _events(run, "dso", "episode done")]
+    assert done == [(0, 0), (1, 1), (2, 0)]
+    for process in AGENTS:
+        log = _log(run, process)
+        if process != "agent-17":
+            [dropped] = [e for e in log if e["event"] == "episode void: nothing learnt"]
+            saved = [e for e in log if e["event"] == "checkpoint saved"]
+            before = [e for e in saved if e["time"] < dropped["time"]]
+            assert dropped["digest"] == before[-1]["digest"] and before[-1]["episodes_done"] == 1
+        ours = [list(r.values())[:COMPARED] for r in _metrics(run, process)]
+        theirs = [list(r.values())[:COMPARED] for r in _metrics(baseline_run, process)]
+        assert [r[0] for r in ours] == ["0", "1", "2"], process  # each episode once
+        assert ours == theirs, process
+
+
+def test_bids_and_signals_lost_at_30_percent_cost_retries_not_episodes(tmp_path: Path) -> None:
+    """30% of the bids dropped at the DSO and 30% of the signals corrupted at every agent:
+    the run finishes, no attempt is void, every agent learns every episode once, and almost
+    no hour is imputed (a lost bid or signal costs a repeat, not the deadline)."""
+    plan = """seed = 9
+[[fault]]
+kind = "drop"
+keys = ["agent/*/bid"]
+probability = 0.3
+target = "dso"
+[[fault]]
+kind = "corrupt"
+keys = ["dso/signal"]
+probability = 0.3
+"""
+    run = _up(tmp_path, "lossy", 3, plan)
+    assert not [e for e in _log(run, "dso") if e["event"].startswith("episode void")]
+    done = _events(run, "dso", "episode done")
+    assert [e["episode"] for e in done] == [0, 1, 2]
+    imputed = sum(e["imputed_hours"] for e in done)
+    assert imputed <= 0.02 * 3 * 24 * len(AGENTS), imputed
+    for process in AGENTS:
+        assert [int(r["episode"]) for r in _metrics(run, process)] == [0, 1, 2], process
+    print(
+        f"\n30% bids dropped, 30% signals corrupted: {imputed} agent-hours imputed, "
+        f"{sum(e['retries'] for e in done)} repeats, walls {[e['wall_s'] for e in done]}"
+    )
+
+
+def test_duplicated_reordered_and_delayed_bids_and_signals_change_nothing(
+    tmp_path: Path, baseline_run: Path
+) -> None:
+    """Each at 30%, on bids (at the DSO) and signals (at every agent): nothing is lost, so
+    every agent's metrics equal the fault-free run's."""
+    plan = """seed = 4
+[[fault]]
+kind = "duplicate"
+keys = ["agent/*/bid", "dso/signal"]
+probability = 0.3
+[[fault]]
+kind = "reorder"
+keys = ["agent/*/bid", "dso/signal"]
+probability = 0.3
+[[fault]]
+kind = "delay"
+keys = ["agent/*/bid", "dso/signal"]
+probability = 0.3
+delay_ms = 200
+jitter_ms = 100
+"""
+    run = _up(tmp_path, "noloss", 3, plan)
+    for process in AGENTS:
+        ours = [list(r.values())[:COMPARED] for r in _metrics(run, process)]
+        theirs = [list(r.values())[:COMPARED] for r in _metrics(baseline_run, process)]
+        assert ours == theirs, process
