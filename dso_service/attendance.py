@@ -80,12 +80,14 @@ class Attendance:
         self.in_attempt = False
 
     def bid(self, agent_id: str, in_time: bool) -> None:
-        """It bid in the current attempt (``in_time``: for a slot still open)."""
+        """It bid in the current attempt (``in_time``: for a slot still open). A bid is proof
+        of life too: an agent whose token change was lost is expected again."""
         self.took_part.add(agent_id)
-        if self.status[agent_id] is Status.RETURNED or (
+        if self.status[agent_id] in (Status.RETURNED, Status.GONE) or (
             in_time and self.status[agent_id] is Status.LATE
         ):
             self.status[agent_id] = Status.IN
+            self.waited.discard(agent_id)
 
     def missed(self, agent_ids: Iterable[str]) -> None:
         """They let a bid deadline pass: that was their full wait for this absence (if they

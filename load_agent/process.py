@@ -462,6 +462,8 @@ class AgentProcess:
                     return 1  # not a clean end: the supervisor restarts this process
                 continue
             msg = item.message
+            if self.dso_gone_since is not None:  # heard from: its token's return was lost
+                self._dso_liveliness(alive=True)
             if isinstance(msg, EpisodeStart):
                 key = (msg.episode, msg.attempt)
                 if self.latest is not None and key <= self.latest:

@@ -76,6 +76,15 @@ def test_an_agent_that_bid_and_flickered_is_still_in_the_attempt() -> None:
     assert att.status["17"] is Status.RETURNED
 
 
+def test_a_bid_from_an_agent_thought_gone_makes_it_expected() -> None:
+    """Its token's return was lost (or came later than its bid): the bid proves it is there."""
+    att = _attending()
+    att.begin_attempt()
+    att.token("17", alive=False)
+    att.bid("17", in_time=True)
+    assert att.status["17"] is Status.IN and "17" in att.expected()
+
+
 def test_a_withdrawn_agent_is_not_waited_for_in_that_attempt_only() -> None:
     att = _attending()
     att.begin_attempt()
