@@ -108,8 +108,9 @@ def declare_subscriber(
     session: zenoh.Session, key: str, ring_capacity: int | None = None
 ) -> zenoh.Subscriber:
     """A subscriber with a channel handler: FIFO by default (blocks the sender when full), or a
-    ring of ``ring_capacity`` samples keeping the newest (critic subscribers: a slow consumer
-    drops stale parameters instead of stalling the neighbours). Read with ``recv``/``try_recv``.
+    ring of ``ring_capacity`` samples keeping the newest. Read with ``recv``/``try_recv``. (The
+    recorder uses the FIFO; the processes read through ``bus_schema.inbox.Inbox`` callbacks,
+    and their critics travel on droppable publishers, so no ring is used for them.)
     """
     handler = zenoh.handlers.RingChannel(ring_capacity) if ring_capacity else None
     return session.declare_subscriber(key, handler)
