@@ -69,12 +69,18 @@ class Attendance:
         self.waited |= set(agent_ids)
 
     def begin_attempt(self) -> None:
-        """A new attempt: every live agent is expected again."""
+        """A new attempt: every live agent is expected again, except a late one (it is not
+        waited for until it bids in time or its token comes back, so a stopped agent costs
+        one deadline, not one per attempt), unless no other agent is left to wait for."""
         self.in_attempt = True
         self.took_part.clear()
         for a, s in self.status.items():
-            if s is not Status.GONE:
+            if s in (Status.WITHDRAWN, Status.RETURNED):
                 self.status[a] = Status.IN
+        if not self.expected():
+            for a, s in self.status.items():
+                if s is Status.LATE:
+                    self.status[a] = Status.IN
 
     def end_attempt(self) -> None:
         self.in_attempt = False

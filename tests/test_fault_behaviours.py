@@ -40,6 +40,10 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(900)]  # whole runs, 
 SCN = load_scenario("ieee33")
 AGENTS = [f"agent-{a}" for a in SCN.agent_ids]
 COMPARED = 12  # metrics columns episode .. loss_c: the learning itself (test_deployment)
+# the stop test ends when the stopped agent has trained this many episodes after the one it
+# was stopped in (at most N_STOP episodes: the DSO does not wait for it, so the run must
+# outlast the 12 s stop and the rejoin however fast it goes, 0.5 s an episode under load)
+AFTER_REJOIN, N_STOP = 3, 80
 # the helpers' old names here (other modules import them from this one)
 _scenario, _up, _log, _events, _metrics = fast_scenario, up, log, events, metrics
 
@@ -53,10 +57,11 @@ def _injected(run_dir: Path) -> list[dict]:
 
 
 def test_an_agent_killed_mid_episode_is_left_out_then_resumes(tmp_path: Path) -> None:
-    run = _up(
-        tmp_path, "kill", 4, '[[fault]]\nkind = "kill"\ntarget = "agent-17"\nat_episode = 1\n'
-        "at_hour = 6\n",
-    )  # fmt: skip
+    """Runs until agent-17, restarted by the supervisor, has trained one episode again (its
+    restart takes 5-20 s on a loaded machine: the DSO runs episodes without it meanwhile)."""
+    plan = '[[fault]]\nkind = "kill"\ntarget = "agent-17"\nat_episode = 1\nat_hour = 6\n'
+    run = tmp_path / "kill"
+    up_until(up_argv(tmp_path, "kill", N_STOP, plan), run, trained_after("agent-17", 1, 1))
     [kill] = _injected(run)
     gone = next(
         e
@@ -68,22 +73,23 @@ def test_an_agent_killed_mid_episode_is_left_out_then_resumes(tmp_path: Path) ->
     assert waited < 1.0
     assert _result(run)["restarts"]["agent-17"] == 1
     done = {e["episode"]: e for e in _events(run, "dso", "episode done")}
-    assert sorted(done) == [0, 1, 2, 3]
-    assert "17" not in done[1]["ready"] and "17" in done[3]["ready"]
+    assert sorted(done) == list(range(len(done)))
+    episodes = [int(r["episode"]) for r in _metrics(run, "agent-17")]
+    back = episodes[1]  # the first episode it trained after its restart
+    assert "17" not in done[1]["ready"] and "17" in done[back]["ready"]
     assert not _events(run, "dso", "bid deadline passed")  # its token said it was gone
     # its neighbours mixed over the survivors; it resumed from its checkpoint and rejoined
     for neighbour in ("agent-12", "agent-19"):
         heard = {int(r["episode"]): int(r["neighbours_heard"]) for r in _metrics(run, neighbour)}
-        assert heard[0] == 2 and heard[1] == 1 and heard[3] == 2, (neighbour, heard)
+        assert heard[0] == 2 and heard[1] == 1 and heard[back] == 2, (neighbour, heard)
     log = _log(run, "agent-17")
     loaded = next(e for e in log if e["event"] == "checkpoint loaded")
     saved = [e for e in log if e["event"] == "checkpoint saved" and e["time"] < loaded["time"]]
     # the last checkpoint it saved, with its episode count (was test_deployment's resume test)
     assert loaded["digest"] == saved[-1]["digest"]
     assert loaded["episodes_done"] == saved[-1]["episodes_done"]
-    episodes = [int(r["episode"]) for r in _metrics(run, "agent-17")]
-    assert episodes[:1] == [0] and 1 not in episodes and episodes[-1] == 3, episodes
-    print(f"  agent-17 rejoined at episode {episodes[1]}")
+    assert episodes[:1] == [0] and 1 not in episodes, episodes
+    print(f"  agent-17 rejoined at episode {back}")
 
 
 def test_the_dso_killed_mid_episode_reruns_it_and_changes_nothing(
@@ -170,12 +176,6 @@ def test_a_dso_without_agents_runs_no_episode_and_fails(
     assert [e for e in log if e["event"].startswith("giving up: ")]
     state = json.loads((tmp_path / "state" / "dso_state.json").read_text())
     assert state["episode"] == 0  # nothing was counted
-
-
-# the run ends when the stopped agent has trained this many episodes after the one it was
-# stopped in (at most N_STOP episodes: the DSO does not wait for it, so the run must outlast
-# the 12 s stop and the rejoin however fast it goes, 0.5 s an episode seen under load)
-AFTER_REJOIN, N_STOP = 3, 80
 
 
 @pytest.mark.parametrize("groups", [1, 2])

@@ -48,8 +48,22 @@ def test_a_late_agent_is_not_waited_for_until_it_bids_in_time() -> None:
     assert att.status["17"] is Status.IN
     att.missed(["17"])
     att.end_attempt()
-    att.begin_attempt()  # a new attempt waits for it again
+    att.begin_attempt()  # not in a new attempt either: a stopped agent costs one deadline
+    assert att.status["17"] is Status.LATE
+    att.token("17", alive=False)
+    att.token("17", alive=True)  # its token came back: waited for again
+    att.end_attempt()
+    att.begin_attempt()
     assert att.status["17"] is Status.IN
+
+
+def test_a_late_agent_is_waited_for_when_nobody_else_is() -> None:
+    att = _attending()
+    att.begin_attempt()
+    att.missed(AGENTS)
+    att.end_attempt()
+    att.begin_attempt()
+    assert att.expected() == set(AGENTS)
 
 
 def test_a_returning_agent_is_waited_for_once_it_has_bid_in_the_attempt() -> None:
