@@ -296,9 +296,10 @@ episodes = [1, 1]
     retries = sum(e["retries"] for e in _events(run, "dso", "episode done"))
     assert retries >= dropped
     # 22's bids of episode 1 came after their hour: imputed, ignored as late, one deadline
+    # (those that arrive before the run ends: the hours close fast once 22 is late)
     late_22 = [e for e in late if e["agent"] == "22"]
-    assert len(late_22) >= 20
-    assert sum("22" in h["imputed"] for h in hours if h["episode"] == 1) >= 20
+    assert late_22 and all(e["bid_episode"] == 1 for e in late_22)
+    assert sum("22" in h["imputed"] for h in hours if h["episode"] == 1) == 24
     missed = [e["missing"] for e in _events(run, "dso", "bid deadline passed")]
     assert sum("22" in m for m in missed) == 1, missed
     print(f"\nmessages: {len(dup_bids)} duplicate bids ignored, {dropped} dropped bids "
@@ -327,7 +328,13 @@ def test_an_oversized_bid_is_cut_and_an_uncleared_hour_is_flagged(
             episodes=1,
             n_envs=2,
             horizon=2,
-            timing={**FAST, "start_deadline_s": 3.0, "rejoin_deadline_s": 1.0},
+            # 3 of 5 agents absent: 60% of the agent-hours imputed, still counted here
+            timing={
+                **FAST,
+                "start_deadline_s": 3.0,
+                "rejoin_deadline_s": 1.0,
+                "void_imputed_share": 1.0,
+            },
             connection_limit_mw={"12": 0.5},
             state_dir=tmp_path / "state",
             results_file=tmp_path / "results.jsonl",
