@@ -71,8 +71,11 @@ MAX_EMPTY_ATTEMPTS = 5
 wait for every absent agent)."""
 RETRY_MIN_S = 0.05
 """Shortest wait before a Signal is re-published to the agents whose bid is missing."""
-RETRY_MAX_S = 1.0
+RETRY_MAX_S = 0.5
 """Longest wait between two re-publications (they back off by doubling up to it)."""
+READY_RETRY_S = 1.0
+"""Wait between two re-publications of the last Signals to agents whose Ready is missing (an
+agent learns for a while before it says Ready)."""
 
 
 @dataclass
@@ -190,7 +193,7 @@ class DSOService:
     def _retry_after(self, k: int) -> float:
         """Wait before the k-th re-publication of a slot's Signal (k = 0: the first): a few
         times the usual time to a slot's last bid, doubling, within RETRY_MIN_S..RETRY_MAX_S."""
-        base = min(max(RETRY_MIN_S, 3.0 * self.bid_latency_s), RETRY_MAX_S)
+        base = min(max(RETRY_MIN_S, 2.0 * self.bid_latency_s), RETRY_MAX_S)
         return min(base * 2.0**k, RETRY_MAX_S)
 
     def _missing_bids(self, slot: Slot) -> set[str]:
@@ -316,7 +319,7 @@ class DSOService:
         self, inbox: Inbox, pubs: Publishers, run: Attempt, last: list[Signal]
     ) -> set[str]:
         """Ready from every agent still expected after the last hour; the last Signals are
-        re-published every RETRY_MAX_S to those missing (a lost Signal or Ready costs that).
+        re-published every READY_RETRY_S to those missing (a lost Signal or Ready costs that).
 
         Waited for: the agents in the attempt (expected, or gone after they bid in it: a gone
         one is waited for again if it comes back, and a restarted process withdraws). One
@@ -326,7 +329,7 @@ class DSOService:
         expected = self.attendance.expected() | self.attendance.gone(self.attendance.took_part)
         ready: set[str] = set()
         deadline = Deadline(self.cfg.timing.ready_deadline_s)
-        next_retry = time.monotonic() + RETRY_MAX_S
+        next_retry = time.monotonic() + READY_RETRY_S
         awaited = False
         while True:
             missing = (expected & self.attendance.expected()) - ready
@@ -351,7 +354,7 @@ class DSOService:
                     repeat = signal.model_copy(update={"waiting_for": sorted(missing)})
                     pubs.signal.put(encode(repeat))
                 run.retries += 1
-                next_retry = now + RETRY_MAX_S
+                next_retry = now + READY_RETRY_S
             item = self._next(inbox, deadline, next_retry)
             if item is None:
                 continue
