@@ -121,7 +121,7 @@ def learner_config(algo: Algo, seed: int, k: int, overrides: Mapping[str, Any]) 
 
 def parse_settings(items: Sequence[str]) -> dict[str, Any]:
     """``KEY=VALUE`` strings (``--set``) as a dict; VALUE is read as JSON when it parses
-    (``0.05``, ``false``, ``[64, 64]``), else kept as a string (``team_estimate``)."""
+    (``0.05``, ``false``, ``[64, 64]``), else kept as a string (``cmacpo``)."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, value = item.partition("=")

@@ -1,7 +1,7 @@
 """The in-process episode loop: learners and a market in one process, without the bus.
 
 It calls the learners through exactly the API the agent process uses (begin_episode / act /
-settle(cleared=...) / update) and runs consensus (53) with ``consensus.mix`` over
+settle / update) and runs consensus (53) with ``consensus.mix`` over
 ``critic_vector`` for learners that share their critic, after every training episode, as
 load_agent/process.py does over the bus. What clears an hour is a ``Market``, passed in: the
 DSO's real OPF in ``lcdm simulate`` (deploy/simulate.py), or the synthetic linear rule of the
@@ -102,9 +102,7 @@ def run_days(
             last = market.clear(days, t, demand)
             for learner, cols in groups:
                 c = list(cols)
-                r, k = learner.settle(
-                    last.dlmp_usd_per_mwh[:, c], last.ci_t_per_mwh[:, c], valid, last
-                )
+                r, k = learner.settle(last.dlmp_usd_per_mwh[:, c], last.ci_t_per_mwh[:, c], valid)
                 rewards[:, c] += r
                 costs[:, c] += k
         diags = [learner.update() for learner, _ in groups]

@@ -8,11 +8,11 @@ ones) and runs the episode protocol (docs/design.md#episode-protocol) through
 The reward critic V(s_pub) of a networked learner sees public inputs only and is TD(lambda)-
 trained on the learner's own reward; ``critic_vector`` is what consensus (53) averages, so every
 V_i tracks the value of the team-average reward (Zhang et al. 2018). The actor's TD error uses
-the own reward r_i (43) by default; ``actor_reward="team_estimate"`` regresses a reward head
-r_hat(s_pub+) on the post-decision public observation (their Algorithm 2), which misattributes
-the utility here because the public cleared demand cannot tell adjustable from transferable
-load. The cost critic is local (public + private input). The constraint value is
-c = J_C - (1 - cost_margin) x allowance, undiscounted over the day; cost advantages are
+the own reward r_i (43): a reward head r_hat(s_pub+) on the post-decision public observation
+(their Algorithm 2) misattributes the utility here, because the public cleared demand cannot
+tell adjustable from transferable load (docs/experiments.md, "Learner design choices"; it was
+removed after it did worse). The cost critic is local (public + private input). The constraint
+value is c = J_C - (1 - cost_margin) x allowance, undiscounted over the day; cost advantages are
 centred, not scaled.
 
 ``split_exogenous`` (default on) leaves the uncontrollable load's payment and emission out of
@@ -30,7 +30,7 @@ import zlib
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -47,7 +47,6 @@ from load_agent.gae import gae
 from load_agent.loads import LoadParams, LoadState, settle
 from load_agent.observation import (
     PRIVATE_DIM,
-    ObservedClearing,
     ObsScales,
     PublicInputs,
     private_obs,
@@ -92,11 +91,6 @@ class LearnerConfig(BaseModel):
     penalty_coef: float = Field(200.0, ge=0, description="ppo-penalty: $ per t over allowance")
     lagrangian_lr: float = Field(0.05, gt=0, description="ppo-lag: multiplier step per t")
     lagrangian_init: float = Field(0.0, ge=0)
-    actor_reward: Literal["local", "team_estimate"] = Field(
-        "local",
-        description="networked algos: the actor's TD error uses the own reward r_i (43) or the "
-        "consensus reward head r_hat(s_pub+) (Zhang et al. 2018, Algorithm 2)",
-    )
     cost_margin: float = Field(
         0.05, ge=0, lt=1, description="aim at (1 - margin) x allowance: room for cost noise"
     )
@@ -127,7 +121,6 @@ class _Hour:
     exo_reward: np.ndarray | None = None
     exo_cost: np.ndarray | None = None
     valid: np.ndarray | None = None
-    post: np.ndarray | None = None
 
 
 @dataclass
@@ -180,9 +173,6 @@ class Learner:
             raise ValueError(f"{cfg.algo} is a networked algorithm: one load per learner")
         self.shares_critic = self.spec.shares_critic
         self.learns = self.spec.learns
-        self.uses_reward_head = (
-            self.learns and not self.centralised and cfg.actor_reward == "team_estimate"
-        )
         self.allowance_t = float(sum(p.allowance_t for p in self.loads))
         self.n_loads = len(self.loads)
         self.d_pub = public_dim(n_agents_public, n_res)
@@ -198,11 +188,6 @@ class Learner:
         self.actor = HybridPolicy(d_obs, self.n_loads, cfg.hidden, gen)
         critic_in = d_obs if self.centralised else self.d_pub
         self.value = ValueNet(critic_in, cfg.hidden, cfg.value_norm_beta, gen)
-        self.reward_head = (
-            ValueNet(self.d_pub, cfg.hidden, cfg.value_norm_beta, gen)
-            if self.uses_reward_head
-            else None
-        )
         self.cost_value = ValueNet(d_obs, cfg.hidden, cfg.value_norm_beta, gen)
         critic_params = [p for m in self._critics() for p in m.parameters()]
         self.critic_opt = Adam(critic_params, lr=cfg.critic_lr)
@@ -276,11 +261,6 @@ class Learner:
             raise RuntimeError("act() called again before the last hour was settled")
         if state.t >= self.horizon:
             raise RuntimeError("the episode's horizon is over: call update()")
-        if self.reward_head is not None and hours and hours[-1].post is None:
-            last = ObservedClearing(
-                inp.last_dlmp_usd_per_mwh, inp.last_ci_t_per_mwh, inp.last_demand_mw
-            )
-            hours[-1].post = self._post(hours[-1].inp, last)
         pub = public_obs(inp, self.cfg.obs_scales)
         obs = np.concatenate([pub, private_obs(state, grp.uc[:, state.t])], axis=1)
         forced_on, free = state.mask()
@@ -305,16 +285,12 @@ class Learner:
         dlmp_usd_per_mwh: np.ndarray,
         ci_t_per_mwh: np.ndarray,
         valid: np.ndarray,
-        cleared: ObservedClearing | None = None,
         group: int = 0,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Settle the group's hour last acted: (reward $, cost t), each [n, n_loads].
 
         ``dlmp``/``ci`` are at the own buses; ``valid`` is False where the DSO imputed the bid
-        (such samples stay out of the learning batch). ``cleared`` (the Signal's results of this
-        hour at every agent bus) feeds the reward head of ``actor_reward="team_estimate"``; there
-        it may be omitted except for the last hour of a training episode (no later ``act``
-        brings it); other learners ignore it."""
+        or did not clear the day (such samples stay out of the learning batch)."""
         grp = self._group(group)
         if not grp.hours or grp.hours[-1].reward is not None:
             raise RuntimeError("settle() without an unsettled act()")
@@ -327,8 +303,6 @@ class Learner:
             hour.uc_mw, 0.0 * hour.p_a_mw, dlmp_usd_per_mwh, ci_t_per_mwh, self.loads
         )
         hour.valid = np.broadcast_to(np.asarray(valid, dtype=bool), reward.shape).copy()
-        if cleared is not None and self.reward_head is not None:
-            hour.post = self._post(hour.inp, cleared)
         grp.state.add_emission(cost)
         return reward, cost
 
@@ -347,7 +321,7 @@ class Learner:
             "allowance": self.allowance_t,
             "valid_fraction": float(np.mean([valid[:, t].mean() for t in range(self.horizon)])),
         }
-        for key in ("loss_v", "loss_r", "loss_c", "kl", "entropy", "cpo_case", "lam", "nu"):
+        for key in ("loss_v", "loss_c", "kl", "entropy", "cpo_case", "lam", "nu"):
             diag[key] = math.nan
         diag.update(accepted_fraction=math.nan, c=math.nan, multiplier=math.nan)
         self.episode += 1
@@ -427,13 +401,12 @@ class Learner:
     # ----------------------------------------------------------------- internals
 
     def _critics(self) -> list[nn.Module]:
-        heads = [] if self.reward_head is None else [self.reward_head]
-        return [self.value, *heads, self.cost_value]
+        return [self.value, self.cost_value]
 
     def _shared(self) -> list[nn.Module]:
         if not self.shares_critic:
             raise RuntimeError(f"{self.cfg.algo} does not share its critic")
-        return [self.value] if self.reward_head is None else [self.value, self.reward_head]
+        return [self.value]
 
     def _group(self, group: int) -> _Group:
         if not self._groups:
@@ -446,9 +419,6 @@ class Learner:
         """[E, T, ...] of one _Hour field: each group's hours stacked, groups in day order."""
         parts = [np.stack([getattr(h, name) for h in g.hours], axis=1) for g in self._groups]
         return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=0)
-
-    def _post(self, inp: PublicInputs, cleared: ObservedClearing) -> np.ndarray:
-        return public_obs(inp.with_cleared(cleared), self.cfg.obs_scales)
 
     def _train_on_episode(
         self, reward: np.ndarray, cost: np.ndarray, exo_reward: np.ndarray, exo_cost: np.ndarray
@@ -471,18 +441,8 @@ class Learner:
         if self.spec.constraint == "penalty":
             reward_t[:, -1] -= cfg.penalty_coef * (day_cost - self.allowance_t).clamp(min=0.0)
         critic_in = obs if self.centralised else pub
-        post = None
-        if self.reward_head is not None:
-            if any(h.post is None for g in self._groups for h in g.hours):
-                raise RuntimeError(
-                    f"{cfg.algo}: settle() of the last hour needs cleared= (the results at "
-                    "every agent bus) for the reward head"
-                )
-            post = stack("post")
-        values, cost_values, actor_reward = self._estimates(critic_in, obs, post, reward_t)
-        adv, ret = gae(actor_reward, values, cfg.gamma, cfg.gae_lambda)
-        if post is not None:
-            _, ret = gae(reward_t, values, cfg.gamma, cfg.gae_lambda)
+        values, cost_values = self._estimates(critic_in, obs)
+        adv, ret = gae(reward_t, values, cfg.gamma, cfg.gae_lambda)
         adv_c, ret_c = gae(cost_t, cost_values, cfg.cost_gamma, cfg.cost_gae_lambda)
         adv = (adv - weighted_mean(adv, w)) / weighted_mean(
             (adv - weighted_mean(adv, w)) ** 2, w
@@ -498,8 +458,6 @@ class Learner:
         diag = step(batch, c)
         diag["c"] = c
         targets = [(self.value, critic_in, ret), (self.cost_value, obs, ret_c)]
-        if post is not None:
-            targets.append((self.reward_head, post, reward_t))
         diag.update(self._fit_critics(targets, w))
         return diag
 
@@ -519,16 +477,12 @@ class Learner:
         return float((cost.sum(1) - exo_day).mean()) + self._exo_cost_sum / self._exo_days
 
     @torch.no_grad()
-    def _estimates(
-        self, critic_in: Tensor, obs: Tensor, post: Tensor | None, reward: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """[E, T+1] values and cost values (0 after the last hour), and the actor's [E, T]
-        reward: r_hat(s_pub+) with a reward head, else the learner's own (team) reward."""
+    def _estimates(self, critic_in: Tensor, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """[E, T+1] values and cost values (0 after the last hour)."""
         zeros = torch.zeros(obs.shape[0], 1)
         values = torch.cat([self.value(critic_in), zeros], dim=1)
         cost_values = torch.cat([self.cost_value(obs), zeros], dim=1)
-        actor_reward = reward if post is None else self.reward_head(post)
-        return values, cost_values, actor_reward
+        return values, cost_values
 
     def _fit_critics(
         self, targets: list[tuple[ValueNet, Tensor, Tensor]], w: Tensor
@@ -542,8 +496,8 @@ class Learner:
             self.critic_opt.zero_grad()
             sum(losses).backward()
             self.critic_opt.step()
-        names = ["loss_v", "loss_c", "loss_r"]
-        return {name: float(loss.detach()) for name, loss in zip(names, losses, strict=False)}
+        names = ["loss_v", "loss_c"]
+        return {name: float(loss.detach()) for name, loss in zip(names, losses, strict=True)}
 
     def _cpo_step(self, batch: ActorBatch, c: float) -> dict[str, float]:
         """CPO (50)-(52) with the line search; step "trpo" is the zero-cost-surrogate special

@@ -15,7 +15,7 @@ Private part of one load (``PRIVATE_DIM`` features)::
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -60,15 +60,6 @@ class PublicInputs:
     last_dlmp_usd_per_mwh: np.ndarray
     last_ci_t_per_mwh: np.ndarray
     last_demand_mw: np.ndarray
-
-    def with_cleared(self, cleared: ObservedClearing) -> PublicInputs:
-        """This hour's forecast with this hour's own cleared results: the post-decision inputs."""
-        return replace(
-            self,
-            last_dlmp_usd_per_mwh=cleared.dlmp_usd_per_mwh,
-            last_ci_t_per_mwh=cleared.ci_t_per_mwh,
-            last_demand_mw=cleared.demand_mw,
-        )
 
 
 def public_inputs(

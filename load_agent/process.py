@@ -232,7 +232,6 @@ class AgentProcess:
             cleared.dlmp_usd_per_mwh[:, self.cols],
             cleared.ci_t_per_mwh[:, self.cols],
             valid,
-            _observed(cleared),
             group=self._group(run, signal),
         )
         run.rewards[signal.start].append(np.where(cleared_days, reward, 0.0))

@@ -116,19 +116,7 @@ def test_cmacpo_learns_within_the_allowance_and_the_unconstrained_case_exceeds_i
     assert free_cost_end.sum() > 1.05 * ALLOWANCE.sum()
 
 
-def test_team_estimate_reward_head_is_trained_and_shared() -> None:
-    local = _groups("cmacpo")
-    head = _groups("cmacpo", actor_reward="team_estimate")
-    assert head[0][0].critic_vector().size > local[0][0].critic_vector().size  # V + r_hat
-    logs = run(head, SyntheticGrid(harness_loads()), episodes=2, n_envs=4, seed=0)
-    assert all(np.isfinite(d["loss_r"]) for d in logs[-1].diagnostics)
-    assert all(
-        np.isnan(d["loss_r"])
-        for d in run(local, SyntheticGrid(harness_loads()), 1, 4, 0)[0].diagnostics
-    )
-
-
-def _one_episode(learner: Learner, valid: bool, cleared_last: bool = True) -> dict[str, float]:
+def _one_episode(learner: Learner, valid: bool) -> dict[str, float]:
     grid = SyntheticGrid(harness_loads())
     days = grid.sample_days(np.random.default_rng(0), 3)
     learner.begin_episode(days.uc_mw[:, :, :1], train=True)
@@ -138,9 +126,8 @@ def _one_episode(learner: Learner, valid: bool, cleared_last: bool = True) -> di
         demand = np.zeros((3, 5))
         demand[:, :1] = learner.act(inp, deterministic=False)
         last = grid.clear(days, t, demand)
-        cleared = last if (cleared_last or t < 23) else None
         learner.settle(
-            last.dlmp_usd_per_mwh[:, :1], last.ci_t_per_mwh[:, :1], np.full((3, 1), valid), cleared
+            last.dlmp_usd_per_mwh[:, :1], last.ci_t_per_mwh[:, :1], np.full((3, 1), valid)
         )
     return learner.update()
 
@@ -154,12 +141,6 @@ def test_imputed_hours_stay_out_of_learning() -> None:
     for name in ("actor",):
         assert all(torch.equal(after[name][k], before[name][k]) for k in after[name])
     assert np.isfinite(_one_episode(learner, valid=True)["loss_v"])
-
-
-def test_reward_head_needs_the_last_cleared_hour() -> None:
-    (learner, _), *_ = _groups("cmacpo", actor_reward="team_estimate")
-    with pytest.raises(RuntimeError, match="cleared"):
-        _one_episode(learner, valid=True, cleared_last=False)
 
 
 def test_critic_vector_round_trip_and_mixing_through_the_learner() -> None:

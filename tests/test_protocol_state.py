@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from bus_schema import Signal, SignalCleared
+from bus_schema import Signal, SignalCleared, children
 from bus_schema.timing import Deadline
 from dso_service.attendance import Attendance, Status
 from load_agent.checkpoint import state_digest
@@ -134,7 +134,7 @@ def test_a_deadline_does_not_run_while_the_process_is_stopped() -> None:
         "print(f'{left:.3f} {d.last_stall_s:.3f}', flush=True)\n"
     )
     env = {**os.environ, "PYTHONPATH": os.getcwd()}
-    proc = subprocess.Popen(
+    proc = children.spawn(
         [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
         env=env,
     )  # fmt: skip

@@ -15,8 +15,8 @@ from load_agent.learners import LearnerConfig
 
 
 def test_values_parse_as_json_or_stay_strings() -> None:
-    settings = parse_settings(["kl_delta=0.05", "hidden=[64, 16]", "actor_reward=team_estimate"])
-    assert settings == {"kl_delta": 0.05, "hidden": [64, 16], "actor_reward": "team_estimate"}
+    settings = parse_settings(["kl_delta=0.05", "hidden=[64, 16]", "hidden_name=wide"])
+    assert settings == {"kl_delta": 0.05, "hidden": [64, 16], "hidden_name": "wide"}
     with pytest.raises(ValueError, match="KEY=VALUE"):
         parse_settings(["kl_delta"])
 
@@ -27,7 +27,7 @@ def test_values_parse_as_json_or_stay_strings() -> None:
         ({"kl_delta": -1}, "--set kl_delta: Input should be greater than 0"),
         ({"kl_deltaa": 0.1}, "--set kl_deltaa: not a LearnerConfig field"),
         ({"seed": 3}, "--set seed: set by --seed"),
-        ({"actor_reward": "team"}, "--set actor_reward: Input should be 'local' or"),
+        ({"hidden": "wide"}, "--set hidden: Input should be a valid tuple"),
     ],
 )
 def test_bad_settings_are_refused_naming_the_field(settings: dict, message: str) -> None:
