@@ -110,18 +110,23 @@ def up(
 
 def up_until(
     argv: list[str], run_dir: Path, until: Callable[[Path], bool], timeout_s: float = 400
-) -> int:
+) -> None:
     """Run ``lcdm up`` (``argv``, into ``run_dir``) until ``until(run_dir)`` holds, then stop it
-    with SIGTERM and wait for it; fails if the condition never held. Its exit code: 1 when
-    stopped (0 if its episodes ran out as the condition came true)."""
+    with SIGTERM; fails if the condition never held. What SIGTERM to ``lcdm up`` must do is
+    asserted here, on every run stopped so: it exits 1 (stopped before its episodes were done),
+    every process it started has ended (the pids in deployment.json) and each exited 0."""
     proc = children.spawn(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    pids: list[int] = []
     try:
         deadline = time.monotonic() + timeout_s
         met = False
         while not met and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.5)
             met = until(run_dir)
-        if proc.poll() is None:
+        stopped = proc.poll() is None
+        if stopped:
+            info = json.loads((run_dir / "deployment.json").read_text())
+            pids = [info["router"]["pid"], *(p["pid"] for p in info["processes"])]
             proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=120)
     finally:
@@ -129,10 +134,20 @@ def up_until(
             proc.kill()
             proc.wait()
     assert met or until(run_dir), f"the run ended without meeting its condition: {err[-4000:]}"
+    if stopped:
+        assert proc.returncode == 1, err[-4000:]
+    for pid in pids:
+        assert ended(pid), f"pid {pid} still runs"
     result = json.loads((run_dir / "train_result.json").read_text())
-    # an orderly stop: every process ended on its own after the SIGTERM
     assert all(codes[-1] == 0 for codes in result["exit_codes"].values()), result
-    return proc.returncode
+
+
+def ended(pid: int) -> bool:
+    """Not running: gone, or a zombie (killed, not yet reaped by whoever adopted it)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except OSError:
+        return True
 
 
 def log(run_dir: Path, process: str) -> list[dict]:

@@ -3,15 +3,15 @@
 One module-scoped training run (ieee33, cmacpo, 5 agent processes, E = 2, 3 episodes, with
 the recorder) followed by an evaluation serves the end-to-end, privacy, recording, verify,
 audit, replay and simulate checks. An agent killed and resumed from its checkpoint is
-test_fault_behaviours' (a kill plan); the reproducibility test reruns the session's baseline
-run (conftest.py).
+test_fault_behaviours' (a kill plan); what SIGTERM to lcdm up does is asserted on every run
+the tests stop so (``tests.runs.up_until``: the stop and netns tests); the reproducibility
+test reruns the session's baseline run (conftest.py).
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import signal
 import subprocess
 import sys
 import time
@@ -44,8 +44,8 @@ from deploy.simulate import simulate
 from dso_service.config import DSOConfig
 from load_agent.config import AgentConfig
 from load_agent.loads import LoadParams
+from tests.runs import ended, up
 from tests.runs import lcdm as _lcdm
-from tests.runs import up
 
 pytestmark = pytest.mark.integration  # OS processes over a real router
 
@@ -464,23 +464,6 @@ def _start_up(run_dir: Path, *extra: str) -> tuple[subprocess.Popen, dict[str, i
     return up, {"router": info["router"]["pid"]} | {p["name"]: p["pid"] for p in info["processes"]}
 
 
-def test_sigterm_to_lcdm_up_stops_every_process_it_started(tmp_path: Path) -> None:
-    run_dir = tmp_path / "run"
-    up, started = _start_up(run_dir)
-    pids = list(started.values())
-    try:
-        up.send_signal(signal.SIGTERM)
-        up.wait(60)
-    finally:
-        if up.poll() is None:
-            up.kill()
-    assert up.returncode == 1  # stopped before its episodes were done
-    for pid in pids:
-        assert _ended(pid), f"pid {pid} still runs"
-    result = json.loads((run_dir / "train_result.json").read_text())
-    assert all(codes[-1] == 0 for codes in result["exit_codes"].values()), result
-
-
 @pytest.mark.parametrize(
     "hosts",
     [
@@ -501,9 +484,9 @@ def test_sigkill_to_lcdm_up_leaves_no_process_it_started(tmp_path: Path, hosts: 
         up.kill()
         up.wait(10)
         deadline = time.monotonic() + 5
-        while not all(_ended(pid) for pid in pids) and time.monotonic() < deadline:
+        while not all(ended(pid) for pid in pids) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert [pid for pid in pids if not _ended(pid)] == []
+        assert [pid for pid in pids if not ended(pid)] == []
     finally:
         if up.poll() is None:
             up.kill()
@@ -511,14 +494,6 @@ def test_sigkill_to_lcdm_up_leaves_no_process_it_started(tmp_path: Path, hosts: 
             run = json.loads((run_dir / "run.json").read_text())["run"]
             for ns in leftover(run):
                 children.run(["ip", "netns", "del", ns], check=True)
-
-
-def _ended(pid: int) -> bool:
-    """Not running: gone, or a zombie (killed, not yet reaped by whoever adopted it)."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
-    except OSError:
-        return True
 
 
 def test_a_centralised_learner_runs_as_one_process_holding_every_load(tmp_path: Path) -> None:
