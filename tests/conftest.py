@@ -3,6 +3,11 @@
 ``integration`` (registered in pyproject.toml) marks every test that starts OS processes, a
 Zenoh router or a long training run, and the heavy ieee123 OPF validations;
 ``python -m pytest -m "not integration"`` runs the rest.
+
+Session-scoped, so built once however many modules use them: ``bus_router`` (one router for
+the bus tests that just need one) and ``baseline_run`` (a fault-free short training that
+faulty and repeated runs are compared with). A run that a test stops on an event rather than
+after a fixed number of episodes uses ``tests.runs.up_until``.
 """
 
 from __future__ import annotations
