@@ -12,6 +12,14 @@ from pydantic import BaseModel
 
 Config = TypeVar("Config", bound=BaseModel)
 
+EXIT_BAD_CONFIG = 2
+"""A missing or invalid config file: restarting the process cannot help."""
+EXIT_GAVE_UP = 3
+"""The process ended for good on its own verdict (the DSO gave up on a run in which nobody
+trains): restarting it would only run the same void attempts again."""
+FINAL_EXIT_CODES = (0, EXIT_BAD_CONFIG, EXIT_GAVE_UP)
+"""Exit codes a supervisor does not restart."""
+
 
 def process_main(
     argv: list[str] | None,
@@ -34,5 +42,5 @@ def process_main(
         cfg = config_type.model_validate_json(args.config.read_text())
     except (OSError, ValueError) as err:
         print(f"error: --config {args.config}: {err}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_CONFIG
     return run(cfg)

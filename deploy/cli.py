@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from bus_schema.files import atomic_write_text
+from bus_schema.jsonlog import read_log
 
 if TYPE_CHECKING:
     from deploy.faults.plan import FaultPlan
@@ -94,7 +95,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     )
     atomic_write_text(run_dir / "train_result.json", result.model_dump_json(indent=1))
     if not result.ok:
-        print(f"training did not finish: {result.exit_codes}", file=sys.stderr)
+        dso_log = phase.logs / "dso.jsonl"
+        entries = read_log(dso_log) if dso_log.exists() else []
+        gave_up = [e["event"] for e in entries if e["event"].startswith("giving up")]
+        why = f" (the DSO is {gave_up[-1]})" if gave_up else ""
+        print(f"training did not finish{why}: {result.exit_codes}", file=sys.stderr)
         return 1
     if args.no_eval:
         return 0

@@ -25,6 +25,7 @@ from bus_schema import children, keys
 from bus_schema.faults import MessageFaults
 from bus_schema.files import atomic_write_text
 from bus_schema.jsonlog import LogTail, read_log
+from bus_schema.process_main import FINAL_EXIT_CODES
 from deploy import acl
 from deploy.faults.evidence import fault_counts
 from deploy.faults.plan import FaultPlan, message_faults
@@ -312,7 +313,7 @@ class Supervised:
             return None
         self.exit_codes.append(code)
         self.proc = None
-        if code == 0 or self.stopping or self.restarts >= self.max_restarts:
+        if code in FINAL_EXIT_CODES or self.stopping or self.restarts >= self.max_restarts:
             return code
         self.restarts += 1
         delay = min(30.0, 2.0 ** (self.restarts - 1))

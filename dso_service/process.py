@@ -44,6 +44,7 @@ from bus_schema import (
 from bus_schema.faults import Injector
 from bus_schema.inbox import Inbox, Liveliness, Received
 from bus_schema.jsonlog import log_event, setup_logging
+from bus_schema.process_main import EXIT_GAVE_UP
 from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_subscriber
 from bus_schema.timing import Deadline
 from dso_service.attendance import Attendance
@@ -65,7 +66,8 @@ from dso_service.results import hour_result, write_result
 from dso_service.state import load_state, save_state
 
 MAX_VOID_EPISODES = 3
-"""The DSO gives up (exit 1) after this many void attempts in a row in which some agent bid."""
+"""The DSO gives up (exit ``EXIT_GAVE_UP``, not restarted) after this many void attempts in a
+row in which some agent bid."""
 MAX_EMPTY_ATTEMPTS = 5
 """... or after this many attempts in a row in which no agent bid at all (each after a rejoin
 wait for every absent agent)."""
@@ -446,7 +448,7 @@ class DSOService:
                     void_attempts=void,
                     empty_attempts=empty,
                 )
-                return 1
+                return EXIT_GAVE_UP
         return 0
 
     def _begin_attempt(self, pubs: Publishers) -> Attempt:

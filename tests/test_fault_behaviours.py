@@ -18,6 +18,7 @@ import pytest
 
 from bus_schema import Bid, Ready, Signal, children, decode, encode, keys
 from bus_schema.jsonlog import read_log
+from bus_schema.process_main import EXIT_GAVE_UP
 from deploy.scenario import load_scenario
 from dso_service.config import DSOConfig
 from dso_service.process import MAX_EMPTY_ATTEMPTS
@@ -151,7 +152,8 @@ def test_a_dso_without_agents_runs_no_episode_and_fails(
     tmp_path: Path, bus_router: SharedRouter
 ) -> None:
     """No false success: attempts in which no agent took part are not counted; after
-    MAX_EMPTY_ATTEMPTS in a row the DSO exits 1 (so lcdm up fails) instead of reporting them
+    MAX_EMPTY_ATTEMPTS in a row the DSO exits EXIT_GAVE_UP (so lcdm up fails, and its
+    supervisor does not restart it) instead of reporting them
     done, saying why."""
     run = "tvoid"
     cfg = DSOConfig(
@@ -169,7 +171,7 @@ def test_a_dso_without_agents_runs_no_episode_and_fails(
     )
     (tmp_path / "dso.json").write_text(cfg.model_dump_json())
     argv = [sys.executable, "-m", "dso_service", "--config", str(tmp_path / "dso.json")]
-    assert children.run(argv, capture_output=True, timeout=120).returncode == 1
+    assert children.run(argv, capture_output=True, timeout=120).returncode == EXIT_GAVE_UP
     log = read_log(tmp_path / "dso.jsonl")
     assert not [e for e in log if e["event"] == "episode done"]
     assert len([e for e in log if e["event"].startswith("episode void")]) == MAX_EMPTY_ATTEMPTS
