@@ -298,9 +298,10 @@ episodes = [1, 1]
     retries = sum(e["retries"] for e in _events(run, "dso", "episode done"))
     assert retries >= dropped
     # 22's bids of episode 1 came after their hour: imputed, ignored as late, one deadline
-    # (those that arrive before the run ends: the hours close fast once 22 is late)
+    # (those that arrive before the run ends: the hours close fast once 22 is late, and it
+    # stays late into episode 2 until one of its bids comes in time)
     late_22 = [e for e in late if e["agent"] == "22"]
-    assert late_22 and all(e["bid_episode"] == 1 for e in late_22)
+    assert late_22 and all(e["bid_episode"] >= 1 for e in late_22)
     assert sum("22" in h["imputed"] for h in hours if h["episode"] == 1) == 24
     missed = [e["missing"] for e in _events(run, "dso", "bid deadline passed")]
     assert sum("22" in m for m in missed) == 1, missed
