@@ -439,15 +439,10 @@ class AgentProcess:
             return self._loop(inbox)
 
     def _loop(self, inbox: Inbox) -> int:
-        dso_key = alive_dso_key(self.cfg.run)
         while True:
             if self.outgoing_critic is not None:
                 self.outgoing_critic.put_due()
             item = inbox.next(CRITIC_REPEAT_S / 2)
-            if isinstance(item, Liveliness):
-                if item.key == dso_key:
-                    self._dso_liveliness(item.alive)
-                continue
             if item is None:
                 gone = self.dso_gone_since
                 if gone is not None and time.monotonic() - gone > self.cfg.timing.dso_grace_s:
@@ -460,21 +455,32 @@ class AgentProcess:
                     )
                     return 1  # not a clean end: the supervisor restarts this process
                 continue
-            msg = item.message
-            if self.dso_gone_since is not None:  # heard from: its token's return was lost
-                self._dso_liveliness(alive=True)
-            if isinstance(msg, EpisodeStart):
-                key = (msg.episode, msg.attempt)
-                if self.latest is not None and key <= self.latest:
-                    log_event(
-                        self.logger, "episode start ignored (already seen)", episode=msg.episode,
-                        attempt=msg.attempt,
-                    )  # fmt: skip
-                    continue
-                self._begin(msg)
-            elif isinstance(msg, Signal):
-                self._on_signal(msg)
+            # everything that has arrived is read before an hour is stepped: a backlog (this
+            # process was stopped or cut off) skips to the newest attempt instead of stepping
+            # and learning the stale ones it took no part in
+            while item is not None:
+                self._receive(item)
+                item = inbox.next(0.0)
             self._drain()
+
+    def _receive(self, item: Received | Liveliness) -> None:
+        if isinstance(item, Liveliness):
+            if item.key == alive_dso_key(self.cfg.run):
+                self._dso_liveliness(item.alive)
+            return
+        msg = item.message
+        if self.dso_gone_since is not None:  # heard from: its token's return was lost
+            self._dso_liveliness(alive=True)
+        if isinstance(msg, EpisodeStart):
+            if self.latest is not None and (msg.episode, msg.attempt) <= self.latest:
+                log_event(
+                    self.logger, "episode start ignored (already seen)", episode=msg.episode,
+                    attempt=msg.attempt,
+                )  # fmt: skip
+                return
+            self._begin(msg)
+        elif isinstance(msg, Signal):
+            self._on_signal(msg)
 
     def _dso_liveliness(self, alive: bool) -> None:
         """The DSO's token. While it is gone the attempt in progress is kept: a DSO that was
