@@ -15,7 +15,6 @@ import re
 import statistics
 import sys
 import time
-from importlib import resources
 from pathlib import Path
 
 import pytest
@@ -29,7 +28,7 @@ from deploy.faults.matrix import FAMILIES, Cell, Options, skip_reason, spot
 from deploy.faults.plan import MESSAGE_KINDS, check_plan, parse_plan
 from deploy.scenario import load_scenario
 from tests.bus_procs import Client
-from tests.runs import SharedRouter
+from tests.runs import SharedRouter, fast_scenario
 
 SCN = load_scenario("ieee33")
 PROCESSES = ["dso", *(f"agent-{a}" for a in SCN.agent_ids)]
@@ -169,24 +168,6 @@ def test_inbox_over_the_router_applies_faults_to_liveliness(
     assert sorted(e["kind"] for e in injected) == ["drop", "drop", "duplicate", "duplicate"]
 
 
-def _fast_scenario(tmp: Path) -> Path:
-    """ieee33 with short deadlines: a dropped bid costs 1 s, not 10."""
-    timing = {
-        "start_deadline_s": 60.0,
-        "rejoin_deadline_s": 8.0,
-        "bid_deadline_s": 1.0,
-        "ready_deadline_s": 60.0,
-        "consensus_deadline_s": 5.0,
-    }
-    text = resources.files("deploy.scenarios").joinpath("ieee33.toml").read_text()
-    table = "[timing]\n" + "".join(f"{k} = {v}\n" for k, v in timing.items())
-    text, n = re.subn(r"\[timing\]\n(?:[a-z_]+ = [^\n]+\n)+", table, text)
-    assert n == 1
-    path = tmp / "ieee33-fast.toml"
-    path.write_text(text)
-    return path
-
-
 def _matrix(out: Path, scenario: Path, *extra: str) -> list[str]:
     """``lcdm faults matrix`` on duplicated bids at 30% (and the clean run), 2 episodes of 1
     day, seed 3."""
@@ -210,7 +191,7 @@ def _metrics(run_dir: Path) -> dict[str, list[dict[str, str]]]:
 @pytest.mark.timeout(400)
 def test_faults_matrix_table_agrees_with_the_runs_logs(tmp_path: Path) -> None:
     out = tmp_path / "matrix"
-    argv = _matrix(out, _fast_scenario(tmp_path))
+    argv = _matrix(out, fast_scenario(tmp_path, {"bid_deadline_s": 1.0}))
     first = children.run(argv, capture_output=True, text=True, timeout=360)
     assert first.returncode == 0, first.stderr[-4000:]
     assert "[2/2 duplicate-bids-30] exit 0 in" in first.stderr
@@ -264,7 +245,7 @@ def test_faults_matrix_table_agrees_with_the_runs_logs(tmp_path: Path) -> None:
 def test_a_cell_past_its_timeout_is_stopped_and_recorded(tmp_path: Path) -> None:
     """A 3-s timeout stops both trainings during start-up; the matrix goes on and says so."""
     out = tmp_path / "matrix"
-    argv = _matrix(out, _fast_scenario(tmp_path), "--timeout", "3")
+    argv = _matrix(out, fast_scenario(tmp_path, {"bid_deadline_s": 1.0}), "--timeout", "3")
     run = children.run(argv, capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stderr[-4000:]
     assert run.stderr.count("timed out in") == 2
