@@ -47,6 +47,9 @@ class Attendance:
         """The agents waited for now."""
         return {a for a, s in self.status.items() if s is Status.IN}
 
+    def late(self) -> set[str]:
+        return {a for a, s in self.status.items() if s is Status.LATE}
+
     def gone(self, agent_ids: Iterable[str]) -> set[str]:
         return {a for a in agent_ids if self.status[a] is Status.GONE}
 

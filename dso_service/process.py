@@ -198,12 +198,8 @@ class DSOService:
         base = min(max(RETRY_MIN_S, 2.0 * self.bid_latency_s), RETRY_MAX_S)
         return min(base * 2.0**k, RETRY_MAX_S)
 
-    def _missing_bids(self, slot: Slot) -> set[str]:
-        return {
-            a
-            for a in self.attendance.expected()
-            if not self.book.has(a, slot.signal.t, slot.signal.start)
-        }
+    def _missing_bids(self, slot: Slot, agent_ids: set[str]) -> set[str]:
+        return {a for a in agent_ids if not self.book.has(a, slot.signal.t, slot.signal.start)}
 
     def _collect_bids(self, inbox: Inbox, pubs: Publishers, run: Attempt, slot: Slot) -> None:
         """Take bids for ``slot`` until every expected agent has bid or the deadline passes;
@@ -214,19 +210,23 @@ class DSOService:
         at hour 0 the EpisodeStart with it. If every agent's token goes at once, they get one
         bid deadline to return. An agent that lets the deadline pass is late: not
         waited for again until it bids in time (a stopped agent costs one deadline, not one
-        per hour). A bid above the agent's connection limit is cut to it (the excess logged).
+        per hour), though the repeats still name it, so its lost bids are sent again while
+        others are awaited. A bid above the agent's connection limit is cut to it (the excess
+        logged). The usual time to a slot's last bid is learnt from the bids that came before
+        the first repeat.
         """
         t, start = slot.signal.t, slot.signal.start
         deadline = Deadline(self.cfg.timing.bid_deadline_s)
         retries = 0
         next_retry = slot.opened + self._retry_after(0)
+        last_fresh: float | None = None  # when the last bid came before any repeat
         awaited = False
         while True:
             if not self.attendance.live() and not awaited:
                 awaited = True
                 self._await_return(inbox, run, t)
                 deadline.left()  # the return wait was no stall
-            if not (missing := self._missing_bids(slot)):
+            if not (missing := self._missing_bids(slot, self.attendance.expected())):
                 break
             if self._left(deadline) <= 0:
                 self.attendance.missed(missing)
@@ -244,17 +244,22 @@ class DSOService:
             if (now := time.monotonic()) >= next_retry:
                 if t == 0:
                     pubs.episode.put(encode(run.start))
-                repeat = slot.signal.model_copy(update={"waiting_for": sorted(missing)})
+                late = self._missing_bids(slot, self.attendance.late())
+                repeat = slot.signal.model_copy(update={"waiting_for": sorted(missing | late)})
                 pubs.signal.put(encode(repeat))
                 run.retries += 1
                 retries += 1
                 next_retry = now + self._retry_after(retries)
             item = self._next(inbox, deadline, next_retry)
             if item is not None:
+                before = len(missing)
                 self._take(item, run, t)
+                if retries == 0 and len(self._missing_bids(slot, missing)) < before:
+                    last_fresh = time.monotonic() - slot.opened  # a bid before any repeat
         if retries == 0:
-            latency = time.monotonic() - slot.opened
-            self.bid_latency_s += 0.2 * (latency - self.bid_latency_s)
+            last_fresh = time.monotonic() - slot.opened
+        if last_fresh is not None:
+            self.bid_latency_s += 0.2 * (last_fresh - self.bid_latency_s)
 
     def _take(self, item: Received, run: Attempt, t: int) -> None:
         """A message while collecting bids or Ready: a bid is offered, a withdrawal noted."""
