@@ -18,6 +18,7 @@ docs/experiments.md#zenoh-behaviour):
 from __future__ import annotations
 
 import signal
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -71,7 +72,9 @@ class Bus:
 def _exit_on_sigterm(_signum: int, _frame: FrameType | None) -> None:
     # SIGTERM is how the launcher (or an operator) asks a process to stop: an orderly stop,
     # so exit 0 once the session is closed. State is never lost to it: every process writes
-    # its checkpoints atomically at episode boundaries.
+    # its checkpoints atomically at episode boundaries. The line on stderr (the process's
+    # .stderr file under the launcher) says when it arrived, for a stop that took long.
+    print(f"SIGTERM at {time.time():.3f}: closing the session", file=sys.stderr, flush=True)
     raise SystemExit(0)
 
 
