@@ -22,6 +22,7 @@ from bus_schema.codec import SchemaError, decode
 from bus_schema.faults import Hold, Injector, Item
 from bus_schema.jsonlog import log_event
 from bus_schema.messages import Message
+from bus_schema.session import raise_if_stopping
 
 
 @dataclass(frozen=True)
@@ -81,6 +82,7 @@ class Inbox:
     def next(self, timeout_s: float) -> Received | Liveliness | None:
         """The next valid message or liveliness change within ``timeout_s`` (0: only what has
         already arrived), else None."""
+        raise_if_stopping()
         deadline = time.monotonic() + timeout_s
         while (item := self._take(deadline)) is not None:
             kind, key, body = item

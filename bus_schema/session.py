@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -69,12 +70,24 @@ class Bus:
             session.close()
 
 
+_STOPPING = threading.Event()
+
+
+def raise_if_stopping() -> None:
+    """Raise ``SystemExit(0)`` if SIGTERM arrived: called by every inbox read, so a stop whose
+    exception some library swallowed (a handler runs inside native code that checks for
+    signals) is still honoured at the process's next read."""
+    if _STOPPING.is_set():
+        raise SystemExit(0)
+
+
 def _exit_on_sigterm(_signum: int, _frame: FrameType | None) -> None:
     # SIGTERM is how the launcher (or an operator) asks a process to stop: an orderly stop,
     # so exit 0 once the session is closed. State is never lost to it: every process writes
     # its checkpoints atomically at episode boundaries. The line on stderr (the process's
     # .stderr file under the launcher) says when it arrived, for a stop that took long.
     print(f"SIGTERM at {time.time():.3f}: closing the session", file=sys.stderr, flush=True)
+    _STOPPING.set()
     raise SystemExit(0)
 
 

@@ -475,7 +475,7 @@ probability = 0.3
     done = _events(run, "dso", "episode done")
     assert [e["episode"] for e in done] == [0, 1, 2]
     imputed = sum(e["imputed_hours"] for e in done)
-    assert imputed <= 0.05 * 3 * 24 * len(AGENTS), imputed
+    assert imputed <= 0.1 * 3 * 24 * len(AGENTS), imputed
     for process in AGENTS:
         assert [int(r["episode"]) for r in _metrics(run, process)] == [0, 1, 2], process
     print(

@@ -97,7 +97,7 @@ def test_a_learner_stepping_two_groups_apart_acts_and_learns_as_on_all_days() ->
         parts = [split.act(_rows(inp, sl), True, group=g) for g, sl in enumerate(groups)]
         np.testing.assert_array_equal(np.concatenate(parts), demand[:, :1])
         last = grid.clear(days, t, demand)
-        whole.settle(last.dlmp_usd_per_mwh[:, :1], last.ci_t_per_mwh[:, :1], valid, last)
+        whole.settle(last.dlmp_usd_per_mwh[:, :1], last.ci_t_per_mwh[:, :1], valid)
         for g, sl in enumerate(groups):
             split.settle(
                 last.dlmp_usd_per_mwh[sl, :1], last.ci_t_per_mwh[sl, :1], valid[sl], group=g
