@@ -18,7 +18,8 @@ from bus_schema.jsonlog import read_log
 
 INJECTED = "fault injected"
 VOID = "episode void"
-"""The start of the DSO's event for an episode in which no agent took part in every hour."""
+"""The start of the DSO's event for a void attempt (docs/design.md#episode-protocol: more than
+``void_imputed_share`` of its agent-hours imputed, or nobody left to wait for)."""
 
 
 def fault_counts(log_dir: Path) -> dict[str, Any]:

@@ -333,8 +333,8 @@ def tables(cells: Sequence[Cell], opts: Options) -> tuple[str, str, str]:
         "",
         "Median episode: wall time of the DSO's counted episodes (its `episode done` events); "
         "x clean: that over the clean run's. Imputed agent-hours: of the counted episodes. "
-        "Void: episodes in which no agent took part in every hour (run again; three in a row "
-        "end the run), with their imputed agent-hours. Every agent "
+        "Void: void attempts (more than the void share of their agent-hours imputed, or "
+        "nobody left to wait for; run again), with their imputed agent-hours. Every agent "
         "trained: each has a metrics row for every counted episode. Metrics = clean "
         "(duplicate, reorder): every metrics row equal to the clean run's (else the largest "
         "relative difference).",
