@@ -103,7 +103,6 @@ class Attempt:
     void_share: float  # Timing.void_imputed_share
     imputed: int = 0  # agent-hours imputed (per group of days)
     slots: int = 0  # agent-hours in all
-    imputed_agents: set[str] = field(default_factory=set)
     opf_s: float = 0.0  # time clearing
     bids_s: float = 0.0  # time waiting for each slot's last bid
     retries: int = 0  # signals re-published
@@ -151,9 +150,8 @@ class DSOService:
     def _next(self, inbox: Inbox, deadline: Deadline, until: float = math.inf) -> Received | None:
         """The next message before ``deadline`` (and the monotonic time ``until``), liveliness
         handled on the way."""
-        now = time.monotonic()
-        item = self._handle(inbox.next(deadline.waiting(min(deadline.at, until) - now)))
-        return item
+        timeout_s = min(deadline.at, until) - time.monotonic()
+        return self._handle(inbox.next(deadline.waiting(timeout_s)))
 
     def _left(self, deadline: Deadline) -> float:
         """Seconds left before ``deadline``; a stall of this process (stopped) is logged."""
@@ -193,8 +191,8 @@ class DSOService:
                 self._take(item, run, t)
 
     def _retry_after(self, k: int) -> float:
-        """Wait before the k-th re-publication of a slot's Signal (k = 0: the first): a few
-        times the usual time to a slot's last bid, doubling, within RETRY_MIN_S..RETRY_MAX_S."""
+        """Wait before the k-th re-publication of a slot's Signal (k = 0: the first): twice
+        the usual time to a slot's last bid, doubling, within RETRY_MIN_S..RETRY_MAX_S."""
         base = min(max(RETRY_MIN_S, 2.0 * self.bid_latency_s), RETRY_MAX_S)
         return min(base * 2.0**k, RETRY_MAX_S)
 
@@ -550,7 +548,6 @@ class DSOService:
         """The results line of hour t (every group's days), and a warning if it did not clear."""
         imputed = {a for _, mask in parts for a, out in zip(self.cfg.agent_ids, mask, strict=True)
                    if out}  # fmt: skip
-        run.imputed_agents |= imputed
         hour = MarketClearing.concat([part for part, _ in parts])
         row = hour_result(
             self.cfg.split, run.start.episode, t, run.start.days, hour, sorted(imputed)
