@@ -34,14 +34,13 @@ from deploy.netns import PORT, ROUTER, Hosts
 from deploy.router import router_argv, wait_until_serving, write_router_files
 from deploy.scenario import Scenario, load_scenario
 from deploy.usage import ProcessUsage, UsageMeter
+from dso_service.assets import load_assets
 from dso_service.config import DSOConfig
-from dso_service.grid import load_grid
 from dso_service.state import STATE_FILE, DSOState
 from load_agent.algos import ALGOS, Algo
-from load_agent.checkpoint import check_checkpoint
 from load_agent.config import AgentConfig
 from load_agent.consensus import weights_row
-from load_agent.learners import LearnerConfig
+from load_agent.learner_config import LearnerConfig
 
 USAGE_EVERY_S = 5.0  # how often the supervisor samples every process's PSS and CPU time
 
@@ -101,7 +100,11 @@ def check_resumable(phase: Phase, agent_configs: Sequence[Path]) -> None:
     each would crash at start and be restarted in vain."""
     try:
         for path in agent_configs:
-            check_checkpoint(AgentConfig.model_validate_json(path.read_text()))
+            cfg = AgentConfig.model_validate_json(path.read_text())
+            if cfg.checkpoint_dir.is_dir() and any(cfg.checkpoint_dir.iterdir()):
+                from load_agent.checkpoint import check_checkpoint  # loads torch: resumes only
+
+                check_checkpoint(cfg)
         dso_state = phase.dso_state / STATE_FILE
         if dso_state.exists():
             try:
@@ -243,7 +246,7 @@ def write_private_files(
             ),
         )
     }
-    n_res = len(load_grid(scn.network).res_capacity_mw)
+    n_res = len(load_assets(scn.network).res)
     by_id = {a.agent_id: a for a in scn.agents}
     graph = acl.neighbours(scn.agent_ids, scn.edges)
     shares = ALGOS[spec.algo].shares_critic  # networked learners only: one load per process

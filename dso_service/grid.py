@@ -11,11 +11,9 @@ and ``runpp`` on :meth:`Grid.to_pandapower` model the same physics.
 from __future__ import annotations
 
 import copy
-import tomllib
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
-from typing import Literal
 
 import numpy as np
 import pandapower as pp
@@ -23,55 +21,9 @@ import pandapower.networks as pn
 from pandapower.converter.pypower import to_ppc
 from pandapower.pypower import idx_brch, idx_bus
 from pandapower.toolbox import reindex_buses
-from pydantic import BaseModel, ConfigDict, Field
 
+from dso_service.assets import AssetFile, load_assets
 from dso_service.network_names import NetworkName
-
-
-class GenKind(BaseModel):
-    """Cost (8), limits (9) and emission factor (20) shared by one kind of dispatchable unit."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    a: float = Field(ge=0, description="$/MW^2h")
-    b: float = Field(ge=0, description="$/MWh")
-    c: float = Field(ge=0, description="$/h")
-    p_min_mw: float = Field(ge=0)
-    p_max_mw: float = Field(gt=0)
-    q_ratio: float = Field(ge=0, description="|q| <= q_ratio * p_max_mw")
-    ef: float = Field(ge=0, description="t/MWh")
-
-
-class ResKind(BaseModel):
-    """Cost k_re (8) and emission factor of one kind of renewable unit."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    cost: float = Field(ge=0, description="k_re, $/MWh")
-    ef: float = Field(ge=0, description="t/MWh")
-
-
-class Unit(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    bus: str
-    kind: str
-    capacity_mw: float | None = Field(default=None, gt=0, description="renewable units only")
-
-
-class AssetFile(BaseModel):
-    """Schema of ``dso_service/assets/<network>.toml``."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    network: str
-    base_mva: float = Field(gt=0)
-    v_min_pu: float = Field(gt=0)
-    v_max_pu: float = Field(gt=0)
-    p_grid_max_mw: float = Field(gt=0)
-    voll_usd_per_mwh: float = Field(gt=0)
-    line_max_i_ka: float = Field(gt=0)
-    trafo_max_loading_percent: float = Field(gt=0)
-    gen_kind: dict[Literal["diesel", "gas"], GenKind]
-    res_kind: dict[Literal["wind", "pv"], ResKind]
-    gen: list[Unit]
-    res: list[Unit]
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -164,14 +116,6 @@ def _network(name: NetworkName) -> pp.pandapowerNet:
     return pp.from_json(str(path))
 
 
-def _assets(name: NetworkName) -> AssetFile:
-    text = (resources.files("dso_service") / "assets" / f"{name}.toml").read_text()
-    assets = AssetFile.model_validate(tomllib.loads(text))
-    if assets.network != name:
-        raise ValueError(f"asset file for {name} names network {assets.network!r}")
-    return assets
-
-
 def _bare(net: pp.pandapowerNet, line_max_i_ka: float) -> pp.pandapowerNet:
     """The network alone, buses re-indexed 0..n-1 with the external grid's bus first."""
     net = copy.deepcopy(net)
@@ -221,7 +165,7 @@ def _orient(n_bus: int, ends: np.ndarray) -> np.ndarray:
 @cache
 def load_grid(name: NetworkName) -> Grid:
     """The network ``name`` with its assets (cached; a Grid is immutable)."""
-    return build_grid(name, _network(name), _assets(name))
+    return build_grid(name, _network(name), load_assets(name))
 
 
 def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:

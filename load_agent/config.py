@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bus_schema.faults import MessageFaults
 from bus_schema.timing import Timing
-from load_agent.learners import LearnerConfig
+from load_agent.learner_config import LearnerConfig
 from load_agent.loads import LoadParams
 
 

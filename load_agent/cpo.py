@@ -38,20 +38,10 @@ from enum import IntEnum
 import torch
 from torch import Tensor
 
+from load_agent.learner_config import BACKTRACK_RATIO, CG_ITERS, CG_TOL, MAX_BACKTRACKS
+
 COST_GRAD_EPS = 1e-8
 """b'b at or below this counts as a zero cost gradient (case 4)."""
-
-CG_ITERS = 10
-"""Default conjugate-gradient iterations (the learner's ``cg_iters``)."""
-MAX_BACKTRACKS = 10
-"""Default backtracks of the line search after the full step."""
-BACKTRACK_RATIO = 0.8
-"""Default factor of each backtrack."""
-CG_TOL = 1e-8
-"""Default relative residual |g - Hx| / |g| at which conjugate gradient stops. With iterations
-to spare (in floating point CG needs a few more than the dimension) the step then meets the
-exact solution of (50)-(52) to 1e-6 relative (tests/test_cpo.py: worst 1.6e-8 over its
-instances); a residual of 1e-5 left errors up to 3.4e-5, 1e-6 up to 2.2e-6."""
 
 _TINY = 1e-12
 

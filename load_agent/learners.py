@@ -34,73 +34,25 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
 from bus_schema import group_starts
 from load_agent import cpo, ppo
 from load_agent.adam import Adam
-from load_agent.algos import ALGOS, Algo
+from load_agent.algos import ALGOS
 from load_agent.batch import ActorBatch, weighted_mean
 from load_agent.critics import ValueNet, from_vector, to_vector
 from load_agent.gae import gae
+from load_agent.learner_config import LearnerConfig
 from load_agent.loads import LoadParams, LoadState, settle
 from load_agent.observation import (
     PRIVATE_DIM,
-    ObsScales,
     PublicInputs,
     private_obs,
     public_dim,
     public_obs,
 )
 from load_agent.policy import HybridAction, HybridDist, HybridPolicy
-
-
-class LearnerConfig(BaseModel):
-    """Hyper-parameters of a learner (defaults from Table II where it gives them)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    algo: Algo
-    gamma: float = Field(0.95, gt=0, le=1, description="reward discount (Table II)")
-    gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda (Table II)")
-    cost_gamma: float = Field(1.0, gt=0, le=1, description="cost discount (1: undiscounted c)")
-    cost_gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda of the cost")
-    hidden: tuple[int, ...] = Field((128, 32), description="actor and critic hidden layers")
-    critic_lr: float = Field(5e-4, gt=0, description="Adam step of all critics (Table II)")
-    critic_epochs: int = Field(10, ge=1, description="full-batch critic steps per update")
-    huber_delta: float = Field(10.0, gt=0, description="Huber threshold on normalised targets")
-    value_norm_beta: float = Field(0.99, gt=0, lt=1, description="EMA factor of ValueNorm")
-    kl_delta: float = Field(0.02, gt=0, description="trust region (Table II says 0.2)")
-    cg_iters: int = Field(
-        cpo.CG_ITERS, ge=1, description="conjugate-gradient iterations of the CPO step"
-    )
-    cg_tol: float = Field(
-        cpo.CG_TOL, gt=0, lt=1, description="CG stops at this relative residual |g - Hx| / |g|"
-    )
-    damping: float = Field(0.1, ge=0, description="added to the KL Hessian-vector product")
-    max_backtracks: int = Field(cpo.MAX_BACKTRACKS, ge=0, description="line-search backtracks")
-    backtrack_ratio: float = Field(
-        cpo.BACKTRACK_RATIO, gt=0, lt=1, description="step factor of each backtrack"
-    )
-    ppo_clip: float = Field(0.2, gt=0)
-    ppo_epochs: int = Field(10, ge=1, description="full-batch PPO steps per update")
-    ppo_lr: float = Field(3e-4, gt=0)
-    ppo_target_kl: float = Field(0.02, gt=0, description="PPO stops once KL > 1.5 x this")
-    entropy_coef: float = Field(0.0, ge=0, description="PPO entropy bonus")
-    penalty_coef: float = Field(200.0, ge=0, description="ppo-penalty: $ per t over allowance")
-    lagrangian_lr: float = Field(0.05, gt=0, description="ppo-lag: multiplier step per t")
-    lagrangian_init: float = Field(0.0, ge=0)
-    cost_margin: float = Field(
-        0.05, ge=0, lt=1, description="aim at (1 - margin) x allowance: room for cost noise"
-    )
-    split_exogenous: bool = Field(
-        True,
-        description="leave the uncontrollable load's payment and emission out of the "
-        "advantages, and estimate its share of J_C over every past training day",
-    )
-    obs_scales: ObsScales = ObsScales()
-    seed: int = 0
 
 
 @dataclass

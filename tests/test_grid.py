@@ -10,7 +10,8 @@ import pandapower as pp
 import pandapower.networks as pn
 import pytest
 
-from dso_service.grid import AssetFile, build_grid, load_grid
+from dso_service.assets import AssetFile
+from dso_service.grid import build_grid, load_grid
 from dso_service.opf import OPF
 
 AGENTS = {

@@ -12,7 +12,8 @@ import torch
 
 from load_agent.algos import ALGOS, Algo
 from load_agent.consensus import consensus_distance, mix, weights_row
-from load_agent.learners import Learner, LearnerConfig
+from load_agent.learner_config import LearnerConfig
+from load_agent.learners import Learner
 from tests.harness import AGENT_IDS, N_RES, RING, EpisodeLog, SyntheticGrid, harness_loads, run
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from load_agent.learners import Learner, LearnerConfig
+from load_agent.learner_config import LearnerConfig
+from load_agent.learners import Learner
 from load_agent.loads import LoadParams, LoadState, settle, utility
 from load_agent.observation import ObsScales, PublicInputs, private_obs, public_dim, public_obs
 from tests.harness import harness_loads

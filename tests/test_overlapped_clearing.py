@@ -15,7 +15,8 @@ import pytest
 
 from bus_schema import Bid, EpisodeStart, SchemaError, decode, encode, keys
 from dso_service.market import BidBook, groups_of
-from load_agent.learners import Learner, LearnerConfig
+from load_agent.learner_config import LearnerConfig
+from load_agent.learners import Learner
 from load_agent.observation import PublicInputs
 from tests.harness import N_RES, SyntheticGrid, harness_loads
 

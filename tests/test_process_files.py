@@ -20,7 +20,8 @@ from dso_service.results import hour_result, read_results, write_result
 from dso_service.state import DSOState, load_state, save_state
 from load_agent.checkpoint import Checkpoint, load_checkpoint, save_checkpoint, state_digest
 from load_agent.eval_log import append_eval, read_eval
-from load_agent.learners import Learner, LearnerConfig
+from load_agent.learner_config import LearnerConfig
+from load_agent.learners import Learner
 from load_agent.loads import LoadParams
 from load_agent.metrics_log import METRIC_FIELDS, append_metrics
 

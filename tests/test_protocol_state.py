@@ -16,7 +16,8 @@ from bus_schema import Signal, SignalCleared, children
 from bus_schema.timing import Deadline
 from dso_service.attendance import Attendance, Status
 from load_agent.checkpoint import state_digest
-from load_agent.learners import Learner, LearnerConfig
+from load_agent.learner_config import LearnerConfig
+from load_agent.learners import Learner
 from load_agent.observation import public_inputs
 from tests.harness import HORIZON, N_RES, harness_loads
 

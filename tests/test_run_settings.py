@@ -11,7 +11,7 @@ import pytest
 
 from deploy.cli import main
 from deploy.launcher import RunSpec, check_learner_overrides, learner_config, parse_settings
-from load_agent.learners import LearnerConfig
+from load_agent.learner_config import LearnerConfig
 
 
 def test_values_parse_as_json_or_stay_strings() -> None:
