@@ -11,19 +11,24 @@ and ``runpp`` on :meth:`Grid.to_pandapower` model the same physics.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field
+import hashlib
+import io
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
 from functools import cache
-from importlib import resources
+from importlib import metadata, resources
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandapower as pp
-import pandapower.networks as pn
-from pandapower.converter.pypower import to_ppc
-from pandapower.pypower import idx_brch, idx_bus
-from pandapower.toolbox import reindex_buses
 
+from bus_schema.files import atomic_write_bytes
 from dso_service.assets import AssetFile, load_assets
 from dso_service.network_names import NetworkName
+
+if TYPE_CHECKING:
+    import pandapower as pp
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -77,7 +82,7 @@ class Grid:
     res_ef_t_per_mwh: np.ndarray
     p_grid_max_mw: float
     voll_usd_per_mwh: float
-    _net: pp.pandapowerNet = field(repr=False)
+    _net: Callable[[], pp.pandapowerNet] = field(repr=False)  # the bare net it was built on
     _index: dict[str, int] = field(repr=False)
 
     @property
@@ -104,10 +109,13 @@ class Grid:
         """A fresh pandapower net of the network alone: buses in this order (index = position),
         the external grid at bus 0 at ``v_sub_pu``, lines (``max_i_ka`` = the OPF's limit) and
         transformers; no loads, generators or shunts."""
-        return copy.deepcopy(self._net)
+        return copy.deepcopy(self._net())
 
 
 def _network(name: NetworkName) -> pp.pandapowerNet:
+    import pandapower as pp
+    import pandapower.networks as pn
+
     if name == "ieee33":
         net = pn.case33bw()  # its five tie lines are out of service; _bare drops them
         net.bus["name"] = [str(i) for i in net.bus.index]
@@ -118,6 +126,8 @@ def _network(name: NetworkName) -> pp.pandapowerNet:
 
 def _bare(net: pp.pandapowerNet, line_max_i_ka: float) -> pp.pandapowerNet:
     """The network alone, buses re-indexed 0..n-1 with the external grid's bus first."""
+    from pandapower.toolbox import reindex_buses
+
     net = copy.deepcopy(net)
     for table in ("load", "sgen", "gen", "shunt", "storage", "ward", "xward", "poly_cost"):
         if table in net:
@@ -164,13 +174,70 @@ def _orient(n_bus: int, ends: np.ndarray) -> np.ndarray:
 
 @cache
 def load_grid(name: NetworkName) -> Grid:
-    """The network ``name`` with its assets (cached; a Grid is immutable)."""
-    return build_grid(name, _network(name), load_assets(name))
+    """The network ``name`` with its assets (cached; a Grid is immutable).
+
+    Built from pandapower once per machine and kept in ``grid_cache_dir()`` under a key of
+    everything it is derived from (pandapower's version, the network and asset files, this
+    module's and the asset schema's source), so a DSO starts without loading pandapower (3-4 s
+    of CPU a start) and any change to those inputs builds it again."""
+    path = grid_cache_dir() / f"{name}-{_inputs_digest(name)}.npz"
+    if path.exists():
+        return _read_grid(path, name)
+    grid = build_grid(name, _network(name), load_assets(name))
+    atomic_write_bytes(path, _grid_bytes(grid))
+    return grid
+
+
+def grid_cache_dir() -> Path:
+    """``$LCDM_CACHE_DIR``, else ``$XDG_CACHE_HOME/lcdm``, else ``~/.cache/lcdm``."""
+    if d := os.environ.get("LCDM_CACHE_DIR"):
+        return Path(d)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "lcdm"
+
+
+def _inputs_digest(name: NetworkName) -> str:
+    package = resources.files("dso_service")
+    inputs = [
+        metadata.version("pandapower").encode(),
+        (package / "assets" / f"{name}.toml").read_bytes(),
+        Path(__file__).read_bytes(),
+        (package / "assets.py").read_bytes(),
+    ]
+    if name != "ieee33":  # ieee33 is pandapower's case33bw: its version covers it
+        inputs.append((package / "networks" / f"{name}.json").read_bytes())
+    return hashlib.sha256(b"\0".join(inputs)).hexdigest()[:16]
+
+
+_ARRAYS = [f.name for f in fields(Grid) if not f.name.startswith("_")]
+
+
+def _grid_bytes(grid: Grid) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, allow_pickle=False, **{k: np.asarray(getattr(grid, k)) for k in _ARRAYS})
+    return buf.getvalue()
+
+
+def _read_grid(path: Path, name: NetworkName) -> Grid:
+    """The Grid ``_grid_bytes`` wrote; ``to_pandapower`` builds its net when first asked."""
+    kinds = {f.name: f.type for f in fields(Grid)}  # annotations as written (strings)
+    read: dict[str, Callable[[np.ndarray], Any]] = {"list[str]": lambda v: [str(x) for x in v]}
+    read |= {"float": float, "str": str, "np.ndarray": _readonly}
+    with np.load(path, allow_pickle=False) as z:
+        values = {k: read[kinds[k]](z[k]) for k in _ARRAYS}
+    line_max_i_ka = load_assets(name).line_max_i_ka
+    return Grid(
+        **values,
+        _net=cache(lambda: _bare(_network(name), line_max_i_ka)),
+        _index={b: i for i, b in enumerate(values["bus_names"])},
+    )
 
 
 def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
     """A Grid from a radial pandapower net (buses named in ``bus.name``, one external grid,
     loads and shunts summed per bus) and its assets."""
+    from pandapower.converter.pypower import to_ppc
+    from pandapower.pypower import idx_brch, idx_bus
+
     net = _bare(raw, assets.line_max_i_ka)
     bus_names = [str(x) for x in net.bus.name]  # names travel with the re-indexed rows
     if len(set(bus_names)) != len(bus_names):
@@ -270,6 +337,6 @@ def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
         res_ef_t_per_mwh=_readonly(arr([r[2].ef for r in res])),
         p_grid_max_mw=assets.p_grid_max_mw,
         voll_usd_per_mwh=assets.voll_usd_per_mwh,
-        _net=net,
+        _net=lambda: net,
         _index=index,
     )

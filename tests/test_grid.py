@@ -2,16 +2,22 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import tomllib
+from dataclasses import fields
 from importlib.resources import files
+from pathlib import Path
 
 import numpy as np
 import pandapower as pp
 import pandapower.networks as pn
+import pandas as pd
 import pytest
 
 from dso_service.assets import AssetFile
-from dso_service.grid import build_grid, load_grid
+from dso_service.grid import Grid, build_grid, load_grid
 from dso_service.opf import OPF
 
 AGENTS = {
@@ -144,3 +150,52 @@ def test_fixed_tap_transformer_matches_ac_power_flow() -> None:
     pp.runpp(net, numba=False, tolerance_mva=1e-10)
     np.testing.assert_allclose(net.res_bus.vm_pu.to_numpy(), r.v_pu, atol=1e-5)
     assert net.res_ext_grid.p_mw.iloc[0] == pytest.approx(r.p_grid_mw, abs=1e-5)
+
+
+@pytest.mark.parametrize("name", ["ieee33", "ieee123"])
+def test_the_cached_grid_is_the_one_pandapower_builds_and_loads_without_it(
+    name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("LCDM_CACHE_DIR", str(tmp_path))
+    load_grid.cache_clear()
+    try:
+        built = load_grid(name)  # a miss: built from pandapower, then written
+        assert [p.name.split("-")[0] for p in tmp_path.iterdir()] == [name]
+        load_grid.cache_clear()
+        code = (
+            "import sys; from dso_service.grid import load_grid; "
+            f"g = load_grid({name!r}); print(g.n_bus, 'pandapower' in sys.modules)"
+        )
+        env = {**os.environ, "LCDM_CACHE_DIR": str(tmp_path)}
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+        ).stdout.split()
+        assert out == [str(built.n_bus), "False"]  # a DSO start reads the cache, not pandapower
+        cached = load_grid(name)
+        for f in fields(Grid):
+            if f.name.startswith("_"):
+                continue
+            a, b = getattr(cached, f.name), getattr(built, f.name)
+            assert type(a) is type(b), f.name
+            if isinstance(a, np.ndarray):
+                assert a.dtype == b.dtype and np.array_equal(a, b) and not a.flags.writeable
+            else:
+                assert a == b, f.name
+        assert cached.bus_index(built.bus_names[-1]) == built.n_bus - 1
+        pd.testing.assert_frame_equal(cached.to_pandapower().line, built.to_pandapower().line)
+    finally:
+        load_grid.cache_clear()
+
+
+def test_an_edited_asset_file_misses_the_cache(tmp_path: Path) -> None:
+    from dso_service.grid import _inputs_digest
+
+    before = _inputs_digest("ieee33")
+    asset = files("dso_service") / "assets" / "ieee33.toml"
+    text = asset.read_text()
+    Path(str(asset)).write_text(text + "\n# edited\n")
+    try:
+        assert _inputs_digest("ieee33") != before
+    finally:
+        Path(str(asset)).write_text(text)
+    assert _inputs_digest("ieee33") == before
