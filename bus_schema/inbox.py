@@ -62,6 +62,7 @@ class Inbox:
         self._delivered: deque[Item] = deque()  # faults: admitted, not read
         self._hold = Hold()  # faults: what they hold back in this inbox
         self._handles: list[zenoh.Subscriber] = []
+        self._liveliness: dict[str, zenoh.Subscriber] = {}  # by key expression
 
     def subscribe(self, key: str) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
@@ -71,13 +72,24 @@ class Inbox:
         self._handles.append(self.session.declare_subscriber(key, on_sample))
 
     def watch_liveliness(self, key: str) -> None:
+        """Liveliness changes under ``key``, starting with every token alive now."""
+        self._liveliness[key] = self._liveliness_subscriber(key)
+
+    def refresh_liveliness(self) -> None:
+        """Every token alive now, once more: a change lost on the way (a faulty link, or a
+        fault plan's drop) would otherwise go unseen until the next one. The subscriber is
+        declared anew (``history=True`` replays the alive tokens), then the old one goes; a
+        change both see arrives twice, which a token's state absorbs."""
+        for key, old in self._liveliness.items():
+            self._liveliness[key] = self._liveliness_subscriber(key)
+            old.undeclare()
+
+    def _liveliness_subscriber(self, key: str) -> zenoh.Subscriber:
         def on_token(sample: zenoh.Sample) -> None:
             alive = sample.kind == zenoh.SampleKind.PUT
             self._queue.put(("live", str(sample.key_expr), alive))
 
-        self._handles.append(
-            self.session.liveliness().declare_subscriber(key, on_token, history=True)
-        )
+        return self.session.liveliness().declare_subscriber(key, on_token, history=True)
 
     def next(self, timeout_s: float) -> Received | Liveliness | None:
         """The next valid message or liveliness change within ``timeout_s`` (0: only what has
@@ -141,6 +153,7 @@ class Inbox:
         self.close()
 
     def close(self) -> None:
-        for handle in self._handles:
+        for handle in [*self._handles, *self._liveliness.values()]:
             handle.undeclare()
         self._handles.clear()
+        self._liveliness.clear()

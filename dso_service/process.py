@@ -71,10 +71,15 @@ row in which some agent bid."""
 MAX_EMPTY_ATTEMPTS = 5
 """... or after this many attempts in a row in which no agent bid at all (each after a rejoin
 wait for every absent agent)."""
-RETRY_MIN_S = 0.05
-"""Shortest wait before a Signal is re-published to the agents whose bid is missing."""
+RETRY_MIN_S = 0.01
+"""Shortest wait before a Signal is re-published to the agents whose bid is missing (a clean
+slot's last bid comes 4-8 ms after its Signal on ieee33, E = 2; a needless repeat costs one
+re-sent bid, which the book ignores)."""
 RETRY_MAX_S = 0.5
 """Longest wait between two re-publications (they back off by doubling up to it)."""
+LIVELINESS_REFRESH_S = 1.0
+"""While the DSO waits for agents to be live, how often it asks for the alive tokens again (a
+lost appearance cost the whole start deadline: 120 s with 30% of liveliness changes dropped)."""
 READY_RETRY_S = 1.0
 """Wait between two re-publications of the last Signals to agents whose Ready is missing (an
 agent learns for a while before it says Ready)."""
@@ -134,7 +139,7 @@ class DSOService:
             [cfg.connection_limit_mw.get(a, MAX_DEMAND_MW) for a in cfg.agent_ids]
         )
         self.groups = groups_of(cfg.n_envs, cfg.clear_groups)  # (start, size) of each
-        self.bid_latency_s = 0.1  # running estimate of a slot's time to its last bid
+        self.bid_latency_s: float | None = None  # estimate of a slot's time to its last bid
 
     # --- bus plumbing -------------------------------------------------------------------
     def _handle(self, item: Received | Liveliness | None) -> Received | None:
@@ -167,8 +172,12 @@ class DSOService:
         if not self.attendance.to_rejoin():
             return
         deadline = Deadline(timeout_s)
+        refresh_at = time.monotonic() + LIVELINESS_REFRESH_S
         while self.attendance.to_rejoin() and self._left(deadline) > 0:
-            self._next(inbox, deadline, time.monotonic() + 0.5)
+            self._next(inbox, deadline, refresh_at)
+            if time.monotonic() >= refresh_at:  # a token's appearance may have been lost
+                inbox.refresh_liveliness()
+                refresh_at = time.monotonic() + LIVELINESS_REFRESH_S
         missing = sorted(self.attendance.to_rejoin())
         self.attendance.rejoin_waited(missing)
         log_event(
@@ -192,8 +201,10 @@ class DSOService:
 
     def _retry_after(self, k: int) -> float:
         """Wait before the k-th re-publication of a slot's Signal (k = 0: the first): twice
-        the usual time to a slot's last bid, doubling, within RETRY_MIN_S..RETRY_MAX_S."""
-        base = min(max(RETRY_MIN_S, 2.0 * self.bid_latency_s), RETRY_MAX_S)
+        the usual time to a slot's last bid (before any slot is timed, RETRY_MAX_S / 4),
+        doubling, within RETRY_MIN_S..RETRY_MAX_S."""
+        usual = RETRY_MAX_S / 4 if self.bid_latency_s is None else self.bid_latency_s
+        base = min(max(RETRY_MIN_S, 2.0 * usual), RETRY_MAX_S)
         return min(base * 2.0**k, RETRY_MAX_S)
 
     def _missing_bids(self, slot: Slot, agent_ids: set[str]) -> set[str]:
@@ -256,8 +267,9 @@ class DSOService:
                     last_fresh = time.monotonic() - slot.opened  # a bid before any repeat
         if retries == 0:
             last_fresh = time.monotonic() - slot.opened
-        if last_fresh is not None:
-            self.bid_latency_s += 0.2 * (last_fresh - self.bid_latency_s)
+        if last_fresh is not None:  # the first slot's time, then a running mean
+            was = last_fresh if self.bid_latency_s is None else self.bid_latency_s
+            self.bid_latency_s = was + 0.2 * (last_fresh - was)
 
     def _take(self, item: Received, run: Attempt, t: int) -> None:
         """A message while collecting bids or Ready: a bid is offered, a withdrawal noted."""

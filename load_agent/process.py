@@ -156,7 +156,7 @@ class AgentProcess:
         self.dso_gone_since: float | None = None
         self.outgoing_critic: OutgoingCritic | None = None
         # neighbours whose token is up: consensus waits for these only (a dead one is skipped)
-        self.neighbours_live: set[str] = set()
+        self.neighbours_gone: set[str] = set()  # their token went (and has not come back)
         self.absent: set[str] = set()  # agents whose bids the DSO imputed in the last hour
         self.pubs: dict[str, Publishers] = {}
         self.critics: Inbox | None = None
@@ -350,8 +350,9 @@ class AgentProcess:
     def _consensus(self, episode: int) -> tuple[float, int]:
         """Average the shared critic with the neighbours heard from before the deadline (53).
 
-        Waits only for live neighbours that bid in the episode's last hour; a critic that
-        arrives from another one in time is still mixed in."""
+        Waits for the neighbours that bid in the episode's last hour (proof of life: a lost
+        token appearance costs nothing) unless their token went since; a critic that arrives
+        from another one in time is still mixed in."""
         if not (self.learner.shares_critic and self.cfg.neighbours):
             return math.nan, 0
         assert self.critics is not None
@@ -368,8 +369,8 @@ class AgentProcess:
         def absorb(item: Received | Liveliness | None) -> None:
             if isinstance(item, Liveliness):
                 if (neighbour := alive_agent_of(item.key)) is not None:
-                    live = self.neighbours_live
-                    (live.add if item.alive else live.discard)(neighbour)
+                    gone = self.neighbours_gone
+                    (gone.discard if item.alive else gone.add)(neighbour)
             elif isinstance(item, Received) and isinstance(item.message, Critic):
                 sender = agent_of(item.key)
                 if (
@@ -381,8 +382,9 @@ class AgentProcess:
 
         while (item := self.critics.next(0.0)) is not None:  # what arrived while learning
             absorb(item)
-        # a live neighbour that did not bid in the last hour is stopped or dropped the episode
-        while self.neighbours_live - self.absent - set(received) and time.monotonic() < deadline:
+        # a neighbour that did not bid in the last hour is stopped or dropped the episode
+        awaited = set(self.cfg.neighbours) - self.absent - self.neighbours_gone
+        while awaited - set(received) and time.monotonic() < deadline:
             self.outgoing_critic.put_due()
             absorb(self.critics.next(min(CRITIC_REPEAT_S, max(0.0, deadline - time.monotonic()))))
         if len(received) < len(self.cfg.neighbours):

@@ -8,6 +8,14 @@ Session-scoped, so built once however many modules use them: ``bus_router`` (one
 the bus tests that just need one) and ``baseline_run`` (a fault-free short training that
 faulty and repeated runs are compared with). A run that a test stops on an event rather than
 after a fixed number of episodes uses ``tests.runs.up_until``.
+
+The suite runs on two pytest-xdist workers (``-n 2 --dist loadgroup`` in pyproject.toml; ``-n 0``
+runs it in one process): most of an integration test is waiting on deadlines and leases, so two
+deployments share the two cores. Each worker builds its own session fixtures. Tests that must
+not overlap share an ``xdist_group`` (``netns``: the runs in network namespaces, which also
+check that none is left behind), and so do the users of a module-scoped fixture (built once).
+Integration tests are collected first, so the long ones start at once and the unit tests fill
+the workers' last minutes.
 """
 
 from __future__ import annotations
@@ -19,6 +27,16 @@ import pytest
 
 from bus_schema import ANY_RUN
 from tests.runs import REPLAY_RUN, SharedRouter
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    items.sort(key=lambda item: item.get_closest_marker("integration") is None)  # stable
+    for item in items:  # the users of a module-scoped fixture on one worker: built once
+        defs = getattr(item, "_fixtureinfo", None)
+        for name in item.fixturenames if defs is not None else ():
+            fixture = defs.name2fixturedefs.get(name)
+            if fixture and fixture[-1].scope == "module":
+                item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}.{name}"))
 
 
 @pytest.fixture

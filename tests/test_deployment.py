@@ -469,7 +469,11 @@ def _start_up(run_dir: Path, *extra: str) -> tuple[subprocess.Popen, dict[str, i
     [
         "local",
         pytest.param(
-            "netns", marks=pytest.mark.skipif(netns_unavailable() is not None, reason="no netns")
+            "netns",
+            marks=[
+                pytest.mark.skipif(netns_unavailable() is not None, reason="no netns"),
+                pytest.mark.xdist_group("netns"),
+            ],
         ),
     ],
 )

@@ -487,9 +487,15 @@ probability = 0.3
 def test_duplicated_reordered_and_delayed_bids_and_signals_change_nothing(
     tmp_path: Path, baseline_run: Path
 ) -> None:
-    """Each at 30%, on bids (at the DSO) and signals (at every agent): nothing is lost, so
-    every agent's metrics equal the fault-free run's."""
+    """Each at 30%, on bids (at the DSO) and signals (at every agent), and 30% of liveliness
+    changes dropped everywhere: nothing is lost, so every agent's metrics equal the fault-free
+    run's, and a lost token appearance holds neither the start (the DSO asks for the tokens
+    again) nor consensus (a neighbour that bid in the last hour is waited for)."""
     plan = """seed = 4
+[[fault]]
+kind = "drop"
+keys = ["alive/**"]
+probability = 0.3
 [[fault]]
 kind = "duplicate"
 keys = ["agent/*/bid", "dso/signal"]
@@ -510,3 +516,14 @@ jitter_ms = 100
         ours = [list(r.values())[:COMPARED] for r in _metrics(run, process)]
         theirs = [list(r.values())[:COMPARED] for r in _metrics(baseline_run, process)]
         assert ours == theirs, process
+    lost = [  # token changes lost before the first episode, at the DSO or an agent
+        e
+        for p in ["dso", *AGENTS]
+        for e in _events(run, p, "fault injected")
+        if e["kind"] == "drop" and "/alive/" in e["key"] and e["episode"] == -1
+    ]
+    assert [e for e in lost if e["process"] == "dso"], lost  # the plan's seed hits the start
+    started = _events(run, "dso", "dso starting")[0]["time"]
+    live = _events(run, "dso", "agents live")[0]
+    assert live["missing"] == [] and live["time"] - started < 10.0, live
+    assert not [e for p in AGENTS for e in _log(run, p) if e["event"] == "consensus partial"]

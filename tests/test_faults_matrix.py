@@ -168,6 +168,40 @@ def test_inbox_over_the_router_applies_faults_to_liveliness(
     assert sorted(e["kind"] for e in injected) == ["drop", "drop", "duplicate", "duplicate"]
 
 
+@pytest.mark.integration
+def test_a_liveliness_refresh_delivers_every_alive_token_again(
+    tmp_path: Path, bus_router: SharedRouter
+) -> None:
+    """What the DSO's start wait relies on when a token's appearance was lost: after
+    ``refresh_liveliness`` each alive token appears once more, none seems to go, and later
+    changes still arrive (once)."""
+    logger = setup_logging("dso", tmp_path / "dso.jsonl", logging.INFO)
+    agents = {a: Client(bus_router.zenoh / f"agent-{a}.json5") for a in ("12", "17")}
+
+    def drain(n: int) -> list[tuple[str | None, bool]]:
+        got: list[tuple[str | None, bool]] = []
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and len(got) < n:
+            if isinstance(item := inbox.next(0.5), Liveliness):
+                got.append((keys.alive_agent_of(item.key), item.alive))
+        while isinstance(item := inbox.next(1.0), Liveliness):  # nothing more on its way
+            got.append((keys.alive_agent_of(item.key), item.alive))
+        return sorted(got, key=str)
+
+    with Bus(bus_router.zenoh / "dso.json5") as bus, Inbox(bus.session, logger) as inbox:
+        inbox.watch_liveliness(keys.alive_agent_key(RUN, keys.ANY_AGENT))
+        for a, c in agents.items():
+            assert c.opened()
+            c.call("token", key=keys.alive_agent_key(RUN, a))
+        assert drain(2) == [("12", True), ("17", True)]
+        for _ in range(3):
+            inbox.refresh_liveliness()
+            assert drain(2) == [("12", True), ("17", True)]
+        agents["17"].close()
+        assert drain(1) == [("17", False)]
+        agents["12"].close()
+
+
 def _matrix(out: Path, scenario: Path, *extra: str) -> list[str]:
     """``lcdm faults matrix`` on duplicated bids at 30% (and the clean run), 2 episodes of 1
     day, seed 3."""
@@ -205,7 +239,7 @@ def test_faults_matrix_table_agrees_with_the_runs_logs(tmp_path: Path) -> None:
     for name, cell in cells.items():
         run_dir = out / name
         wall = json.loads((run_dir / "wall.json").read_text())
-        assert cell["exit_code"] == wall["rc"]
+        assert cell["exit_code"] == wall["rc"] and cell["wall_s"] == round(wall["wall_s"], 1)
         assert cell["status"] == ("ok" if wall["rc"] == 0 else "failed")
         dso = read_log(run_dir / "logs" / "dso.jsonl")
         done = [e for e in dso if e["event"] == "episode done"]

@@ -23,6 +23,7 @@ pytestmark = [
     pytest.mark.integration,
     pytest.mark.timeout(900),
     pytest.mark.skipif(unavailable() is not None, reason=str(unavailable())),
+    pytest.mark.xdist_group("netns"),  # one netns run at a time (conftest.py)
 ]
 
 CUT_S = 14.0  # longer than the 10 s lease: the cut is a departure, not a delay

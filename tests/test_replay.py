@@ -108,11 +108,15 @@ def test_replay_keeps_order_bytes_and_timing_and_max_keeps_order(
         got = listener.wait(len(messages), 30)
         assert p.wait(timeout=30) == 0, p.stderr.read()
         assert [(k, b) for k, b, _ in got] == [(m.key, m.payload) for m in messages]
-        recorded = np.diff([m.log_time_ns for m in messages]) / 1e9
-        arrived = np.diff([t for _, _, t in got])
-        worst = float(np.max(np.abs(arrived - recorded) / recorded))
-        print(f"--rate 1: worst inter-arrival error {100 * worst:.1f}% of the recorded gap")
-        assert worst <= 0.2
+        # on schedule: each message within 100 ms of its recorded offset from the first (no
+        # drift), the typical gap within 10% (a message scheduled late on a loaded machine
+        # makes one gap long and the next short: the schedule, not the gaps, is absolute)
+        recorded = (np.array([m.log_time_ns for m in messages]) - messages[0].log_time_ns) / 1e9
+        arrived = np.array([t for _, _, t in got]) - got[0][2]
+        off = float(np.max(np.abs(arrived - recorded)))
+        gap = float(np.median(np.abs(np.diff(arrived) - np.diff(recorded)) / np.diff(recorded)))
+        print(f"--rate 1: worst offset error {1000 * off:.0f} ms, median gap error {gap:.1%}")
+        assert off <= 0.1 and gap <= 0.1
 
         listener.got.clear()
         started = time.monotonic()

@@ -280,9 +280,9 @@ def run_matrix(
 
 
 MD_HEADER = (
-    "| cell | exit | faults injected | episodes counted | median episode | x clean | "
+    "| cell | exit | whole run | faults injected | episodes counted | median episode | x clean | "
     "imputed agent-hours | void (imputed) | metrics rows per agent | every agent trained | "
-    "restarts | metrics = clean |\n" + "|---" * 12 + "|"
+    "restarts | metrics = clean |\n" + "|---" * 13 + "|"
 )
 
 
@@ -296,7 +296,7 @@ def _per_agent(c: Cell) -> str:
 
 def _md_row(c: Cell, timeout_s: float, note: int) -> str:
     if c.status == "skipped":
-        return f"| {_label(c)} | skipped ({note}) |" + " - |" * 10
+        return f"| {_label(c)} | skipped ({note}) |" + " - |" * 11
     exit_ = f"timeout ({timeout_s:g} s)" if c.status == "timeout" else str(c.exit_code)
     rows = set(c.rows.values())
     per_agent = str(rows.pop()) if len(rows) == 1 else _per_agent(c)
@@ -308,6 +308,7 @@ def _md_row(c: Cell, timeout_s: float, note: int) -> str:
     cells = [
         _label(c),
         exit_,
+        "-" if c.wall_s is None else f"{c.wall_s:.0f} s",
         str(c.injected),
         str(c.episodes_counted),
         "-" if c.median_episode_s is None else f"{c.median_episode_s:.2f} s",
@@ -331,6 +332,7 @@ def tables(cells: Sequence[Cell], opts: Options) -> tuple[str, str, str]:
         MD_HEADER,
         *(_md_row(c, opts.timeout_s, notes.index(c) + 1 if c in notes else 0) for c in cells),
         "",
+        "Whole run: `lcdm up` from start to exit (start-up and the start wait included). "
         "Median episode: wall time of the DSO's counted episodes (its `episode done` events); "
         "x clean: that over the clean run's. Imputed agent-hours: of the counted episodes. "
         "Void: void attempts (more than the void share of their agent-hours imputed, or "
