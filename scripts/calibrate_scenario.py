@@ -1,12 +1,12 @@
 """Calibrate a scenario's utility coefficients and allowances on the TRAINING days only.
 
-Rule (documented in deploy/scenarios/*.toml): clear the inflexible Case I (alpha = 1, default
+Rule (documented in deploy/scenario/builtin/*.toml): clear the inflexible Case I (alpha = 1, default
 starts) through the real OPF on every ``--step``-th training day; then for each agent set the
 marginal utility of its adjustable load, b + 2 a P (5), to the ``--hi`` percentile of the DLMP it
 saw at P = 0 (b) and to the ``--lo`` percentile at P = P_a_max (a), so an agent trims at high
 prices and runs at low ones; and split the scenario's total allowance in proportion to each
 agent's Case I emission. Prints the chosen numbers and the Case I / perfect-foresight
-(deploy.oracle, one clearing round) outcome on the same training days.
+(deploy.experiments.oracle, one clearing round) outcome on the same training days.
 
     python scripts/calibrate_scenario.py --scenario ieee33 --lo 15 --hi 90 --step 3
 """
@@ -18,8 +18,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from deploy import oracle
-from deploy.scenario import Scenario, load_scenario
+from deploy.experiments import oracle
+from deploy.scenario.model import Scenario, load_scenario
 
 
 def calibrated(scn: Scenario, clearing: oracle.Clearing, days: np.ndarray, lo: float, hi: float):

@@ -58,9 +58,9 @@ def bus_router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SharedRoute
     ACL): the ieee33 roles (DSO, agents 12 17 19 22 25, recorder, and a replay role for
     ``REPLAY_RUN``) under every run. Each test uses a run name of its own, so no message of
     one test reaches another's subscribers."""
-    from deploy.acl import speakers
-    from deploy.router import start_router_process
-    from deploy.scenario import load_scenario
+    from deploy.bus.router import start_router_process
+    from deploy.scenario.model import load_scenario
+    from deploy.scenario.processes import speakers
 
     scn = load_scenario("ieee33")
     run_dir = tmp_path_factory.mktemp("router")

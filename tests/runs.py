@@ -59,7 +59,7 @@ def lcdm(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
 
 def fast_scenario(tmp: Path, timing: dict[str, float] | None = None) -> Path:
     """ieee33 with the FAST deadlines (and ``timing`` over them), written under ``tmp``."""
-    text = resources.files("deploy.scenarios").joinpath("ieee33.toml").read_text()
+    text = resources.files("deploy.scenario.builtin").joinpath("ieee33.toml").read_text()
     fields = {**FAST, **(timing or {})}
     table = "[timing]\n" + "".join(f"{k} = {v}\n" for k, v in fields.items())
     text, n = re.subn(r"\[timing\]\n(?:[a-z_]+ = [^\n]+\n)+", table, text)

@@ -1,4 +1,4 @@
-"""The audit's search for private values in a payload (``deploy.audit._leaks``) on encoded
+"""The audit's search for private values in a payload (``deploy.recording.audit._leaks``) on encoded
 messages: float64 and float32 hits, and a float32 coincidence among dense critic weights."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from bus_schema import Critic, encode
-from deploy import audit
+from deploy.recording import audit
 
 P_TR_MW = 0.0837  # a private load size, as in an agent's private config
 

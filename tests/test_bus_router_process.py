@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from bus_schema import children
-from deploy import router
+from deploy.bus import router
 from tests.bus_procs import Client
 
 pytestmark = pytest.mark.integration  # OS processes over a real router

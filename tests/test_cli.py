@@ -16,9 +16,11 @@ import pytest
 
 import deploy.faults
 from bus_schema import children
-from deploy.cli import main
-from deploy.launcher import Phase, RunSpec, write_private_files
-from deploy.scenario import load_scenario
+from deploy.cli.main import main
+from deploy.run.layout import Phase
+from deploy.run.private_files import write_private_files
+from deploy.run.spec import RunSpec
+from deploy.scenario.model import load_scenario
 from load_agent.checkpoint import Checkpoint, save_checkpoint
 from load_agent.config import AgentConfig
 from load_agent.learners import Learner
@@ -60,7 +62,7 @@ def test_every_verb_has_help_that_exits_zero(capsys: pytest.CaptureFixture[str])
 def test_help_imports_neither_torch_nor_pandapower() -> None:
     """``lcdm --help`` answers at once: building the parser loads no learner or grid stack."""
     probe = (
-        "import sys; from deploy.cli import build_parser; build_parser(); "
+        "import sys; from deploy.cli.main import build_parser; build_parser(); "
         "print(sorted({'torch', 'pandapower', 'cvxpy', 'zenoh'} & set(sys.modules)))"
     )
     out = children.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)

@@ -36,11 +36,11 @@ from bus_schema import (
     signal_key,
 )
 from bus_schema.jsonlog import read_log
-from deploy.metrics import episode_totals
-from deploy.netns import leftover
-from deploy.netns import unavailable as netns_unavailable
-from deploy.scenario import load_scenario
-from deploy.simulate import simulate
+from deploy.bus.netns import leftover
+from deploy.bus.netns import unavailable as netns_unavailable
+from deploy.experiments.simulate import simulate
+from deploy.run.metrics import episode_totals
+from deploy.scenario.model import load_scenario
 from dso_service.config import DSOConfig
 from load_agent.config import AgentConfig
 from load_agent.loads import LoadParams
@@ -210,7 +210,7 @@ def test_recording_opens_with_mcap_and_holds_every_signal_and_bid(trained: Path)
 def _tampered(src: Path, dst: Path, change, extra: list | None = None) -> Path:  # noqa: ANN001
     """A copy of recording ``src`` with the first sample ``change`` rewrites (it returns the new
     sample, or None to keep the old one) and ``extra`` samples at the end."""
-    from deploy.recording import RecordingReader, RecordingWriter
+    from deploy.recording.format import RecordingReader, RecordingWriter
 
     reader = RecordingReader(src)
     changed = False
@@ -273,7 +273,7 @@ def test_audit_passes_on_the_run_and_fails_on_a_leaked_utility_or_a_non_agent_cr
     import numpy as np
 
     from bus_schema import Critic, encode, run_prefix
-    from deploy.recording import Recorded
+    from deploy.recording.format import Recorded
 
     rec = trained / "bus.mcap"
     ok = _lcdm("audit", str(rec), "--run-dir", str(trained))
@@ -334,7 +334,7 @@ def test_audit_passes_on_the_run_and_fails_on_a_leaked_utility_or_a_non_agent_cr
 
 
 def _cleared_hours(path: Path) -> dict[tuple[int, int], object]:
-    from deploy.recording import RecordingReader
+    from deploy.recording.format import RecordingReader
 
     out = {}
     for sample in RecordingReader(path):
@@ -353,7 +353,7 @@ def test_replaying_the_agents_side_into_a_fresh_dso_clears_the_same_bids(
     (same private config and seed) that a recorder watches: every hour clears the same."""
     import numpy as np
 
-    from deploy.router import start_router_process
+    from deploy.bus.router import start_router_process
 
     new = "replayed"
     router, endpoint = start_router_process(
@@ -384,7 +384,7 @@ def test_replaying_the_agents_side_into_a_fresh_dso_clears_the_same_bids(
                 [
                     sys.executable,
                     "-m",
-                    "deploy.recorder",
+                    "deploy.recording.recorder",
                     "--run",
                     new,
                     "--log",

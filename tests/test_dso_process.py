@@ -20,7 +20,7 @@ import pytest
 from bus_schema import Bid, Ready, Signal, children, decode, encode, keys
 from bus_schema.jsonlog import read_log
 from bus_schema.timing import Timing
-from deploy.scenario import load_scenario
+from deploy.scenario.model import load_scenario
 from dso_service.config import DSOConfig
 from tests.bus_procs import Client
 from tests.runs import SharedRouter

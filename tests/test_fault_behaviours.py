@@ -19,7 +19,7 @@ import pytest
 from bus_schema import Bid, Ready, Signal, children, decode, encode, keys
 from bus_schema.jsonlog import read_log
 from bus_schema.process_main import EXIT_GAVE_UP
-from deploy.scenario import load_scenario
+from deploy.scenario.model import load_scenario
 from dso_service.config import DSOConfig
 from dso_service.process import MAX_EMPTY_ATTEMPTS
 from tests.bus_procs import Client

@@ -22,10 +22,10 @@ from bus_schema.faults import Hold, Injector, MessageFaults, MessageRule
 from bus_schema.inbox import Inbox, Received
 from bus_schema.jsonlog import read_log, setup_logging
 from bus_schema.session import Bus
-from deploy.acl import speakers
 from deploy.faults.evidence import fault_counts
 from deploy.faults.plan import check_plan, load_plan, message_faults, parse_plan
-from deploy.scenario import load_scenario
+from deploy.scenario.model import load_scenario
+from deploy.scenario.processes import speakers
 from tests.bus_procs import Client
 from tests.runs import SharedRouter
 

@@ -24,9 +24,9 @@ from bus_schema.faults import Hold, Injector, MessageFaults, MessageRule
 from bus_schema.inbox import Inbox, Liveliness
 from bus_schema.jsonlog import read_log, setup_logging
 from bus_schema.session import Bus
-from deploy.faults.matrix import FAMILIES, Cell, Options, skip_reason, spot
+from deploy.experiments.fault_matrix import FAMILIES, Cell, Options, skip_reason, spot
 from deploy.faults.plan import MESSAGE_KINDS, check_plan, parse_plan
-from deploy.scenario import load_scenario
+from deploy.scenario.model import load_scenario
 from tests.bus_procs import Client
 from tests.runs import SharedRouter, fast_scenario
 

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import dso_service
-from deploy.meters import N_AGENT_SERIES, load_meters, validated_meters
-from deploy.scenario import load_scenario
+from deploy.scenario.meters import N_AGENT_SERIES, load_meters, validated_meters
+from deploy.scenario.model import load_scenario
 from dso_service.profiles import N_DAYS, N_HOURS, load_profiles
 
 DSO_DIR = Path(dso_service.__file__).resolve().parent

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from bus_schema.jsonlog import read_log
-from deploy.netns import SUBNET, leftover, unavailable
+from deploy.bus.netns import SUBNET, leftover, unavailable
 from tests.runs import fast_scenario, trained_after, up_until
 
 pytestmark = [

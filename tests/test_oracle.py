@@ -1,13 +1,13 @@
-"""The perfect-foresight reference (deploy.oracle): the KKT plan against cvxpy and by hand,
-the start enumeration, and the whole oracle through the real OPF on two training days."""
+"""The perfect-foresight reference (deploy.experiments.oracle): the KKT plan against cvxpy and by
+hand, the start enumeration, and the whole oracle through the real OPF on two training days."""
 
 from __future__ import annotations
 
 import cvxpy as cp
 import numpy as np
 
-from deploy import oracle
-from deploy.scenario import load_scenario
+from deploy.experiments import oracle
+from deploy.scenario.model import load_scenario
 from load_agent.loads import LoadParams
 
 LOAD = LoadParams(

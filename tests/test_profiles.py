@@ -11,7 +11,7 @@ from types import ModuleType
 import numpy as np
 import pytest
 
-from deploy.meters import METERS_FILE
+from deploy.scenario.meters import METERS_FILE
 from dso_service.profiles import (
     DATA_FILE,
     DATASET_VERSION,
@@ -40,7 +40,10 @@ def build_script() -> ModuleType:
     return module
 
 
-PACKAGED = {"profiles": ("dso_service.data", DATA_FILE), "meters": ("deploy.data", METERS_FILE)}
+PACKAGED = {
+    "profiles": ("dso_service.data", DATA_FILE),
+    "meters": ("deploy.scenario.data", METERS_FILE),
+}
 """The two files one build writes: name -> (package, file)."""
 
 

@@ -29,7 +29,7 @@ from bus_schema import (
     signal_key,
 )
 from bus_schema.keys import alive_agent_key
-from deploy.recording import (
+from deploy.recording.format import (
     Recorded,
     RecordingMeta,
     RecordingReader,
@@ -175,7 +175,8 @@ def _wait_for(pred, timeout_s: float = 15.0) -> None:  # noqa: ANN001
 def _start_recorder(zdir: Path, out: Path, log: Path) -> subprocess.Popen:
     return children.spawn(
         [
-            sys.executable, "-m", "deploy.recorder", "--zenoh-config", str(zdir / "recorder.json5"),
+            sys.executable, "-m", "deploy.recording.recorder",
+            "--zenoh-config", str(zdir / "recorder.json5"),
             "--run", RUN, "--out", str(out), "--log", str(log), "--scenario", "ieee33",
         ],
         stderr=subprocess.DEVNULL,

@@ -24,7 +24,7 @@ from bus_schema import (
     signal_key,
 )
 from bus_schema.session import declare_publisher, declare_subscriber, open_session
-from deploy.recording import Recorded, RecordingMeta, RecordingWriter
+from deploy.recording.format import Recorded, RecordingMeta, RecordingWriter
 from tests.runs import REPLAY_RUN, SharedRouter
 
 pytestmark = pytest.mark.integration

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy import reproduce
-from deploy.cli import main
+from deploy.cli.main import main
+from deploy.experiments import reproduce
 
 
 def test_metrics_by_hand() -> None:

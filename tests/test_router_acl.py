@@ -19,13 +19,14 @@ from pathlib import Path
 import pytest
 
 from bus_schema import keys
-from deploy import acl, router
+from deploy.bus import acl, router
+from deploy.scenario import processes
 from tests.bus_procs import Client
 
 RUN = "t1"
 AGENTS = ["12", "17", "19", "22", "25"]
 EDGES = [("12", "17"), ("17", "19"), ("19", "22"), ("22", "25"), ("25", "12")]
-NEIGHBOURS = acl.neighbours(AGENTS, EDGES)
+NEIGHBOURS = processes.neighbours(AGENTS, EDGES)
 DELIVER_S = 10.0  # a positive must arrive within this
 GRACE_S = 0.5  # after the control arrived, a forbidden message had this long to show up
 
@@ -272,7 +273,7 @@ def test_sigterm_closes_the_session_and_exits(bus: Bus) -> None:
 
 
 def test_policy_allows_agent_exactly_its_keys_and_neighbour_critics() -> None:
-    policy = acl.access_control(acl.speakers(AGENTS), EDGES, RUN)
+    policy = acl.access_control(processes.speakers(AGENTS), EDGES, RUN)
     assert policy["enabled"] is True and policy["default_permission"] == "deny"
     rules = {r["id"]: r for r in policy["rules"]}
     assert all(r["permission"] == "allow" for r in rules.values())
@@ -294,6 +295,6 @@ def test_policy_for_a_centralised_learner_and_invalid_graphs() -> None:
     assert len(central.publishes) == 3 * len(AGENTS)
     assert central.subscribes == [keys.dso_messages(RUN)]  # no one outside to hear
     with pytest.raises(ValueError, match="'99'"):
-        acl.access_control(acl.speakers(AGENTS), [("12", "99")], RUN)
+        acl.access_control(processes.speakers(AGENTS), [("12", "99")], RUN)
     with pytest.raises(ValueError, match="spoken for by both"):
         acl.access_control({"agent-a": ["12"], "agent-b": ["12"]}, [], RUN)

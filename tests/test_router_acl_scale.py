@@ -15,8 +15,9 @@ from pathlib import Path
 import pytest
 
 from bus_schema import keys
-from deploy import acl, router
-from deploy.scenario import load_scenario
+from deploy.bus import router
+from deploy.scenario import processes
+from deploy.scenario.model import load_scenario
 from tests.bus_procs import Client
 
 RUN = "s50"
@@ -28,7 +29,7 @@ GRACE_S = 1.0
 @pytest.mark.integration
 def test_fifty_agents_hear_only_their_neighbours_critics(tmp_path: Path) -> None:
     scn = load_scenario("ieee123-50")
-    neighbours = acl.neighbours(scn.agent_ids, scn.edges)
+    neighbours = processes.neighbours(scn.agent_ids, scn.edges)
     proc, _ = router.start_router_process(scn.agent_ids, scn.edges, tmp_path, run=RUN)
     zdir = tmp_path / "zenoh"
     agents: dict[str, Client] = {}

@@ -9,8 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from deploy.cli import main
-from deploy.launcher import RunSpec, check_learner_overrides, learner_config, parse_settings
+from deploy.cli.main import main
+from deploy.run.spec import RunSpec, check_learner_overrides, parse_settings
+from deploy.scenario.processes import learner_config
 from load_agent.learner_config import LearnerConfig
 
 

@@ -1,4 +1,5 @@
-"""The scaled-out scenario ieee123-50 follows deploy/scale_out.py's rule and is what it writes."""
+"""The scaled-out scenario ieee123-50 follows deploy/experiments/scale_out.py's rule and is what
+it writes."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from deploy.scale_out import layout, ring_with_chords, subset, with_case1_allowances
-from deploy.scenario import Scenario, load_scenario
+from deploy.experiments.scale_out import layout, ring_with_chords, subset, with_case1_allowances
+from deploy.scenario.model import Scenario, load_scenario
 from dso_service.grid import load_grid
 from dso_service.profiles import load_profiles
 
@@ -68,7 +69,7 @@ def test_file_is_the_generators_layout_of_the_template() -> None:
 
 def test_case1_allowances_are_proportional_with_the_templates_margin() -> None:
     """The allowance rule on a cheap case (ieee33 scaled to 8 agents, two training days)."""
-    from deploy.scale_out import case1_emission_t
+    from deploy.experiments.scale_out import case1_emission_t
 
     template = load_scenario("ieee33")
     days = np.asarray(load_profiles().train_days[:2], dtype=np.int64)

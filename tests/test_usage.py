@@ -1,4 +1,4 @@
-"""deploy.usage reads PSS and CPU time from /proc and keeps each process's peak."""
+"""deploy.run.usage reads PSS and CPU time from /proc and keeps each process's peak."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 import time
 
 from bus_schema import children
-from deploy.usage import UsageMeter, cpu_s, pss_kib
+from deploy.run.usage import UsageMeter, cpu_s, pss_kib
 
 
 def test_reads_this_process_and_none_for_an_ended_one() -> None:

@@ -33,8 +33,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from bus_schema import keys
 from bus_schema.faults import LIVELINESS_KINDS, MessageFaults, MessageRule
-from deploy.acl import speakers
-from deploy.scenario import load_scenario
+from deploy.scenario.model import load_scenario
+from deploy.scenario.processes import speakers
 
 ROUTER = "router"
 PROCESS_KINDS = ("kill", "stop", "restart-router", "partition")

@@ -36,7 +36,7 @@ class Target(Protocol):
 
 
 class Links(Protocol):
-    """Network links of the processes (``deploy.netns.Hosts``)."""
+    """Network links of the processes (``deploy.bus.netns.Hosts``)."""
 
     def link(self, name: str, up: bool) -> None: ...
 

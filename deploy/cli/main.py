@@ -1,0 +1,42 @@
+"""``lcdm``: run, evaluate and inspect local multi-process deployments.
+
+One module per verb group, each verb's parser beside its handler: ``run`` (up, eval),
+``experiments`` (simulate, report, reproduce, bench), ``bus`` (router), ``faults`` (check,
+matrix), ``recording`` (record, replay, verify, audit). A handler imports what it runs when it
+runs, so ``lcdm --help`` loads neither torch nor the grid stack.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from deploy.cli import bus, experiments, faults, recording, run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from load_agent.algos import ALGOS
+
+    algos = list(ALGOS)
+    parser = argparse.ArgumentParser(
+        prog="lcdm",
+        description="Low-carbon demand management: a DSO and flexible-load agents that learn "
+        "CMACPO, each its own process on a Zenoh bus.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    run.add_parsers(sub, algos)
+    experiments.add_parsers(sub, algos)
+    bus.add_router(sub, algos)
+    faults.add_faults(sub, algos)
+    recording.add_parsers(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        code: int = args.func(args)
+        return code
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2

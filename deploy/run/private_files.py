@@ -1,0 +1,105 @@
+"""A scenario split into one private config per process (mode 0600), each with only what that
+process may know (docs/design.md#processes)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pydantic import BaseModel
+
+from bus_schema.faults import MessageFaults
+from bus_schema.files import atomic_write_text
+from deploy.faults.plan import FaultPlan, message_faults
+from deploy.run.layout import Phase
+from deploy.run.spec import RunSpec
+from deploy.scenario.model import Scenario
+from deploy.scenario.processes import learner_config, neighbours, speakers
+from dso_service.assets import load_assets
+from dso_service.config import DSOConfig
+from load_agent.algos import ALGOS
+from load_agent.config import AgentConfig
+from load_agent.consensus import weights_row
+
+
+def _write_private(path: Path, model: BaseModel) -> Path:
+    atomic_write_text(path, model.model_dump_json(indent=1), mode=0o600)
+    return path
+
+
+def write_private_files(
+    spec: RunSpec,
+    scn: Scenario,
+    phase: Phase,
+    episodes: int,
+    n_envs: int,
+    run: str,
+    plan: FaultPlan | None = None,
+    links: bool = False,
+) -> dict[str, Path]:
+    """Split the scenario: one private config per process, each with only what it may know
+    (and, with a fault plan, the message faults it applies to what it receives)."""
+    for d in (phase.private, phase.logs, phase.metrics):
+        d.mkdir(parents=True, exist_ok=True)
+    os.chmod(phase.private, 0o700)
+    zenoh = phase.dir / "zenoh"
+    procs_of = speakers(scn.agent_ids, spec.algo)
+
+    def faults(process: str) -> MessageFaults | None:
+        if plan is None:
+            return None
+        return message_faults(plan, process, run, spec.seed, procs_of, links)
+
+    files = {
+        "dso": _write_private(
+            phase.private / "dso.json",
+            DSOConfig(
+                run=run,
+                network=scn.network,
+                zenoh_config=zenoh / "dso.json5",
+                agent_ids=scn.agent_ids,
+                episodes=episodes,
+                n_envs=n_envs,
+                split=phase.split,
+                seed=spec.seed,
+                horizon=scn.horizon,
+                agent_power_factor=scn.agent_power_factor,
+                timing=scn.timing,
+                clear_groups=spec.clear_groups,
+                state_dir=phase.dso_state,
+                results_file=phase.dso_results,
+                log_file=phase.logs / "dso.jsonl",
+                connection_limit_mw={a.agent_id: a.connection_limit_mw for a in scn.agents},
+                faults=faults("dso"),
+            ),
+        )
+    }
+    n_res = len(load_assets(scn.network).res)
+    by_id = {a.agent_id: a for a in scn.agents}
+    graph = neighbours(scn.agent_ids, scn.edges)
+    shares = ALGOS[spec.algo].shares_critic  # networked learners only: one load per process
+    for k, (process, ids) in enumerate(procs_of.items()):
+        specs = [by_id[a] for a in ids]
+        own = ids[0]
+        files[process] = _write_private(
+            phase.private / f"{process}.json",
+            AgentConfig(
+                run=run,
+                process=process,
+                zenoh_config=zenoh / f"{process}.json5",
+                agent_ids=scn.agent_ids,
+                loads=[s.model_dump(exclude={"profile", "connection_mw"}) for s in specs],
+                uc_mw=[s.meter_mw().tolist() for s in specs],
+                n_res=n_res,
+                learner=learner_config(spec.algo, spec.seed, k, spec.learner),
+                neighbours=sorted(graph[own]) if shares else [],
+                weights=weights_row(own, scn.agent_ids, scn.edges) if shares else {},
+                timing=scn.timing,
+                checkpoint_dir=phase.checkpoints(process),
+                metrics_file=phase.metrics / f"{process}.csv",
+                eval_file=phase.eval_file(process),
+                log_file=phase.logs / f"{process}.jsonl",
+                faults=faults(process),
+            ),
+        )
+    return files

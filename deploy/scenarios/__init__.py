@@ -1,2 +1,0 @@
-"""Built-in scenario files (``ieee33.toml``, ``ieee123.toml``), read by ``deploy.scenario``;
-data only, no code and no imports."""
