@@ -123,10 +123,11 @@ def wait_for_subscriber(publisher: zenoh.Publisher, timeout_s: float) -> bool:
 def declare_subscriber(
     session: zenoh.Session, key: str, ring_capacity: int | None = None
 ) -> zenoh.Subscriber:
-    """A subscriber with a channel handler: FIFO by default (blocks the sender when full), or a
-    ring of ``ring_capacity`` samples keeping the newest. Read with ``recv``/``try_recv``. (The
-    recorder uses the FIFO; the processes read through ``bus_schema.inbox.Inbox`` callbacks,
-    and their critics travel on droppable publishers, so no ring is used for them.)
+    """A subscriber with a channel handler, read with ``recv``/``try_recv``: FIFO by default
+    (it blocks the sender when full; the recorder's), or a ring of ``ring_capacity`` samples
+    keeping the newest (only the Zenoh behaviour tests use one). The DSO and agent processes
+    use neither: every subscription of theirs, critics included, is a callback into
+    ``bus_schema.inbox.Inbox``'s unbounded queue, and critics go out on droppable publishers.
     """
     handler = zenoh.handlers.RingChannel(ring_capacity) if ring_capacity else None
     return session.declare_subscriber(key, handler)
