@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -462,6 +464,22 @@ def _start_up(run_dir: Path, *extra: str) -> tuple[subprocess.Popen, dict[str, i
         time.sleep(0.1)
     info = json.loads((run_dir / "deployment.json").read_text())
     return up, {"router": info["router"]["pid"]} | {p["name"]: p["pid"] for p in info["processes"]}
+
+
+def test_a_dso_stopped_from_outside_is_not_a_finished_run(tmp_path: Path) -> None:
+    """SIGTERM to the DSO alone (not through ``lcdm up``): it exits 0 as every orderly stop
+    does, is not restarted, and ``lcdm up`` says training did not finish (exit 1)."""
+    up, started = _start_up(tmp_path / "run")
+    try:
+        os.kill(started["dso"], signal.SIGTERM)
+        _, err = up.communicate(timeout=120)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 1, err[-4000:]
+    assert "training did not finish (the DSO was stopped before its episodes were done)" in err
+    result = json.loads((tmp_path / "run" / "train_result.json").read_text())
+    assert result["exit_codes"]["dso"] == [0] and result["restarts"]["dso"] == 0
 
 
 @pytest.mark.parametrize(

@@ -145,6 +145,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         entries = read_log(dso_log) if dso_log.exists() else []
         gave_up = [e["event"] for e in entries if e["event"].startswith("giving up")]
         why = f" (the DSO is {gave_up[-1]})" if gave_up else ""
+        if not gave_up and result.exit_codes["dso"][-1:] == [0]:
+            why = " (the DSO was stopped before its episodes were done)"
         print(f"training did not finish{why}: {result.exit_codes}", file=sys.stderr)
         return 1
     if args.no_eval:

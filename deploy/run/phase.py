@@ -236,6 +236,7 @@ def run_phase(
     schedule = FaultSchedule(plan, phase.logs / "supervisor.jsonl", netns) if plan else None
     meter = UsageMeter()
     dso_code: int | None = None
+    started = time.time()
     with _stop_on_signals() as stop_requested:
         try:
             if netns is not None:
@@ -261,8 +262,11 @@ def run_phase(
             if plan is not None:
                 counts = fault_counts(phase.logs)
                 atomic_write_text(phase.dir / "faults.json", json.dumps(counts, indent=1))
+    # a DSO stopped from outside (SIGTERM) exits 0 too, but without saying it is done
+    done = [e for e in LogTail(phase.logs / "dso.jsonl").new() if e.get("event") == "dso done"]
+    finished = any(e["time"] >= started for e in done)
     return PhaseResult(
-        ok=dso_code == 0 and not stop_requested,
+        ok=dso_code == 0 and finished and not stop_requested,
         exit_codes={name: s.exit_codes for name, s in procs.everyone.items()},
         restarts={name: s.restarts for name, s in procs.everyone.items()},
         usage=meter.usage,
