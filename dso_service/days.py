@@ -14,15 +14,21 @@ from dso_service.profiles import load_profiles
 
 
 def episode_days(
-    split: Literal["train", "eval"], n_envs: int, episode: int, rng: np.random.Generator
+    split: Literal["train", "eval"],
+    n_envs: int,
+    episode: int,
+    rng: np.random.Generator,
+    pool: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Training: E distinct training days drawn by ``rng``; evaluation: the held-out test days
-    in order, E per episode (the last episode wraps around to fill E; ``rng`` is not used)."""
+    """Training: E distinct days of ``pool`` drawn by ``rng``; evaluation: the days of ``pool``
+    in order, E per episode (the last episode wraps around to fill E; ``rng`` is not used).
+    ``pool`` defaults to the profile year's training days, or its held-out test days."""
     profiles = load_profiles()
     if split == "train":
-        return rng.choice(profiles.train_days, size=n_envs, replace=False).astype(np.int64)
-    test = np.asarray(profiles.test_days, dtype=np.int64)
-    return test[(episode * n_envs + np.arange(n_envs)) % len(test)]
+        days = profiles.train_days if pool is None else pool
+        return rng.choice(days, size=n_envs, replace=False).astype(np.int64)
+    days = np.asarray(profiles.test_days if pool is None else pool, dtype=np.int64)
+    return days[(episode * n_envs + np.arange(n_envs)) % len(days)]
 
 
 @dataclass(frozen=True)
@@ -34,11 +40,15 @@ class EpisodeDraw:
 
 
 def draw_episode(
-    split: Literal["train", "eval"], n_envs: int, episode: int, rng: np.random.Generator
+    split: Literal["train", "eval"],
+    n_envs: int,
+    episode: int,
+    rng: np.random.Generator,
+    pool: np.ndarray | None = None,
 ) -> EpisodeDraw:
     """The days of ``episode_days`` and then the episode's seed, in the order the DSO's RNG
     draws them (so a simulator with the same seed sees the same days and seeds)."""
-    days = episode_days(split, n_envs, episode, rng)
+    days = episode_days(split, n_envs, episode, rng, pool)
     return EpisodeDraw(days, int(rng.integers(0, 2**31 - 1)))
 
 

@@ -44,14 +44,8 @@ from load_agent.batch import ActorBatch, weighted_mean
 from load_agent.critics import ValueNet, from_vector, to_vector
 from load_agent.gae import gae
 from load_agent.learner_config import LearnerConfig
-from load_agent.loads import LoadParams, LoadState, settle
-from load_agent.observation import (
-    PRIVATE_DIM,
-    PublicInputs,
-    private_obs,
-    public_dim,
-    public_obs,
-)
+from load_agent.loads import LoadParams, LoadState, load_mw, settle
+from load_agent.observation import PRIVATE_DIM, PublicInputs, observe, public_dim
 from load_agent.policy import HybridAction, HybridDist, HybridPolicy
 
 
@@ -213,8 +207,8 @@ class Learner:
             raise RuntimeError("act() called again before the last hour was settled")
         if state.t >= self.horizon:
             raise RuntimeError("the episode's horizon is over: call update()")
-        pub = public_obs(inp, self.cfg.obs_scales)
-        obs = np.concatenate([pub, private_obs(state, grp.uc[:, state.t])], axis=1)
+        obs = observe(inp, self.cfg.obs_scales, state, grp.uc[:, state.t])
+        pub = obs[:, : self.d_pub]
         forced_on, free = state.mask()
         if self.learns:
             with torch.no_grad():
@@ -227,8 +221,7 @@ class Learner:
             alpha, o = np.ones(free.shape), state.default_schedule()
         uc_now = grp.uc[:, state.t]
         state.step(o)
-        p_a = alpha * np.array([p.p_a_max_mw for p in self.loads])
-        demand = uc_now + p_a + o * np.array([p.p_tr_mw for p in self.loads])
+        p_a, demand = load_mw(uc_now, alpha, o, self.loads)
         hours.append(_Hour(inp, pub, obs, alpha, o, free, p_a, demand, uc_now))
         return demand
 

@@ -54,6 +54,24 @@ def utility(p_a_mw: np.ndarray, params: LoadParams | Sequence[LoadParams]) -> np
     return _column(params, "util_a") * p_a**2 + _column(params, "util_b") * p_a
 
 
+def load_mw(
+    uc_mw: np.ndarray,
+    alpha: np.ndarray,
+    o: np.ndarray,
+    params: LoadParams | Sequence[LoadParams],
+) -> tuple[np.ndarray, np.ndarray]:
+    """(P_a, P_load) in MW: the adjustable load alpha P_a_max (1) and the demand
+    P_uc + P_a + o P_tr (6) of one hour; loads on the last axis."""
+    p_a = np.asarray(alpha, dtype=float) * _column(params, "p_a_max_mw")
+    return p_a, np.asarray(uc_mw, dtype=float) + p_a + np.asarray(o) * _column(params, "p_tr_mw")
+
+
+def masked(o: np.ndarray, forced_on: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """The on/off decisions the feasibility mask allows (3)-(4): ``o`` where it is free, the
+    forced value (``forced_on``, else off) elsewhere; int64 in {0, 1}."""
+    return np.where(free, o, forced_on).astype(np.int64)
+
+
 def settle(
     p_load_mw: np.ndarray,
     p_a_mw: np.ndarray,

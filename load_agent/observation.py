@@ -15,6 +15,7 @@ Private part of one load (``PRIVATE_DIM`` features)::
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,6 +109,14 @@ def public_obs(inp: PublicInputs, scales: ObsScales) -> np.ndarray:
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
+def observe(
+    inp: PublicInputs, scales: ObsScales, state: LoadState, uc_now_mw: np.ndarray
+) -> np.ndarray:
+    """[E, d_pub + n_loads * PRIVATE_DIM] float32: what the actor of the loads of ``state``
+    sees, s_pub followed by their private part (the agent process's and the env's one path)."""
+    return np.concatenate([public_obs(inp, scales), private_obs(state, uc_now_mw)], axis=1)
+
+
 def private_obs(state: LoadState, uc_now_mw: np.ndarray) -> np.ndarray:
     """[E, n_loads * PRIVATE_DIM] float32 private observation of the loads of ``state``."""
     p_uc = np.array([p.p_uc_mw for p in state.params])
@@ -127,3 +136,50 @@ def private_obs(state: LoadState, uc_now_mw: np.ndarray) -> np.ndarray:
         axis=-1,
     )
     return feats.reshape(feats.shape[0], -1).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class Feature:
+    """One component of an observation vector: its name, what it is, its unit after the fixed
+    scaling (e.g. "100 $/MWh": the value times 100 is in $/MWh) and its range."""
+
+    name: str
+    description: str
+    unit: str
+    low: float = -math.inf
+    high: float = math.inf
+
+
+def obs_features(agent_ids: list[str], n_res: int, scales: ObsScales) -> list[Feature]:
+    """The components of ``observe``'s vector for one load, in order (the module docstring's
+    layout): s_pub over the agent buses ``agent_ids`` and R renewables (sgen order), then the
+    PRIVATE_DIM private features. ``last_*`` are 0 at the first hour."""
+    price, ci = f"{scales.price_usd_per_mwh:g} $/MWh", f"{scales.ci_t_per_mwh:g} t/MWh"
+    mw = f"{scales.demand_mw:g} MW"
+    public = [
+        Feature("hour_sin", "sin(2 pi h / 24) of the hour of day h", "1", -1.0, 1.0),
+        Feature("hour_cos", "cos(2 pi h / 24) of the hour of day h", "1", -1.0, 1.0),
+        Feature("hour_frac", "h / 24", "day", 0.0, 1.0),
+        Feature("price", "wholesale (grid import) price forecast of this hour", price),
+        Feature("grid_ci", "carbon intensity of grid imports this hour", ci, 0.0),
+    ]
+    res = f"{scales.res_mw:g} MW"
+    public += [Feature(f"res_avail[{r}]", f"renewable {r}'s available output", res, 0.0)
+               for r in range(n_res)]  # fmt: skip
+    public += [Feature(f"last_dlmp[{a}]", f"last hour's DLMP at bus {a}", price)
+               for a in agent_ids]  # fmt: skip
+    public += [Feature(f"last_ci[{a}]", f"last hour's carbon intensity at bus {a}", ci, 0.0)
+               for a in agent_ids]  # fmt: skip
+    public += [Feature(f"last_demand[{a}]", f"last hour's cleared demand of agent {a}", mw, 0.0)
+               for a in agent_ids]  # fmt: skip
+    private = [
+        Feature("uc_now", "own uncontrollable load P_uc this hour", "p_uc_mw", 0.0),
+        Feature("running", "the transferable load is mid-run (1) or not (0)", "1", 0.0, 1.0),
+        Feature("done", "the transferable run is over for the day", "1", 0.0, 1.0),
+        Feature("hours_done", "hours of the run done / Delta", "Delta", 0.0, 1.0),
+        Feature("hours_left", "hours left in the day, this one included, / 24", "day", 0.0, 1.0),
+        Feature("emission_used", "own emission so far / daily allowance (7)", "allowance", 0.0),
+        Feature("allowance_left", "1 - emission_used", "allowance", -math.inf, 1.0),
+    ]
+    assert len(private) == PRIVATE_DIM
+    return public + private

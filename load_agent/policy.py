@@ -18,6 +18,8 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Bernoulli, Beta, kl_divergence
 
+from load_agent.loads import masked
+
 ALPHA_EPS = 1e-6
 """alpha is clipped to [eps, 1 - eps] before the Beta log-density (a sample can round to 0 or 1)."""
 
@@ -91,8 +93,8 @@ class HybridDist:
         c0 = self.beta.concentration0.detach().double().numpy()
         alpha = rng.beta(c1, c0)
         p_on = self.bernoulli.probs.detach().double().numpy()
-        o = np.where(self.free.numpy() > 0, rng.random(p_on.shape) < p_on, forced_on)
-        return alpha, o.astype(np.int64)
+        o = masked(rng.random(p_on.shape) < p_on, forced_on, self.free.numpy() > 0)
+        return alpha, o
 
     def mode(
         self, forced_on: np.ndarray, not_started: np.ndarray
@@ -107,8 +109,7 @@ class HybridDist:
         p_on = self.bernoulli.probs.detach().double().numpy()
         free = self.free.numpy() > 0
         remaining = np.where(free, not_started * (1.0 - p_on), not_started)
-        o = np.where(free, remaining < 0.5, forced_on)
-        return alpha, o.astype(np.int64), remaining
+        return alpha, masked(remaining < 0.5, forced_on, free), remaining
 
 
 class HybridPolicy(nn.Module):
