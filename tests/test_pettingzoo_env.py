@@ -12,6 +12,7 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 from deploy.experiments.market import RealMarket
+from deploy.experiments.oracle import case1_plans
 from deploy.experiments.pettingzoo_env import MarketEnv, split_days
 from deploy.experiments.simulate import make_groups
 from deploy.scenario.model import load_scenario
@@ -36,23 +37,20 @@ def always_on(env: MarketEnv, t: int) -> dict[str, dict[str, Any]]:
 
 
 def case1(env: MarketEnv, t: int) -> dict[str, dict[str, Any]]:
-    """Case I: alpha = 1 and the transferable load at its default start."""
-    loads = [env.loads[a] for a in env.agents]
-    return {
-        p.agent_id: {
-            "alpha": np.ones(1),
-            "o": int(p.default_start_h <= t < p.default_start_h + p.delta_h),
-        }
-        for p in loads
-    }
+    """Case I (the oracle's plans): alpha = 1 and the transferable load at its default start."""
+    o = case1_plans([env.loads[a] for a in env.agents], 1, env.horizon).o[0, t]
+    return {a: {"alpha": np.ones(1), "o": int(o[k])} for k, a in enumerate(env.agents)}
 
 
 def run_day(env: MarketEnv, policy: Policy, seed: int | None = None) -> dict[str, np.ndarray]:
     """One day: observations [T + 1, A, d], team rewards [T], own costs and applied o [T, A]."""
-    obs, _ = env.reset(seed=seed)
+    obs, infos = env.reset(seed=seed)
     seen, rewards, costs, o = [np.stack(list(obs.values()))], [], [], []
     while env.agents:
+        assert env.hour == len(rewards)
+        masks = {a: infos[a]["action_mask"]["o"] for a in env.agents}
         obs, rew, _, _, infos = env.step(policy(env, len(rewards)))
+        assert all(masks[a][i["o"]] == 1 for a, i in infos.items()), "o applied as the mask allows"
         assert all(env.observation_space(a).contains(x) for a, x in obs.items())
         assert len(set(rew.values())) == 1, "every agent gets the team reward"
         assert {a: i["cost"] for a, i in infos.items()} == env.costs

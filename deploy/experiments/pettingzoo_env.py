@@ -161,6 +161,13 @@ class MarketEnv(ParallelEnv[str, np.ndarray, dict[str, Any]]):
             raise RuntimeError("reset() first")
         return int(self._days.days[0])
 
+    @property
+    def hour(self) -> int:
+        """The hour of the day the next ``step`` clears (``horizon`` once the day is over)."""
+        if self._days is None:
+            raise RuntimeError("reset() first")
+        return self._states[self.possible_agents[0]].t
+
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
@@ -196,7 +203,7 @@ class MarketEnv(ParallelEnv[str, np.ndarray, dict[str, Any]]):
             raise RuntimeError("the day is over: reset() first")
         if missing := [a for a in self.agents if a not in actions]:
             raise KeyError(f"no action for agents {missing}")
-        t = self._states[self.agents[0]].t
+        t = self.hour
         n_agents = len(self.agents)
         alpha, o = np.zeros((1, n_agents)), np.zeros((1, n_agents), dtype=np.int64)
         p_a, demand = np.zeros((1, n_agents)), np.zeros((1, n_agents))
