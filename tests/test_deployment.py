@@ -25,6 +25,7 @@ from mcap.reader import make_reader
 from bus_schema import (
     Bid,
     Critic,
+    EpisodeStart,
     SchemaError,
     Signal,
     alive_dso_key,
@@ -175,9 +176,15 @@ def _keys(obj: object) -> set[str]:
 
 
 def test_recording_opens_with_mcap_and_holds_every_signal_and_bid(trained: Path) -> None:
+    """Every message of the run, each decodable; every Signal, Bid and EpisodeStart at least
+    once. Repeats may come on top, even without faults (a bid slower than twice the usual
+    latency on a loaded machine): a repeated Signal names whom it waits for, a re-sent bid is
+    the same bytes."""
     seen: dict[str, int] = {}
     critics: set[tuple[str, int]] = set()
-    hours: dict[str, set[tuple[int, int]]] = {}
+    firsts: dict[str, set[tuple[int, int]]] = {}  # Signals and bids by (episode, t)
+    starts: set[tuple[int, int]] = set()
+    bids: dict[tuple[str, int, int, int], set[bytes]] = {}
     with (trained / "bus.mcap").open("rb") as f:
         reader = make_reader(f)
         (meta,) = [m.metadata for m in reader.iter_metadata() if m.name == "lcdm"]
@@ -195,18 +202,25 @@ def test_recording_opens_with_mcap_and_holds_every_signal_and_bid(trained: Path)
             seen[type(msg).__name__] = seen.get(type(msg).__name__, 0) + 1
             if isinstance(msg, Critic):
                 critics.add((channel.topic, msg.episode))
-            if isinstance(msg, (Signal, Bid)):
-                hours.setdefault(channel.topic, set()).add((msg.episode, msg.t))
+            if isinstance(msg, EpisodeStart):
+                starts.add((msg.episode, msg.attempt))
+            if isinstance(msg, Signal) and not msg.waiting_for:
+                firsts.setdefault(channel.topic, set()).add((msg.episode, msg.t))
+            if isinstance(msg, Bid):
+                firsts.setdefault(channel.topic, set()).add((msg.episode, msg.t))
+                at = (channel.topic, msg.episode, msg.t, msg.start)
+                bids.setdefault(at, set()).add(bytes(message.data))
     run = meta["run"]
     assert set(seen) == {"EpisodeStart", "Signal", "Bid", "Ready", "Critic"}
-    assert seen["EpisodeStart"] == EPISODES
-    assert seen["Signal"] == EPISODES * 25
-    assert hours[signal_key(run)] == {(e, t) for e in range(EPISODES) for t in range(25)}
-    assert seen["Bid"] == EPISODES * 24 * len(AGENTS)
+    assert starts == {(e, 0) for e in range(EPISODES)}  # one attempt each
+    assert firsts[signal_key(run)] == {(e, t) for e in range(EPISODES) for t in range(25)}
+    assert len(bids) == EPISODES * 24 * len(AGENTS)
+    assert all(len(payloads) == 1 for payloads in bids.values())
     for a in SCENARIO.agent_ids:
-        assert hours[bid_key(run, a)] == {(e, t) for e in range(EPISODES) for t in range(24)}
+        assert firsts[bid_key(run, a)] == {(e, t) for e in range(EPISODES) for t in range(24)}
     # every agent's critic of every episode (re-sent while neighbours may still wait)
     assert critics == {(critic_key(run, a), e) for a in SCENARIO.agent_ids for e in range(EPISODES)}
+    print(f"\nrecorded {seen['Signal'] - EPISODES * 25} repeated Signals in a fault-free run")
 
 
 def _tampered(src: Path, dst: Path, change, extra: list | None = None) -> Path:  # noqa: ANN001
