@@ -1,7 +1,9 @@
-"""The agent's training metrics: one CSV row per load and training episode.
+"""The agent's training metrics: one row per load and training episode.
 
-The columns are ``METRIC_FIELDS``; ``deploy.metrics`` reads the file for the progress line
-and ``lcdm report``. Values the algorithm does not compute are NaN (empty ``cpo_case``).
+The rows go to a CSV file (columns ``METRIC_FIELDS``; ``deploy.metrics`` reads it for the
+progress line and ``lcdm report``) and, with ``--tensorboard``, as the same values to
+TensorBoard (``metric_scalars``). Values the algorithm does not compute are NaN (empty
+``cpo_case``).
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ import csv
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -35,8 +38,13 @@ METRIC_FIELDS = [
 _DIAGNOSTICS = ("kl", "lam", "nu", "accepted_fraction", "loss_v", "loss_c")
 
 
-def append_metrics(
-    path: Path,
+SCALAR_FIELDS = [f for f in METRIC_FIELDS if f not in ("episode", "agent")]
+"""The numeric columns: each is a TensorBoard tag ``<field>/<agent>``."""
+
+MetricsRow = dict[str, Any]
+
+
+def metrics_rows(
     episode: int,
     loads: Sequence[LoadParams],
     ret: np.ndarray,
@@ -45,26 +53,41 @@ def append_metrics(
     consensus_distance: float,
     neighbours_heard: int,
     imputed_hours: int,
-) -> None:
-    """Append one row per load: its E-day mean return ($) and emission (t) from ``ret`` and
-    ``cost`` [E, n_loads], the learner's update diagnostics and the consensus round's."""
+) -> list[MetricsRow]:
+    """One row per load: its E-day mean return ($) and emission (t) from ``ret`` and ``cost``
+    [E, n_loads], the learner's update diagnostics and the consensus round's."""
+    return [
+        {
+            "episode": episode,
+            "agent": load.agent_id,
+            "return": float(ret[:, i].mean()),
+            "cost": float(cost[:, i].mean()),
+            "allowance": load.allowance_t,
+            **{k: diag.get(k, math.nan) for k in _DIAGNOSTICS},
+            "cpo_case": diag.get("cpo_case", ""),
+            "consensus_distance": consensus_distance,
+            "neighbours_heard": neighbours_heard,
+            "imputed_hours": imputed_hours,
+        }
+        for i, load in enumerate(loads)
+    ]
+
+
+def append_metrics(path: Path, rows: Sequence[MetricsRow]) -> None:
+    """Append ``rows`` to the CSV file at ``path`` (its header first if it is new)."""
     new = not path.exists()
     with path.open("a", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
         if new:
             writer.writeheader()
-        for i, load in enumerate(loads):
-            writer.writerow(
-                {
-                    "episode": episode,
-                    "agent": load.agent_id,
-                    "return": float(ret[:, i].mean()),
-                    "cost": float(cost[:, i].mean()),
-                    "allowance": load.allowance_t,
-                    **{k: diag.get(k, math.nan) for k in _DIAGNOSTICS},
-                    "cpo_case": diag.get("cpo_case", ""),
-                    "consensus_distance": consensus_distance,
-                    "neighbours_heard": neighbours_heard,
-                    "imputed_hours": imputed_hours,
-                }
-            )
+        writer.writerows(rows)
+
+
+def metric_scalars(rows: Sequence[MetricsRow]) -> dict[str, float]:
+    """The rows' values as TensorBoard tags ``<field>/<agent>`` (an empty ``cpo_case`` as
+    NaN: every tag has one value per episode)."""
+    return {
+        f"{field}/{row['agent']}": math.nan if row[field] == "" else float(row[field])
+        for row in rows
+        for field in SCALAR_FIELDS
+    }

@@ -25,7 +25,7 @@ from load_agent.checkpoint import Checkpoint, save_checkpoint
 from load_agent.config import AgentConfig
 from load_agent.learners import Learner
 from load_agent.loads import LoadParams
-from load_agent.metrics_log import append_metrics
+from load_agent.metrics_log import append_metrics, metrics_rows
 
 KNOWN_VERBS = {"up", "eval", "router", "report", "faults", "bench"}
 PLAN = Path(deploy.faults.__file__).parent / "combined.toml"
@@ -149,7 +149,8 @@ def test_report_prints_the_curve_and_the_eval_table(tmp_path: Path) -> None:
     (tmp_path / "metrics").mkdir()
     for episode in range(3):
         ret, cost = np.full((2, 2), 10.0 + episode), np.full((2, 2), 0.7)
-        append_metrics(tmp_path / "metrics" / "a.csv", episode, loads, ret, cost, {}, 0.0, 1, 0)
+        rows = metrics_rows(episode, loads, ret, cost, {}, 0.0, 1, 0)
+        append_metrics(tmp_path / "metrics" / "a.csv", rows)
     agent = {"profit_usd_per_day": 5.0, "emission_t_per_day": 0.7, "allowance_t": 0.8}
     summary = {
         "days": [1, 2],

@@ -23,7 +23,7 @@ from load_agent.eval_log import append_eval, read_eval
 from load_agent.learner_config import LearnerConfig
 from load_agent.learners import Learner
 from load_agent.loads import LoadParams
-from load_agent.metrics_log import METRIC_FIELDS, append_metrics
+from load_agent.metrics_log import METRIC_FIELDS, append_metrics, metrics_rows
 
 LOADS = [
     LoadParams(
@@ -89,7 +89,8 @@ def test_metrics_rows_have_the_schema_and_one_row_per_load(tmp_path: Path) -> No
     path = tmp_path / "m.csv"
     ret, cost = np.array([[10.0, 20.0], [30.0, 40.0]]), np.array([[0.5, 0.7], [0.9, 1.1]])
     for episode in (0, 1):
-        append_metrics(path, episode, LOADS, ret, cost, {"kl": 0.01, "cpo_case": 3}, 0.2, 1, 4)
+        rows = metrics_rows(episode, LOADS, ret, cost, {"kl": 0.01, "cpo_case": 3}, 0.2, 1, 4)
+        append_metrics(path, rows)
     with path.open(newline="") as f:
         rows = list(csv.DictReader(f))
     assert list(rows[0]) == METRIC_FIELDS and len(rows) == 4
