@@ -45,14 +45,28 @@ class Market(Protocol):
 
 @dataclass(frozen=True)
 class EpisodeLog:
-    """Mean over the E days: team return ($), emission per agent (t), consensus distance;
-    ``day_cost`` [E] is the team emission of every day (t)."""
+    """One episode: every agent's return ($) and emission (t) on each day, [E, A]; the
+    consensus distance after the round; each learner's update diagnostics."""
 
-    team_return: float
-    agent_cost: np.ndarray
+    returns: np.ndarray
+    costs: np.ndarray
     consensus_distance: float
     diagnostics: list[dict[str, float]]
-    day_cost: np.ndarray
+
+    @property
+    def team_return(self) -> float:
+        """Mean over the E days of the team's return ($)."""
+        return float(self.returns.sum(1).mean())
+
+    @property
+    def agent_cost(self) -> np.ndarray:
+        """[A] mean over the E days of each agent's emission (t)."""
+        return self.costs.mean(0)
+
+    @property
+    def day_cost(self) -> np.ndarray:
+        """[E] the team's emission on every day (t)."""
+        return self.costs.sum(1)
 
 
 def consensus_round(
@@ -107,7 +121,5 @@ def run_days(
                 costs[:, c] += k
         diags = [learner.update() for learner, _ in groups]
         distance = consensus_round(groups, market.agent_ids, edges) if train else 0.0
-        logs.append(
-            EpisodeLog(float(rewards.sum(1).mean()), costs.mean(0), distance, diags, costs.sum(1))
-        )
+        logs.append(EpisodeLog(rewards, costs, distance, diags))
     return logs

@@ -3,6 +3,7 @@ simulator trains against and the oracle's references clear through (no bus, no p
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,7 @@ class RealMarket:
         self.agent_bus = np.array([self.grid.bus_index(a) for a in self.agent_ids])
         self.n_res = len(self.grid.res_capacity_mw)
         self.uc_year = np.stack([a.meter_mw() for a in scn.agents], axis=-1)  # [365, 24, A]
+        self.opf_s = 0.0  # seconds spent clearing so far (the DSO's OPF time)
 
     def days(self, draw: EpisodeDraw) -> ProfileDays:
         days = np.asarray(draw.days, dtype=np.int64)
@@ -58,7 +60,9 @@ class RealMarket:
 
     def clear(self, days: ProfileDays, t: int, demand_mw: np.ndarray) -> ObservedClearing:
         hour = hour_inputs(self.grid, self.profiles, days.days, t)
+        tic = time.perf_counter()
         cleared = clear_hour(
             self.opf, self.grid, hour, self.agent_bus, demand_mw, self.scn.agent_power_factor
         )
+        self.opf_s += time.perf_counter() - tic
         return ObservedClearing(cleared.dlmp_usd_per_mwh, cleared.ci_t_per_mwh, demand_mw.copy())

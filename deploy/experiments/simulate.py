@@ -10,25 +10,36 @@ over processes comes from the same functions here: the days and episode seeds
 (dso_service.days.draw_episode, drawn with the run's seed as the DSO draws them), each agent's
 meter data (AgentSpec.meter_mw) and the learners' settings and seeds
 (``deploy.scenario.processes.learner_config``). Evaluation: every held-out test day,
-deterministic actions.
+deterministic actions. With ``tensorboard``, each training episode's metrics rows (as the
+agent processes write them) and the OPF time go to TensorBoard under the launcher's process
+names.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 import time
 from collections.abc import Callable, Mapping
+from contextlib import ExitStack
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from bus_schema.scalars import Scalars
 from deploy.experiments.market import RealMarket
 from deploy.scenario.model import Scenario, load_scenario
-from deploy.scenario.processes import learner_config, speakers
+from deploy.scenario.processes import learner_config, neighbours, speakers
 from dso_service.days import draw_episode, eval_episodes
 from load_agent.algos import Algo
 from load_agent.episode_loop import EpisodeLog, run_days
 from load_agent.learners import Learner
+from load_agent.metrics_log import MetricsRow, metric_scalars, metrics_rows
+
+LOGGER = logging.getLogger(__name__)
+"""Where a failed TensorBoard write is a warning (there is no process log here)."""
 
 
 def make_groups(
@@ -45,6 +56,24 @@ def make_groups(
     return groups
 
 
+def episode_metrics(
+    episode: int,
+    groups: list[tuple[Learner, list[int]]],
+    log: EpisodeLog,
+    graph: Mapping[str, set[str]],
+) -> list[list[MetricsRow]]:
+    """Each learner's metrics rows of a training episode, as its agent process would write
+    them: a learner sharing its critic heard every graph neighbour (the consensus distance is
+    the team's after the round), one that does not share has none (NaN)."""
+    out = []
+    for (learner, cols), diag in zip(groups, log.diagnostics, strict=True):
+        heard = len(graph[learner.loads[0].agent_id]) if learner.shares_critic else 0
+        distance = log.consensus_distance if heard else math.nan
+        ret, cost = log.returns[:, cols], log.costs[:, cols]
+        out.append(metrics_rows(episode, learner.loads, ret, cost, diag, distance, heard, 0))
+    return out
+
+
 def simulate(
     scenario: str,
     algo: Algo,
@@ -54,33 +83,60 @@ def simulate(
     overrides: Mapping[str, Any],
     eval_n_envs: int | None = None,
     progress: Callable[[dict[str, Any]], None] = lambda row: None,
+    tensorboard: Path | None = None,
 ) -> dict[str, Any]:
     """Train for ``episodes`` episodes of ``n_envs`` days, then evaluate on every test day
-    (``eval_n_envs`` per episode, default all at once); returns {"result", "history"}."""
+    (``eval_n_envs`` per episode, default all at once); returns {"result", "history"}.
+
+    With ``tensorboard``, TensorBoard scalars of every training episode go to
+    ``tensorboard/<process>``: each agent process's metrics rows (``history[k]["metrics"]``),
+    and the DSO's OPF time, imputed hours (none here) and wall time."""
     torch.set_num_threads(1)
     scn = load_scenario(scenario)
     market = RealMarket(scn)
     groups = make_groups(scn, market.n_res, algo, seed, overrides)
+    processes = list(speakers(scn.agent_ids, algo))
+    graph = neighbours(scn.agent_ids, scn.edges)
     allowance = scn.allowance_total_t
     rng = np.random.default_rng(seed)
     history = []
     tic = time.perf_counter()
-    for episode in range(episodes):
-        days = market.days(draw_episode("train", n_envs, episode, rng))
-        (log,) = run_days(groups, market, [days], scn.edges)
-        row = {
-            "episode": episode,
-            "team_return": log.team_return,
-            "team_emission": float(log.day_cost.mean()),
-            "violation": float(np.clip(log.day_cost - allowance, 0, None).mean()),
-            "cases": [d["cpo_case"] for d in log.diagnostics],
-            "accepted": [d["accepted_fraction"] for d in log.diagnostics],
-            "c": [d["c"] for d in log.diagnostics],
-            "agent_emission": log.agent_cost.tolist(),
-            "seconds": time.perf_counter() - tic,
-        }
-        history.append(row)
-        progress(row)
+    with ExitStack() as stack:
+
+        def scalars(process: str) -> Scalars:
+            log_dir = None if tensorboard is None else tensorboard / process
+            return stack.enter_context(Scalars(log_dir, LOGGER))
+
+        agent_scalars = [scalars(p) for p in processes]
+        dso_scalars = scalars("dso")
+        for episode in range(episodes):
+            started, opf_s = time.perf_counter(), market.opf_s
+            days = market.days(draw_episode("train", n_envs, episode, rng))
+            (log,) = run_days(groups, market, [days], scn.edges)
+            metrics = episode_metrics(episode, groups, log, graph)
+            for writer, rows in zip(agent_scalars, metrics, strict=True):
+                writer.write(episode, metric_scalars(rows))
+            dso = {
+                "imputed_hours": 0,
+                "opf_s": market.opf_s - opf_s,
+                "wall_s": time.perf_counter() - started,
+            }
+            dso_scalars.write(episode, dso)
+            row = {
+                "episode": episode,
+                "team_return": log.team_return,
+                "team_emission": float(log.day_cost.mean()),
+                "violation": float(np.clip(log.day_cost - allowance, 0, None).mean()),
+                "cases": [d["cpo_case"] for d in log.diagnostics],
+                "accepted": [d["accepted_fraction"] for d in log.diagnostics],
+                "c": [d["c"] for d in log.diagnostics],
+                "agent_emission": log.agent_cost.tolist(),
+                "metrics": [r for rows in metrics for r in rows],
+                "dso": dso,
+                "seconds": time.perf_counter() - tic,
+            }
+            history.append(row)
+            progress(row)
     eval_n_envs = eval_n_envs or len(market.profiles.test_days)
     eval_rng = np.random.default_rng(seed)  # an evaluation phase's DSO starts afresh
     tests = [
