@@ -48,6 +48,9 @@ class DSOConfig(BaseModel):
     state_dir: Path = Field(description="checkpoints of the DSO's own state")
     results_file: Path = Field(description="JSON-lines file of network results per hour")
     log_file: Path | None = None
+    tensorboard_dir: Path | None = Field(
+        None, description="where to write TensorBoard scalars per episode (None: nowhere)"
+    )
     faults: MessageFaults | None = Field(
         None, description="message faults of a fault plan this process applies to what it receives"
     )

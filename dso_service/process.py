@@ -45,6 +45,7 @@ from bus_schema.faults import Injector
 from bus_schema.inbox import Inbox, Liveliness, Received
 from bus_schema.jsonlog import log_event, setup_logging
 from bus_schema.process_main import EXIT_GAVE_UP
+from bus_schema.scalars import Scalars
 from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_subscriber
 from bus_schema.timing import Deadline
 from dso_service.attendance import Attendance
@@ -124,6 +125,7 @@ class DSOService:
     def __init__(self, cfg: DSOConfig) -> None:
         self.cfg = cfg
         self.logger = setup_logging("dso", cfg.log_file)
+        self.scalars = Scalars(cfg.tensorboard_dir, self.logger)
         self.grid = load_grid(cfg.network)
         self.opf = OPF(self.grid)
         self.profiles = load_profiles()
@@ -402,6 +404,7 @@ class DSOService:
         )
         with Bus(cfg.zenoh_config) as bus, ExitStack() as wiring:
             session = bus.session
+            wiring.enter_context(self.scalars)  # closed (flushed) however the process ends
             faults = Injector(cfg.faults, self.logger) if cfg.faults else None
             inbox = wiring.enter_context(
                 Inbox(
@@ -594,7 +597,15 @@ class DSOService:
         return set() if run.void else self._wait_ready(inbox, pubs, run, last)
 
     def _log_attempt(self, run: Attempt, ready: set[str], wall_s: float) -> None:
+        """Log the attempt; a counted one's numbers also go to TensorBoard (step: episode)."""
         why = "no agent left to wait for" if run.aborted else "over half the agent-hours imputed"
+        numbers = {
+            "imputed_hours": run.imputed,
+            "retries": run.retries,
+            "opf_s": round(run.opf_s, 3),
+            "bids_s": round(run.bids_s, 3),
+            "wall_s": round(wall_s, 3),
+        }
         log_event(
             self.logger,
             f"episode void: {why}" if run.void else "episode done",
@@ -603,14 +614,12 @@ class DSOService:
             attempt=run.start.attempt,
             split=self.cfg.split,
             days=run.start.days.tolist(),
-            imputed_hours=run.imputed,
             took_part=sorted(self.attendance.took_part),
             ready=sorted(ready),
-            retries=run.retries,
-            opf_s=round(run.opf_s, 3),
-            bids_s=round(run.bids_s, 3),
-            wall_s=round(wall_s, 3),
+            **numbers,
         )
+        if not run.void:
+            self.scalars.write(run.start.episode, numbers)
 
     def _signal(
         self,

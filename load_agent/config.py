@@ -40,6 +40,9 @@ class AgentConfig(BaseModel):
     metrics_file: Path
     eval_file: Path
     log_file: Path | None = None
+    tensorboard_dir: Path | None = Field(
+        None, description="where to write TensorBoard scalars per episode (None: nowhere)"
+    )
     faults: MessageFaults | None = Field(
         None, description="message faults of a fault plan this process applies to what it receives"
     )

@@ -44,13 +44,14 @@ from bus_schema import (
 from bus_schema.faults import Injector
 from bus_schema.inbox import Inbox, Liveliness, Received
 from bus_schema.jsonlog import log_event, setup_logging
+from bus_schema.scalars import Scalars
 from bus_schema.session import Bus, declare_publisher, declare_token, wait_for_subscriber
 from load_agent.checkpoint import Checkpoint, load_checkpoint, save_checkpoint, state_digest
 from load_agent.config import AgentConfig
 from load_agent.consensus import consensus_distance, mix
 from load_agent.eval_log import append_eval
 from load_agent.learners import Learner
-from load_agent.metrics_log import append_metrics
+from load_agent.metrics_log import append_metrics, metric_scalars, metrics_rows
 from load_agent.observation import ObservedClearing, public_inputs
 
 CRITIC_REPEAT_S = 0.25
@@ -140,6 +141,7 @@ class AgentProcess:
         self.cols = np.array([cfg.agent_ids.index(a) for a in self.own])
         self.uc_mw = np.asarray(cfg.uc_mw, dtype=float)  # [n_loads, 365, 24]
         self.learner = Learner(cfg.learner, cfg.loads, len(cfg.agent_ids), cfg.n_res)
+        self.scalars = Scalars(cfg.tensorboard_dir, self.logger)
         self.episodes_done = 0
         if (ckpt := load_checkpoint(cfg.checkpoint_dir)) is not None:
             self.learner.load_state_dict(ckpt.learner)
@@ -315,17 +317,11 @@ class AgentProcess:
                 episodes_done=self.episodes_done,
                 digest=state_digest(state),
             )
-            append_metrics(
-                self.cfg.metrics_file,
-                start.episode,
-                self.cfg.loads,
-                ret,
-                cost,
-                diag,
-                distance,
-                heard,
-                run.imputed_hours,
+            rows = metrics_rows(
+                start.episode, self.cfg.loads, ret, cost, diag, distance, heard, run.imputed_hours
             )
+            append_metrics(self.cfg.metrics_file, rows)
+            self.scalars.write(start.episode, metric_scalars(rows))
         else:
             append_eval(
                 self.cfg.eval_file,
@@ -414,6 +410,7 @@ class AgentProcess:
         )
         with Bus(cfg.zenoh_config) as bus, ExitStack() as wiring:
             session = bus.session
+            wiring.enter_context(self.scalars)  # closed (flushed) however the process ends
             # one injector for both inboxes: one seed, one view of the current episode
             faults = Injector(cfg.faults, self.logger) if cfg.faults else None
             inbox = wiring.enter_context(Inbox(session, self.logger, faults=faults))

@@ -152,7 +152,10 @@ def test_dso_and_agents_get_only_their_own_private_files(trained: Path) -> None:
     for field in (*load_fields, "uc_mw", "learner"):
         assert f'"{field}"' not in text, f"the DSO's file holds agent field {field}"
     # the protocol's deadlines and the fault plan are the same public settings for everyone
-    shared = {"run", "zenoh_config", "agent_ids", "log_file", "seed", "timing", "faults"}
+    shared = {
+        "run", "zenoh_config", "agent_ids", "log_file", "tensorboard_dir", "seed", "timing",
+        "faults",
+    }  # fmt: skip
     dso_only = set(DSOConfig.model_fields) - shared
     dso_only |= {"gen", "res", "voll_usd_per_mwh", "p_grid_max_mw", "line_max_i_ka"}  # assets
     for process, agent_id in zip(AGENTS, SCENARIO.agent_ids, strict=True):

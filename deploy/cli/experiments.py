@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from bus_schema.files import atomic_write_text
-from deploy.cli.run import add_training_args
+from deploy.cli.run import add_training_args, check_tensorboard
 
 
 def add_simulate(
@@ -35,6 +35,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     overrides = parse_settings(args.set)
     check_learner_overrides(args.algo, overrides)
+    check_tensorboard(args)
 
     def progress(row: dict) -> None:
         print(
@@ -54,6 +55,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         overrides,
         args.eval_n_envs or None,
         progress,
+        args.tensorboard,
     )
     print(json.dumps(out["result"]))
     if args.out is not None:

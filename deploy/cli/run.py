@@ -11,6 +11,7 @@ from pathlib import Path
 
 from bus_schema.files import atomic_write_text
 from bus_schema.jsonlog import read_log
+from bus_schema.scalars import require_tensorboard
 from deploy.cli.faults import checked_plan
 
 
@@ -38,6 +39,23 @@ def add_training_args(p: argparse.ArgumentParser, algos: list[str], seed_help: s
         default=0,
         help="E of the evaluation (default: all test days)",
     )
+    p.add_argument(
+        "--tensorboard",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write TensorBoard scalars of every training episode into DIR/<process> "
+        "(needs the tensorboard extra)",
+    )
+
+
+def check_tensorboard(args: argparse.Namespace) -> None:
+    """Fail before anything starts if ``--tensorboard`` is given without its package."""
+    if args.tensorboard is not None:
+        try:
+            require_tensorboard()
+        except ImportError as err:
+            raise ValueError(str(err)) from err
 
 
 def add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list[str]) -> None:
@@ -91,6 +109,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from deploy.scenario.model import load_scenario
 
     n_agents = len(load_scenario(args.scenario).agents)  # fail early, naming the field
+    check_tensorboard(args)
     learner = parse_settings(args.set)
     check_learner_overrides(args.algo, learner)
     plan = None if args.faults is None else checked_plan(args.faults, args.scenario, args.algo)
@@ -138,6 +157,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         progress=lambda: progress_line(phase.metrics, spec.episodes, n_agents),
         plan=plan,
         hosts=args.hosts,
+        tensorboard=args.tensorboard,
     )
     atomic_write_text(run_dir / "train_result.json", result.model_dump_json(indent=1))
     if not result.ok:

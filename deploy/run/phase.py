@@ -195,6 +195,7 @@ def run_phase(
     log: Callable[[str], None] = _stamped,
     plan: FaultPlan | None = None,
     hosts: Literal["local", "netns"] = "local",
+    tensorboard: Path | None = None,
 ) -> PhaseResult:
     """Run one phase to the end of the DSO's episodes; stop everything on return or signal.
 
@@ -202,13 +203,16 @@ def run_phase(
     the same credentials. With a fault ``plan``, the supervisor fires its process faults on
     the DSO's clock and the phase directory gets ``faults.json``: what was injected. With
     ``hosts="netns"`` every process runs in its own network namespace (``deploy.bus.netns``),
-    removed when the phase ends however it ends."""
+    removed when the phase ends however it ends. With ``tensorboard``, each process writes its
+    TensorBoard scalars into ``tensorboard/<process>``."""
     scn = load_scenario(spec.scenario)
     run = spec.run if phase.split == "train" else f"{spec.run}-eval"
     procs_of = speakers(scn.agent_ids, spec.algo)
     names = ["dso", *procs_of, *(["recorder"] if record is not None else [])]
     netns = Hosts(run, names) if hosts == "netns" else None
-    files = write_private_files(spec, scn, phase, episodes, n_envs, run, plan, netns is not None)
+    files = write_private_files(
+        spec, scn, phase, episodes, n_envs, run, plan, netns is not None, tensorboard
+    )
     check_resumable(phase, [files[process] for process in procs_of])
     if netns is None:
         rfiles = write_router_files(phase.dir, procs_of, scn.edges, run)

@@ -36,9 +36,11 @@ def write_private_files(
     run: str,
     plan: FaultPlan | None = None,
     links: bool = False,
+    tensorboard: Path | None = None,
 ) -> dict[str, Path]:
     """Split the scenario: one private config per process, each with only what it may know
-    (and, with a fault plan, the message faults it applies to what it receives)."""
+    (and, with a fault plan, the message faults it applies to what it receives; with
+    ``tensorboard``, its own directory ``tensorboard/<process>`` of TensorBoard scalars)."""
     for d in (phase.private, phase.logs, phase.metrics):
         d.mkdir(parents=True, exist_ok=True)
     os.chmod(phase.private, 0o700)
@@ -49,6 +51,9 @@ def write_private_files(
         if plan is None:
             return None
         return message_faults(plan, process, run, spec.seed, procs_of, links)
+
+    def scalars(process: str) -> Path | None:
+        return None if tensorboard is None else tensorboard / process
 
     files = {
         "dso": _write_private(
@@ -69,6 +74,7 @@ def write_private_files(
                 state_dir=phase.dso_state,
                 results_file=phase.dso_results,
                 log_file=phase.logs / "dso.jsonl",
+                tensorboard_dir=scalars("dso"),
                 connection_limit_mw={a.agent_id: a.connection_limit_mw for a in scn.agents},
                 faults=faults("dso"),
             ),
@@ -99,6 +105,7 @@ def write_private_files(
                 metrics_file=phase.metrics / f"{process}.csv",
                 eval_file=phase.eval_file(process),
                 log_file=phase.logs / f"{process}.jsonl",
+                tensorboard_dir=scalars(process),
                 faults=faults(process),
             ),
         )
