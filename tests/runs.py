@@ -16,7 +16,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -77,10 +77,11 @@ def up_argv(
     seed: int = 5,
     groups: int = 1,
     timing: dict[str, float] | None = None,
+    extra: Sequence[str] = (),
 ) -> list[str]:
     """``lcdm up`` on the FAST scenario (``timing`` over it; E = ``groups``, each day its own
     group of clearing; no eval) into ``tmp/name``, with fault plan ``plan`` (TOML text) if
-    given."""
+    given, and the further arguments ``extra``."""
     argv = [
         sys.executable, "-m", "deploy.cli", "up", "--scenario", str(fast_scenario(tmp, timing)),
         "--episodes", str(episodes), "--envs", str(groups), "--clear-groups", str(groups),
@@ -89,7 +90,7 @@ def up_argv(
     if plan is not None:
         (tmp / f"{name}.toml").write_text(plan)
         argv += ["--faults", str(tmp / f"{name}.toml")]
-    return argv
+    return [*argv, *extra]
 
 
 def up(
@@ -100,9 +101,10 @@ def up(
     seed: int = 5,
     groups: int = 1,
     timing: dict[str, float] | None = None,
+    extra: Sequence[str] = (),
 ) -> Path:
     """``up_argv``'s run to the end; it must succeed. The run directory."""
-    argv = up_argv(tmp, name, episodes, plan, seed, groups, timing)
+    argv = up_argv(tmp, name, episodes, plan, seed, groups, timing, extra)
     done = children.run(argv, capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stderr[-4000:]
     return tmp / name
