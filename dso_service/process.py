@@ -113,6 +113,7 @@ class Attempt:
     bids_s: float = 0.0  # time waiting for each slot's last bid
     retries: int = 0  # signals re-published
     aborted: bool = False  # no agent left to wait for
+    taken: set[tuple[str, int, int]] = field(default_factory=set)  # (agent, t, start) bid
 
     @property
     def void(self) -> bool:
@@ -293,11 +294,12 @@ class DSOService:
         if current:
             self.attendance.bid(agent_id, in_time=self.book.is_open(bid.t, bid.start))
         if not current or not self.book.is_open(bid.t, bid.start):
-            why = (
-                "late: its hour has closed"
-                if (bid.episode, bid.attempt, bid.t) < (episode, attempt, t)
-                else "early"
-            )
+            if current and (agent_id, bid.t, bid.start) in run.taken:
+                why = "duplicate"  # a re-sent copy (answering a repeat) after its hour closed
+            elif (bid.episode, bid.attempt, bid.t) < (episode, attempt, t):
+                why = "late: its hour has closed"
+            else:
+                why = "early"
             log_event(
                 self.logger,
                 f"bid ignored ({why})",
@@ -324,7 +326,9 @@ class DSOService:
                 limit_mw=limit,
             )
             demand = np.minimum(demand, limit)
-        if not self.book.offer(agent_id, demand, bid.t, bid.start):
+        if self.book.offer(agent_id, demand, bid.t, bid.start):
+            run.taken.add((agent_id, bid.t, bid.start))
+        else:
             log_event(
                 self.logger,
                 "bid ignored (duplicate)",
