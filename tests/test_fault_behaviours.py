@@ -299,12 +299,14 @@ episodes = [1, 1]
     assert retries >= dropped
     # 22's bids of episode 1 came after their hour: imputed, ignored as late, one deadline
     # (those that arrive before the run ends: the hours close fast once 22 is late, and it
-    # stays late into episode 2 until one of its bids comes in time)
+    # stays late into episode 2 until one of its bids comes in time). On a loaded machine an
+    # hour may stay open 3.5 s for another agent: 22's bid is then taken, 22 is expected again
+    # and may cost one more deadline for each such hour (at most two seen)
     late_22 = [e for e in late if e["agent"] == "22"]
     assert late_22 and all(e["bid_episode"] >= 1 for e in late_22)
-    assert sum("22" in h["imputed"] for h in hours if h["episode"] == 1) == 24
+    taken = 24 - sum("22" in h["imputed"] for h in hours if h["episode"] == 1)
     missed = [e["missing"] for e in _events(run, "dso", "bid deadline passed")]
-    assert sum("22" in m for m in missed) == 1, missed
+    assert taken <= 2 and 1 <= sum("22" in m for m in missed) <= 1 + taken, (taken, missed)
     print(f"\nmessages: {len(dup_bids)} duplicate bids ignored, {dropped} dropped bids "
           f"imputed, {len(late_22)} late bids ignored, {len(missed)} bid deadlines")  # fmt: skip
 
