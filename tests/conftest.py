@@ -14,8 +14,8 @@ runs it in one process): most of an integration test is waiting on deadlines and
 deployments share the two cores. Each worker builds its own session fixtures. Tests that must
 not overlap share an ``xdist_group`` (``netns``: the runs in network namespaces, which also
 check that none is left behind), and so do the users of a module-scoped fixture (built once).
-Integration tests are collected first, so the long ones start at once and the unit tests fill
-the workers' last minutes.
+The longest tests (``LONGEST``) are collected first, then the other integration tests, so the
+long ones start at once and the unit tests fill the workers' last minutes.
 """
 
 from __future__ import annotations
@@ -28,9 +28,22 @@ import pytest
 from bus_schema import ANY_RUN
 from tests.runs import REPLAY_RUN, SharedRouter
 
+LONGEST = (  # --durations=25 of a whole-suite run (2026-12-17): 40-80 s each on this machine
+    "test_duplicated_reordered_and_delayed_bids_and_signals_change_nothing",
+    "test_two_jobs_run_experiments_side_by_side",
+    "test_cmacpo_learns_within_the_allowance_and_the_unconstrained_case_exceeds_it",
+    "test_a_run_is_reproducible_from_its_seed",
+)
+"""Started first, so no worker ends the run alone on one of them."""
+
+
+def _order(item: pytest.Item) -> tuple[bool, bool]:
+    name = getattr(item, "originalname", item.name)
+    return name not in LONGEST, item.get_closest_marker("integration") is None
+
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    items.sort(key=lambda item: item.get_closest_marker("integration") is None)  # stable
+    items.sort(key=_order)  # stable: the longest, the other integration tests, the rest
     for item in items:  # the users of a module-scoped fixture on one worker: built once
         defs = getattr(item, "_fixtureinfo", None)
         for name in item.fixturenames if defs is not None else ():
@@ -81,9 +94,11 @@ def bus_router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SharedRoute
 
 @pytest.fixture(scope="session")
 def baseline_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A fault-free ieee33 cmacpo run (FAST deadlines, E = 1, 3 episodes, seed 5, no eval):
-    what the faulty runs of test_fault_behaviours are compared with, and the first of the two
-    runs test_deployment's reproducibility test compares."""
+    """A fault-free ieee33 cmacpo run (FAST deadlines, E = 1, 3 episodes, seed 5, no eval,
+    TensorBoard scalars in RUN/tb): what the faulty runs of test_fault_behaviours are compared
+    with, the first of the two runs test_deployment's reproducibility test compares, and what
+    test_tensorboard reads back."""
     from tests.runs import up
 
-    return up(tmp_path_factory.mktemp("baseline"), "run", 3, None)
+    base = tmp_path_factory.mktemp("baseline")
+    return up(base, "run", 3, None, extra=["--tensorboard", str(base / "run" / "tb")])

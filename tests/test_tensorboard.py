@@ -26,7 +26,6 @@ from deploy.scenario.model import load_scenario
 from dso_service.config import DSOConfig
 from load_agent.config import AgentConfig
 from load_agent.metrics_log import SCALAR_FIELDS
-from tests.runs import up
 
 SCENARIO = load_scenario("ieee33")
 DSO_TAGS = ("imputed_hours", "retries", "opf_s", "bids_s", "wall_s")
@@ -134,18 +133,18 @@ def test_each_process_gets_its_own_directory_in_its_private_file(tmp_path: Path)
 
 
 @pytest.mark.integration  # OS processes over a real router
-def test_up_writes_every_agents_metrics_and_the_dsos_episode_numbers(tmp_path: Path) -> None:
-    tb = tmp_path / "tb"
-    run_dir = up(tmp_path, "run", 2, None, extra=["--tensorboard", str(tb)])
+def test_up_writes_every_agents_metrics_and_the_dsos_episode_numbers(baseline_run: Path) -> None:
+    """The session's baseline run (conftest.py) was started with --tensorboard RUN/tb."""
+    tb, run_dir = baseline_run / "tb", baseline_run
     processes = [f"agent-{a}" for a in SCENARIO.agent_ids]
     assert {p.name for p in tb.iterdir()} == {"dso", *processes}
     for process in processes:
         with (run_dir / "metrics" / f"{process}.csv").open(newline="") as f:
             rows = list(csv.DictReader(f))
-        assert [int(r["episode"]) for r in rows] == [0, 1]
+        assert [int(r["episode"]) for r in rows] == [0, 1, 2]
         assert_rows_written(read_scalars(tb / process), rows)
     done = [e for e in read_log(run_dir / "logs" / "dso.jsonl") if e["event"] == "episode done"]
-    assert [e["episode"] for e in done] == [0, 1]
+    assert [e["episode"] for e in done] == [0, 1, 2]
     dso = read_scalars(tb / "dso")
     assert set(dso) == set(DSO_TAGS)
     for tag in DSO_TAGS:
