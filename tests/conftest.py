@@ -93,12 +93,22 @@ def bus_router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SharedRoute
 
 
 @pytest.fixture(scope="session")
-def baseline_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def baseline_run(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> Path:
     """A fault-free ieee33 cmacpo run (FAST deadlines, E = 1, 3 episodes, seed 5, no eval,
     TensorBoard scalars in RUN/tb): what the faulty runs of test_fault_behaviours are compared
     with, the first of the two runs test_deployment's reproducibility test compares, and what
-    test_tensorboard reads back."""
+    test_tensorboard reads back. Built once per suite run: under xdist the first worker to ask
+    builds it in their shared basetemp while the other waits on a file lock."""
+    from filelock import FileLock
+
     from tests.runs import up
 
-    base = tmp_path_factory.mktemp("baseline")
-    return up(base, "run", 3, None, extra=["--tensorboard", str(base / "run" / "tb")])
+    if worker_id == "master":  # no xdist
+        base = tmp_path_factory.mktemp("baseline")
+        return up(base, "run", 3, None, extra=["--tensorboard", str(base / "run" / "tb")])
+    base = tmp_path_factory.getbasetemp().parent / "baseline"  # the workers' shared basetemp
+    with FileLock(f"{base}.lock"):  # the first worker builds it, the other reads it
+        if not (base / "run" / "train_result.json").exists():
+            base.mkdir(exist_ok=True)
+            up(base, "run", 3, None, extra=["--tensorboard", str(base / "run" / "tb")])
+    return base / "run"

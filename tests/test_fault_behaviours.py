@@ -434,9 +434,12 @@ def test_a_void_attempt_leaves_every_agent_as_it_was(tmp_path: Path, baseline_ru
     checkpoint; learner digest as at its last checkpoint); attempt 1 runs the episode again
     with 17 back, and every agent's metrics equal the fault-free run's."""
     run = _up(
-        tmp_path, "void", 3, '[[fault]]\nkind = "kill"\ntarget = "agent-17"\nat_episode = 1\n'
-        "at_hour = 12\n", timing={"void_imputed_share": 0.05},
-    )  # fmt: skip
+        tmp_path,
+        "void",
+        3,
+        '[[fault]]\nkind = "kill"\ntarget = "agent-17"\nat_episode = 1\nat_hour = 12\n',
+        timing={"void_imputed_share": 0.05, "rejoin_deadline_s": 60.0},
+    )  # fmt: skip  (a restart under load took longer than FAST's 8 s rejoin wait: 3 voids)
     dso = _log(run, "dso")
     void = [e for e in dso if e["event"].startswith("episode void")]
     assert [(e["episode"], e["attempt"]) for e in void] == [(1, 0)], void
