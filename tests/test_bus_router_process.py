@@ -54,7 +54,7 @@ def test_lcdm_router_binds_a_port_of_its_own_names_it_everywhere_and_stops_on_si
         zdir = tmp_path / "zenoh"
         serving = _serving(zdir, p)
         assert not serving.listen.endswith(":0")
-        expected = {"dso", "recorder", *(f"agent-{a}" for a in AGENTS)}
+        expected = {"dso", "recorder", "view", *(f"agent-{a}" for a in AGENTS)}
         configs = {f.name.removesuffix(".json5"): f for f in zdir.glob("*.json5")}
         assert set(configs) == expected | {"router"}
         assert {name: _endpoints(f) for name, f in configs.items()} == {

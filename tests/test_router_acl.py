@@ -1,7 +1,7 @@
 """The router's authentication and access control, over real OS processes and a real router.
 
 One router and one client process per role (dso, agents 12 17 19 22 25 on a ring graph,
-recorder) serve the whole module. Every negative check is paired with a positive control in
+recorder, view) serve the whole module. Every negative check is paired with a positive control in
 the same test (a put that must arrive through the same processes, after the forbidden one),
 so it cannot pass because the bus was down.
 """
@@ -38,13 +38,14 @@ class Bus:
     dso: Client
     agents: dict[str, Client]
     recorder: Client
+    view: Client
 
     def config(self, process: str) -> Path:
         return self.run_dir / "zenoh" / f"{process}.json5"
 
     @property
     def everyone(self) -> list[Client]:
-        return [self.dso, *self.agents.values(), self.recorder]
+        return [self.dso, *self.agents.values(), self.recorder, self.view]
 
 
 def received(c: Client, payload: str, timeout_s: float = DELIVER_S) -> bool:
@@ -67,6 +68,7 @@ def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bus]:
             Client(zdir / "dso.json5"),
             {a: Client(zdir / f"agent-{a}.json5") for a in AGENTS},
             Client(zdir / "recorder.json5"),
+            Client(zdir / "view.json5"),
         )
         clients = b.everyone
         assert all(c.opened() for c in clients)
@@ -87,6 +89,20 @@ def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bus]:
             c.call("watch", key=keys.alive_dso_key(RUN))
             c.call("token", key=keys.alive_agent_key(RUN, a))
         b.recorder.call("sub", key=keys.everything(RUN))
+        # The view asks for everything it must not hear too: only dso/** may arrive.
+        b.view.call("sub", key=keys.dso_messages(RUN))
+        for key in (
+            keys.bid_key(RUN, keys.ANY_AGENT),
+            keys.ready_key(RUN, keys.ANY_AGENT),
+            keys.critic_key(RUN, keys.ANY_AGENT),
+            keys.bid_key(RUN, "12"),
+            keys.critic_key(RUN, "12"),
+            keys.agent_messages(RUN, "17"),
+            keys.everything(RUN),
+        ):
+            b.view.call("sub", key=key)
+        b.view.call("watch", key=keys.alive_dso_key(RUN))
+        b.view.call("watch", key=keys.alive_agent_key(RUN, "12"))
         yield b
     finally:
         codes = [c.close() for c in clients]
@@ -101,7 +117,7 @@ def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bus]:
 @pytest.mark.integration
 def test_client_configs_are_private_clients_without_scouting(bus: Bus) -> None:
     zdir = bus.run_dir / "zenoh"
-    processes = ["dso", "recorder", *(keys.agent_process(a) for a in AGENTS)]
+    processes = ["dso", "recorder", "view", *(keys.agent_process(a) for a in AGENTS)]
     assert stat.S_IMODE(zdir.stat().st_mode) == 0o700
     passwords = set()
     for p in processes:
@@ -213,6 +229,35 @@ def test_recorder_cannot_publish(bus: Bus) -> None:
         assert not any(c.samples(payload=p) for _, p in forbidden), c.config.name
 
 
+@pytest.mark.integration
+def test_the_view_hears_the_dsos_messages_and_never_a_bid_ready_or_critic(bus: Bus) -> None:
+    for a, c in bus.agents.items():
+        for key in (keys.bid_key(RUN, a), keys.ready_key(RUN, a), keys.critic_key(RUN, a)):
+            c.call("pub", key=key, payload=f"private {key}", wait=DELIVER_S)
+    for a in AGENTS:  # positive: the bids went through the router
+        assert received(bus.dso, f"private {keys.bid_key(RUN, a)}"), a
+        assert received(bus.recorder, f"private {keys.critic_key(RUN, a)}"), a
+    for key, payload in [
+        (keys.episode_key(RUN), "view episode"),
+        (keys.signal_key(RUN), "view signal"),
+    ]:
+        assert bus.dso.call("pub", key=key, payload=payload, wait=DELIVER_S)["matched"]
+        assert received(bus.view, payload), payload  # positive: the view hears the DSO
+    assert bus.view.wait_for(lambda e: e.get("key") == keys.alive_dso_key(RUN), DELIVER_S)
+    bus.view.call("pub", key=keys.signal_key(RUN), payload="view forged signal", wait=0.0)
+    bus.view.call("pub", key=keys.bid_key(RUN, "12"), payload="view forged bid", wait=0.0)
+    bus.dso.call("pub", key=keys.signal_key(RUN), payload="control after view", wait=DELIVER_S)
+    assert received(bus.agents["12"], "control after view")
+    time.sleep(GRACE_S)
+    # data and liveliness samples, less its own forged puts (delivered locally in its session)
+    heard = {e["key"] for e in bus.view.samples() if not e["payload"].startswith("view forged")}
+    public = {keys.episode_key(RUN), keys.signal_key(RUN), keys.alive_dso_key(RUN)}
+    assert heard == public, heard - public
+    for c in [bus.dso, *bus.agents.values()]:
+        assert not c.samples(payload="view forged signal"), c.config.name
+        assert not c.samples(payload="view forged bid"), c.config.name
+
+
 # -- authentication -----------------------------------------------------------------------
 
 
@@ -285,7 +330,10 @@ def test_policy_allows_agent_exactly_its_keys_and_neighbour_critics() -> None:
     )
     assert not any(r["id"].startswith("recorder/put") for r in policy["rules"])
     policy_of = {pol["id"]: pol for pol in policy["policies"]}
-    assert set(policy_of) == {"dso", "recorder", *(f"agent-{a}" for a in AGENTS)}
+    assert set(policy_of) == {"dso", "recorder", "view", *(f"agent-{a}" for a in AGENTS)}
+    assert not any(r["id"].startswith("view/put") for r in policy["rules"])
+    assert rules["view/deliver"]["key_exprs"] == [keys.dso_messages(RUN)]
+    assert rules["view/alive"]["key_exprs"] == [keys.alive_dso_key(RUN)]
     for pol in policy["policies"]:
         assert all(rid in rules and rid.startswith(pol["id"] + "/") for rid in pol["rules"])
 

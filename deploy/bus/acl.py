@@ -36,6 +36,7 @@ from deploy.scenario.processes import neighbours
 DSO = "dso"
 RECORDER = "recorder"
 REPLAY = "replay"
+VIEW = "view"
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ def roles(
     run: str = keys.ANY_RUN,
     replay_run: str | None = None,
 ) -> dict[str, Role]:
-    """The role of every process: ``dso``, ``recorder`` and each key of ``speakers``.
+    """The role of every process: ``dso``, ``recorder``, ``view`` and each key of ``speakers``.
 
     ``speakers`` maps each agent process (its Zenoh username) to the agent ids it publishes
     for: normally ``{"agent-12": ["12"], ...}``; a centralised learner speaks for all agents.
@@ -66,13 +67,16 @@ def roles(
       receives ``dso/**`` and the critic of its graph neighbours only, watches the DSO's and
       its neighbours' liveliness;
     - ``recorder`` receives (and watches) everything of the run and may publish nothing;
+    - ``view`` (``lcdm view``) receives only the DSO's public messages (``dso/**``: episode
+      starts, signals and clearings) and watches only the DSO's token: never a bid, a ready
+      note or a critic; it may publish nothing;
     - ``replay`` (only if ``replay_run`` is given: ``lcdm replay``) may put and announce
       anything under ``lcdm/<replay_run>/`` and nothing else, and receives nothing.
     """
     keys.check_run(run)
     owner: dict[str, str] = {}
     for proc, ids in speakers.items():
-        if proc in (DSO, RECORDER, REPLAY):
+        if proc in (DSO, RECORDER, REPLAY, VIEW):
             raise ValueError(f"speaker {proc!r}: reserved process name")
         for a in ids:
             keys.check_agent(a)
@@ -92,6 +96,12 @@ def roles(
             tokens=[],
             subscribes=[keys.everything(run)],
             watches=[keys.everything_alive(run)],
+        ),
+        VIEW: Role(
+            publishes=[],
+            tokens=[],
+            subscribes=[keys.dso_messages(run)],
+            watches=[keys.alive_dso_key(run)],
         ),
     }
     if replay_run is not None:

@@ -4,7 +4,8 @@
 
 - ``credentials.txt``: the router's user/password dictionary (``user:password`` per line);
 - ``router.json5``: the router's own config (listen endpoint, no scouting, auth, ACL);
-- ``<process>.json5``: one client config per process (``dso``, ``agent-<id>``, ``recorder``),
+- ``<process>.json5``: one client config per process (``dso``, ``agent-<id>``, ``recorder``,
+  ``view``),
   client mode, connecting only to the router, multicast and gossip scouting off, and the
   process's own user and password.
 
@@ -152,7 +153,7 @@ def write_router_files(
     The router listens on ``tcp/<host>:<port>`` (the OS's pick if ``port`` is None; ``host``
     ``0.0.0.0`` to serve other machines); clients connect there, or to ``connect`` (e.g.
     ``tcp/HOST:PORT`` as seen from the clients' machine).
-    Processes: ``dso``, ``recorder``, every key of ``speakers`` and, if ``replay_run`` is
+    Processes: ``dso``, ``recorder``, ``view``, every key of ``speakers`` and, if ``replay_run`` is
     given, ``replay`` (see ``deploy.bus.acl``).
     """
     policy = acl.access_control(speakers, edges, run, replay_run)
@@ -162,7 +163,7 @@ def write_router_files(
     zdir.mkdir(parents=True, exist_ok=True)
     os.chmod(zdir, 0o700)
 
-    processes = [acl.DSO, acl.RECORDER, *speakers, *([acl.REPLAY] if replay_run else [])]
+    processes = [acl.DSO, acl.RECORDER, acl.VIEW, *speakers, *([acl.REPLAY] if replay_run else [])]
     passwords = {p: secrets.token_urlsafe(24) for p in [_ROUTER_USER, *processes]}
     credentials = zdir / "credentials.txt"
     _write_private(credentials, "".join(f"{p}:{passwords[p]}\n" for p in processes))

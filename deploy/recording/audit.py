@@ -44,7 +44,7 @@ from load_agent.config import AgentConfig
 
 _CRITIC_FIELDS = {"round", "params"}
 _TRIVIAL = {0.0, 1.0, -1.0}
-_INFRASTRUCTURE = {acl.DSO, acl.RECORDER, acl.REPLAY}
+_INFRASTRUCTURE = {acl.DSO, acl.RECORDER, acl.REPLAY, acl.VIEW}
 
 
 @dataclass
