@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bus_schema.faults import MessageFaults
 from bus_schema.timing import Timing
+from dso_service.grid_changes import GridChanges
 from dso_service.network_names import NetworkName
 
 
@@ -50,6 +51,9 @@ class DSOConfig(BaseModel):
     log_file: Path | None = None
     tensorboard_dir: Path | None = Field(
         None, description="where to write TensorBoard scalars per episode (None: nowhere)"
+    )
+    grid_changes: GridChanges | None = Field(
+        None, description="what-if changes to the network's assets (lcdm replay --into dso)"
     )
     faults: MessageFaults | None = Field(
         None, description="message faults of a fault plan this process applies to what it receives"

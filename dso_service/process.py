@@ -52,6 +52,7 @@ from dso_service.attendance import Attendance
 from dso_service.config import DSOConfig
 from dso_service.days import draw_episode
 from dso_service.grid import load_grid
+from dso_service.grid_changes import changed_grid
 from dso_service.market import (
     BidBook,
     HourInputs,
@@ -127,7 +128,7 @@ class DSOService:
         self.cfg = cfg
         self.logger = setup_logging("dso", cfg.log_file)
         self.scalars = Scalars(cfg.tensorboard_dir, self.logger)
-        self.grid = load_grid(cfg.network)
+        self.grid = changed_grid(load_grid(cfg.network), cfg.grid_changes)
         self.opf = OPF(self.grid)
         self.profiles = load_profiles()
         self.agent_bus = np.array([self.grid.bus_index(a) for a in cfg.agent_ids])

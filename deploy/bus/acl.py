@@ -71,7 +71,9 @@ def roles(
       starts, signals and clearings) and watches only the DSO's token: never a bid, a ready
       note or a critic; it may publish nothing;
     - ``replay`` (only if ``replay_run`` is given: ``lcdm replay``) may put and announce
-      anything under ``lcdm/<replay_run>/`` and nothing else, and receives nothing.
+      anything under ``lcdm/<replay_run>/`` and nothing else, and receives what every agent
+      receives from the DSO (``dso/**`` of that run: ``lcdm replay --into dso`` answers a
+      live DSO's Signals), nothing else.
     """
     keys.check_run(run)
     owner: dict[str, str] = {}
@@ -108,7 +110,7 @@ def roles(
         out[REPLAY] = Role(
             publishes=[keys.everything(replay_run)],
             tokens=[keys.everything_alive(replay_run)],
-            subscribes=[],
+            subscribes=[keys.dso_messages(replay_run)],
             watches=[],
         )
     for proc, ids in speakers.items():

@@ -3,8 +3,8 @@
 MCAP is the field's container for recorded pub/sub traffic (ROS 2 bags; Foxglove, Lichtblick
 and the ``mcap`` CLI open it). One recording holds:
 
-- a metadata record ``lcdm`` (:class:`RecordingMeta`: run id, scenario, algorithm, bus schema
-  version, lcdm version, who recorded it);
+- a metadata record ``lcdm`` (:class:`RecordingMeta`: run id, scenario, algorithm, seed, bus
+  schema version, lcdm version, who recorded it);
 - one channel per key expression, message encoding ``msgpack``, carrying the exact payload
   bytes that crossed the bus, valid or not (the recording is evidence: decoding is the
   reader's business). Log time is the receive time, publish time the Zenoh timestamp of the
@@ -79,6 +79,7 @@ class RecordingMeta(BaseModel):
     run: str
     scenario: str = ""
     algo: str = ""
+    seed: str = Field("", description="the run's seed: the days a fresh DSO draws again")
     bus_schema_version: str = str(SCHEMA_VERSION)
     lcdm_version: str = Field(default_factory=lcdm_version)
     created_ns: str = Field(default_factory=lambda: str(time.time_ns()))

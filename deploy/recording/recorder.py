@@ -1,7 +1,7 @@
 """The recorder process: every sample of one run, as it arrives, into an MCAP recording.
 
 ``python -m deploy.recording.recorder --zenoh-config FILE --run RUN --out FILE [--scenario S]
-[--algo A] [--log FILE] [--fsync]``
+[--algo A] [--seed N] [--log FILE] [--fsync]``
 
 It subscribes to ``lcdm/<run>/**`` (puts and deletes, any payload, valid or not: the recording is
 evidence, decoding is the reader's business) and watches the liveliness tokens under
@@ -152,6 +152,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="the MCAP file to write")
     parser.add_argument("--scenario", default="", help="scenario name, for the file metadata")
     parser.add_argument("--algo", default="", help="algorithm, for the file metadata")
+    parser.add_argument(
+        "--seed", default="", help="the run's seed, for the file metadata (lcdm replay --into dso)"
+    )
     parser.add_argument("--log", type=Path, default=None, help="JSON-lines log file")
     parser.add_argument("--fsync", action="store_true", help="fsync at every flush")
     args = parser.parse_args(argv)
@@ -164,6 +167,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         run=args.run,
         scenario=args.scenario,
         algo=args.algo,
+        seed=args.seed,
         recorder_host=socket.gethostname(),
         subscribed=keys.everything(args.run),
     )

@@ -85,6 +85,8 @@ def _process_argv(
             spec.scenario,
             "--algo",
             spec.algo,
+            "--seed",
+            str(spec.seed),
             "--log",
             str(phase.logs / "recorder.jsonl"),
         )

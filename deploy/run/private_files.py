@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Literal
 
 from pydantic import BaseModel
 
@@ -17,12 +18,57 @@ from deploy.scenario.model import Scenario
 from deploy.scenario.processes import learner_config, neighbours, speakers
 from dso_service.assets import load_assets
 from dso_service.config import DSOConfig
+from dso_service.grid_changes import GridChanges
 from load_agent.algos import ALGOS
 from load_agent.config import AgentConfig
 from load_agent.consensus import weights_row
 
 
-def _write_private(path: Path, model: BaseModel) -> Path:
+def dso_config(
+    scn: Scenario,
+    *,
+    run: str,
+    zenoh_config: Path,
+    episodes: int,
+    n_envs: int,
+    split: Literal["train", "eval"],
+    seed: int,
+    clear_groups: int,
+    state_dir: Path,
+    results_file: Path,
+    log_file: Path,
+    tensorboard_dir: Path | None = None,
+    faults: MessageFaults | None = None,
+    grid_changes: GridChanges | None = None,
+) -> DSOConfig:
+    """The DSO's private config: the scenario's network, agent ids (not their loads), timing
+    and connection limits, and where this DSO keeps its files (``lcdm up``, and the fresh DSO
+    of ``lcdm replay --into dso`` with its what-if ``grid_changes``)."""
+    return DSOConfig(
+        run=run,
+        network=scn.network,
+        zenoh_config=zenoh_config,
+        agent_ids=scn.agent_ids,
+        episodes=episodes,
+        n_envs=n_envs,
+        split=split,
+        seed=seed,
+        horizon=scn.horizon,
+        agent_power_factor=scn.agent_power_factor,
+        timing=scn.timing,
+        clear_groups=clear_groups,
+        state_dir=state_dir,
+        results_file=results_file,
+        log_file=log_file,
+        tensorboard_dir=tensorboard_dir,
+        connection_limit_mw={a.agent_id: a.connection_limit_mw for a in scn.agents},
+        grid_changes=grid_changes,
+        faults=faults,
+    )
+
+
+def write_private(path: Path, model: BaseModel) -> Path:
+    """``model`` as JSON at ``path``, readable by its owner only."""
     atomic_write_text(path, model.model_dump_json(indent=1), mode=0o600)
     return path
 
@@ -56,26 +102,21 @@ def write_private_files(
         return None if tensorboard is None else tensorboard / process
 
     files = {
-        "dso": _write_private(
+        "dso": write_private(
             phase.private / "dso.json",
-            DSOConfig(
+            dso_config(
+                scn,
                 run=run,
-                network=scn.network,
                 zenoh_config=zenoh / "dso.json5",
-                agent_ids=scn.agent_ids,
                 episodes=episodes,
                 n_envs=n_envs,
                 split=phase.split,
                 seed=spec.seed,
-                horizon=scn.horizon,
-                agent_power_factor=scn.agent_power_factor,
-                timing=scn.timing,
                 clear_groups=spec.clear_groups,
                 state_dir=phase.dso_state,
                 results_file=phase.dso_results,
                 log_file=phase.logs / "dso.jsonl",
                 tensorboard_dir=scalars("dso"),
-                connection_limit_mw={a.agent_id: a.connection_limit_mw for a in scn.agents},
                 faults=faults("dso"),
             ),
         )
@@ -87,7 +128,7 @@ def write_private_files(
     for k, (process, ids) in enumerate(procs_of.items()):
         specs = [by_id[a] for a in ids]
         own = ids[0]
-        files[process] = _write_private(
+        files[process] = write_private(
             phase.private / f"{process}.json",
             AgentConfig(
                 run=run,
