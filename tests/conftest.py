@@ -5,8 +5,9 @@ Zenoh router or a long training run, and the heavy ieee123 OPF validations;
 ``python -m pytest -m "not integration"`` runs the rest.
 
 Session-scoped, so built once however many modules use them: ``bus_router`` (one router for
-the bus tests that just need one) and ``baseline_run`` (a fault-free short training that
-faulty and repeated runs are compared with). A run that a test stops on an event rather than
+the bus tests that just need one), ``baseline_run`` (a fault-free short training that
+faulty and repeated runs are compared with) and ``void_run`` (the same with an agent killed,
+recorded). A run that a test stops on an event rather than
 after a fixed number of episodes uses ``tests.runs.up_until``.
 
 The suite runs on two pytest-xdist workers (``-n 2 --dist loadgroup`` in pyproject.toml; ``-n 0``
@@ -20,7 +21,7 @@ long ones start at once and the unit tests fill the workers' last minutes.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -92,23 +93,56 @@ def bus_router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SharedRoute
         assert proc.wait(15) == 0, "the shared router did not exit cleanly on SIGTERM"
 
 
+def _built_once(
+    tmp_path_factory: pytest.TempPathFactory,
+    worker_id: str,
+    name: str,
+    build: Callable[[Path], Path],
+) -> Path:
+    """``build(base)``'s run directory, built once per suite run: under xdist the first worker
+    to ask builds it in the workers' shared basetemp while the others wait on a file lock and
+    then read it (its ``train_result.json`` says it was built)."""
+    from filelock import FileLock
+
+    if worker_id == "master":  # no xdist
+        return build(tmp_path_factory.mktemp(name))
+    base = tmp_path_factory.getbasetemp().parent / name  # the workers' shared basetemp
+    with FileLock(f"{base}.lock"):  # the first worker builds it, the others read it
+        if not (base / "run" / "train_result.json").exists():
+            base.mkdir(exist_ok=True)
+            build(base)
+    return base / "run"
+
+
 @pytest.fixture(scope="session")
 def baseline_run(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> Path:
     """A fault-free ieee33 cmacpo run (FAST deadlines, E = 1, 3 episodes, seed 5, no eval,
     TensorBoard scalars in RUN/tb): what the faulty runs of test_fault_behaviours are compared
     with, the first of the two runs test_deployment's reproducibility test compares, and what
-    test_tensorboard reads back. Built once per suite run: under xdist the first worker to ask
-    builds it in their shared basetemp while the other waits on a file lock."""
-    from filelock import FileLock
-
+    test_tensorboard reads back."""
     from tests.runs import up
 
-    if worker_id == "master":  # no xdist
-        base = tmp_path_factory.mktemp("baseline")
+    def build(base: Path) -> Path:
         return up(base, "run", 3, None, extra=["--tensorboard", str(base / "run" / "tb")])
-    base = tmp_path_factory.getbasetemp().parent / "baseline"  # the workers' shared basetemp
-    with FileLock(f"{base}.lock"):  # the first worker builds it, the other reads it
-        if not (base / "run" / "train_result.json").exists():
-            base.mkdir(exist_ok=True)
-            up(base, "run", 3, None, extra=["--tensorboard", str(base / "run" / "tb")])
-    return base / "run"
+
+    return _built_once(tmp_path_factory, worker_id, "baseline", build)
+
+
+VOID_PLAN = '[[fault]]\nkind = "kill"\ntarget = "agent-17"\nat_episode = 1\nat_hour = 12\n'
+
+
+@pytest.fixture(scope="session")
+def void_run(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> Path:
+    """The baseline's run (seed 5, 3 episodes) with agent-17 killed at hour 12 of episode 1
+    and a void share of 5%: its 12 imputed hours void attempt 0, attempt 1 runs the episode
+    again with 17 back (a rejoin wait of 60 s: a restart under load took longer than FAST's
+    8 s). Recorded into RUN/bus.mcap: test_fault_behaviours' void test reads the run, and
+    test_replay_dso replays the recording into a fresh DSO."""
+    from tests.runs import up
+
+    def build(base: Path) -> Path:
+        timing = {"void_imputed_share": 0.05, "rejoin_deadline_s": 60.0}
+        extra = ["--record", str(base / "run" / "bus.mcap")]
+        return up(base, "run", 3, VOID_PLAN, timing=timing, extra=extra)
+
+    return _built_once(tmp_path_factory, worker_id, "void", build)

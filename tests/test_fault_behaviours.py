@@ -433,18 +433,12 @@ def test_the_combined_plan_finishes_and_is_counted(combined: Path) -> None:
           f"fewer neighbours; restarts {_result(run)['restarts']}")  # fmt: skip
 
 
-def test_a_void_attempt_leaves_every_agent_as_it_was(tmp_path: Path, baseline_run: Path) -> None:
-    """agent-17 killed at hour 12 of episode 1 with a void share of 5%: its 12 imputed hours
-    void attempt 0, which every other agent drops entirely (no update, metrics row or
-    checkpoint; learner digest as at its last checkpoint); attempt 1 runs the episode again
-    with 17 back, and every agent's metrics equal the fault-free run's."""
-    run = _up(
-        tmp_path,
-        "void",
-        3,
-        '[[fault]]\nkind = "kill"\ntarget = "agent-17"\nat_episode = 1\nat_hour = 12\n',
-        timing={"void_imputed_share": 0.05, "rejoin_deadline_s": 60.0},
-    )  # fmt: skip  (a restart under load took longer than FAST's 8 s rejoin wait: 3 voids)
+def test_a_void_attempt_leaves_every_agent_as_it_was(void_run: Path, baseline_run: Path) -> None:
+    """agent-17 killed at hour 12 of episode 1 with a void share of 5% (the session's
+    ``void_run``): its 12 imputed hours void attempt 0, which every other agent drops entirely
+    (no update, metrics row or checkpoint; learner digest as at its last checkpoint); attempt 1
+    runs the episode again with 17 back, and every agent's metrics equal the fault-free run's."""
+    run = void_run
     dso = _log(run, "dso")
     void = [e for e in dso if e["event"].startswith("episode void")]
     assert [(e["episode"], e["attempt"]) for e in void] == [(1, 0)], void

@@ -54,7 +54,10 @@ def add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "their recorded timing (like ros2 bag play), through the router at --connect or through "
         "a router of its own (its client configs go to --run-dir, so a fresh DSO or agent can "
         "join). Liveliness tokens are replayed too. The replay has its own access-control role: "
-        "it may publish only under the run id it replays to.",
+        "it may publish only under the run id it replays to. With --into dso it starts a router "
+        "and a fresh DSO itself, plays the recorded agents' side (bids, Ready, tokens) into it "
+        "in answer to its Signals, and reports per hour how the new clearing differs from the "
+        "recorded one (0 for the recorded scenario; a what-if with --scenario FILE or --set).",
     )
     pl.add_argument("file", type=Path, help="the recording")
     pl.add_argument(
@@ -97,7 +100,34 @@ def add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     pl.add_argument(
         "--scenario",
         default=None,
-        help="for its own router: the scenario (default: the recording's)",
+        help="for its own router and --into dso: the scenario, name or .toml (default: the "
+        "recording's); a changed one is a what-if",
+    )
+    pl.add_argument(
+        "--into",
+        choices=["dso"],
+        default=None,
+        help="dso: start a router and a fresh DSO, play the agents' side into it, compare",
+    )
+    pl.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="--into dso: a what-if change to the DSO's grid (repeatable): v_min_pu, v_max_pu, "
+        "p_grid_max_mw, voll_usd_per_mwh, gen_kind.<kind>.<a|b|c|ef>, res_kind.<kind>.<cost|ef>",
+    )
+    pl.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="--into dso: the recorded run's seed (default: the recording's metadata)",
+    )
+    pl.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        help="--into dso: write the report here (default RUN_DIR/replay_diff.json)",
     )
     pl.add_argument(
         "--wait",
@@ -121,6 +151,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from deploy.scenario.model import load_scenario
     from deploy.scenario.processes import speakers
 
+    if args.into == "dso":
+        return _replay_into_dso(args)
+    for flag, given in (("--set", args.set), ("--seed", args.seed), ("--json", args.json)):
+        if given:
+            raise ValueError(f"{flag}: only with --into dso")
     opts = ReplayOptions(
         rate=args.rate,
         max_speed=args.max,
@@ -176,6 +211,57 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 router.terminate()
                 router.wait(20)
     print(f"replayed {n} messages under run {target}", file=sys.stderr)
+    return 0
+
+
+def _replay_into_dso(args: argparse.Namespace) -> int:
+    """``lcdm replay FILE --into dso``: the report as JSON and a short table; exit 1 if the
+    DSO failed or left the recorded protocol."""
+    from deploy.experiments.replay_dso import REPORT_FILE, replay_into_dso
+    from deploy.recording.follow import FollowOptions
+    from deploy.run.spec import parse_settings
+    from dso_service.grid_changes import GridChanges
+
+    for flag, given in (("--keys", args.keys), ("--start-offset", args.start_offset),
+                        ("--loop", args.loop), ("--connect", args.connect)):  # fmt: skip
+        if given:
+            raise ValueError(f"{flag}: not with --into dso (it plays the whole agents' side)")
+    if args.rate != 1.0 and args.max:
+        raise ValueError("--rate and --max: give one")
+    changes = GridChanges.from_settings(parse_settings(args.set))
+    run_dir = Path(args.run_dir or Path("runs") / f"replay-{time.strftime('%Y%m%d-%H%M%S')}")
+    diff = replay_into_dso(
+        Path(args.file),
+        run_dir,
+        FollowOptions(rate=args.rate, max_speed=args.max, run=args.run),
+        args.scenario,
+        changes,
+        args.seed,
+        lambda m: print(m, file=sys.stderr, flush=True),
+    )
+    out = args.json or run_dir / REPORT_FILE
+    atomic_write_text(out, diff.model_dump_json(indent=1))
+    units = {"dlmp": "$/MWh", "ci": "t/MWh", "demand": "MW", "shed": "MW", "v_min": "p.u."}
+    print(f"{'quantity':<8} {'unit':>6} {'max abs':>10} {'max rel':>9} {'hours differing':>16}")
+    for q, w in diff.worst.items():
+        print(f"{q:<8} {units[q]:>6} {w.abs:10.3g} {w.rel:9.2e} {w.hours_differing:>10d} / "
+              f"{len(diff.hours)}")  # fmt: skip
+    worst = sorted((h for h in diff.hours if not h.zero), key=lambda h: -h.dlmp.rel)[:8]
+    if worst:
+        print(f"{'episode':>7} {'att':>3} {'hour':>4} {'DLMP rel':>9} {'CI rel':>9} "
+              f"{'v_min abs':>9} {'demand MW':>9}  (largest DLMP differences)")  # fmt: skip
+        for h in worst:
+            print(f"{h.episode:7d} {h.attempt:3d} {h.t:4d} {h.dlmp.rel:9.2e} {h.ci.rel:9.2e} "
+                  f"{h.v_min.abs:9.2e} {h.demand.abs:9.2e}")  # fmt: skip
+    verdict = "identical to the recording" if diff.zero else "differs from the recording"
+    print(
+        f"{len(diff.hours)} hours of {diff.episodes} episodes re-cleared by a fresh DSO in "
+        f"{diff.wall_s:.1f} s ({len(diff.missing_hours)} recorded hours not cleared, "
+        f"{len(diff.verdicts_differ)} verdicts differ): {verdict}; report {out}"
+    )
+    if diff.dso_exit != 0:
+        print(f"error: the DSO exited with {diff.dso_exit} (its log: {run_dir}/logs)")
+        return 1
     return 0
 
 

@@ -13,8 +13,8 @@ valid one of each agent, cut to the agent's connection limit as the DSO cuts it.
 Signal or an EpisodeStart (the DSO re-publishes them while bids are missing) are read once. A
 DSO that runs an episode again (a new attempt: restarted mid-episode, or a void attempt) runs
 it from the bid book of its last checkpoint, so a new attempt restores the book as it was when
-the episode's first attempt started. Differences are relative to the recorded signal's
-largest magnitude that hour.
+the episode's first attempt started. Differences are relative to the largest magnitude of
+the recorded or re-cleared values that hour (``deploy.recording.compare.difference``).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from bus_schema import Bid, EpisodeStart, SchemaError, Signal, decode, parse_key
+from deploy.recording.compare import difference
 from deploy.recording.format import RecordingReader
 from deploy.scenario.model import load_scenario
 from dso_service.grid import Grid, load_grid
@@ -42,8 +43,8 @@ class HourCheck(BaseModel):
     episode: int
     t: int
     start: int = Field(0, description="first day of the group of days cleared (0: all E)")
-    dlmp_rel: float = Field(description="max |DLMP difference| / max |recorded DLMP|")
-    ci_rel: float = Field(description="max |intensity difference| / max |recorded intensity|")
+    dlmp_rel: float = Field(description="max |DLMP difference| / max |DLMP| of either")
+    ci_rel: float = Field(description="max |intensity difference| / max |intensity| of either")
     demand_abs_mw: float = Field(description="max |demand taken - recorded cleared demand|")
     imputed_differs: int = Field(description="(day, agent) cells whose imputed flag differs")
 
@@ -66,12 +67,6 @@ class VerifyReport(BaseModel):
     @property
     def ok(self) -> bool:
         return bool(self.hours) and max(self.worst_dlmp_rel, self.worst_ci_rel) <= self.tolerance
-
-
-def _rel(got: np.ndarray, recorded: np.ndarray) -> float:
-    scale = float(np.max(np.abs(recorded))) if recorded.size else 0.0
-    diff = float(np.max(np.abs(got - recorded))) if recorded.size else 0.0
-    return diff / scale if scale > 0 else diff
 
 
 def verify(
@@ -190,8 +185,8 @@ def _check(
         episode=signal.episode,
         t=t,
         start=start,
-        dlmp_rel=_rel(cleared.dlmp_usd_per_mwh, rec.dlmp_usd_per_mwh),
-        ci_rel=_rel(cleared.ci_t_per_mwh, rec.ci_t_per_mwh),
+        dlmp_rel=difference(cleared.dlmp_usd_per_mwh, rec.dlmp_usd_per_mwh).rel,
+        ci_rel=difference(cleared.ci_t_per_mwh, rec.ci_t_per_mwh).rel,
         demand_abs_mw=float(np.max(np.abs(demand - rec.demand_mw))),
         imputed_differs=int(np.sum(imputed != rec.imputed)),
     )
