@@ -9,7 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-from bus_schema.files import atomic_write_text
 from deploy.cli.run import add_training_args, check_tensorboard
 
 
@@ -30,6 +29,7 @@ def add_simulate(
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from bus_schema.files import atomic_write_text
     from deploy.experiments.simulate import simulate
     from deploy.run.spec import check_learner_overrides, parse_settings
 

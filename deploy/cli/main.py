@@ -2,8 +2,8 @@
 
 One module per verb group, each verb's parser beside its handler: ``run`` (up, eval),
 ``experiments`` (simulate, report, reproduce, bench), ``bus`` (router), ``faults`` (check,
-matrix), ``recording`` (record, replay, verify, audit). A handler imports what it runs when it
-runs, so ``lcdm --help`` loads neither torch nor the grid stack.
+matrix), ``recording`` (record, replay, verify, audit), ``view``. A handler imports what it
+runs when it runs, so ``lcdm --help`` loads neither torch nor the grid stack.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from deploy.cli import bus, experiments, faults, recording, run
+from deploy.cli import bus, experiments, faults, recording, run, view
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     bus.add_router(sub, algos)
     faults.add_faults(sub, algos)
     recording.add_parsers(sub)
+    view.add_view(sub)
     return parser
 
 

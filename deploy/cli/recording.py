@@ -9,8 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-from bus_schema.files import atomic_write_text
-
 
 def add_record(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     rc = sub.add_parser(
@@ -143,6 +141,7 @@ def add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 def cmd_replay(args: argparse.Namespace) -> int:
     import tempfile
 
+    from bus_schema.files import atomic_write_text
     from bus_schema.jsonlog import setup_logging
     from bus_schema.session import Bus
     from deploy.bus.router import start_router_process
@@ -286,6 +285,7 @@ def add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
+    from bus_schema.files import atomic_write_text
     from deploy.recording.verify import verify
 
     report = verify(
@@ -328,6 +328,7 @@ def add_audit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def cmd_audit(args: argparse.Namespace) -> int:
+    from bus_schema.files import atomic_write_text
     from deploy.recording.audit import audit
 
     report = audit(Path(args.file), Path(args.run_dir))

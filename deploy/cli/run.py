@@ -9,9 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-from bus_schema.files import atomic_write_text
-from bus_schema.jsonlog import read_log
-from bus_schema.scalars import require_tensorboard
 from deploy.cli.faults import checked_plan
 
 
@@ -51,6 +48,8 @@ def add_training_args(p: argparse.ArgumentParser, algos: list[str], seed_help: s
 
 def check_tensorboard(args: argparse.Namespace) -> None:
     """Fail before anything starts if ``--tensorboard`` is given without its package."""
+    from bus_schema.scalars import require_tensorboard
+
     if args.tensorboard is not None:
         try:
             require_tensorboard()
@@ -102,6 +101,8 @@ def _run_dir(args: argparse.Namespace) -> Path:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
+    from bus_schema.files import atomic_write_text
+    from bus_schema.jsonlog import read_log
     from deploy.run.layout import Phase
     from deploy.run.metrics import progress_line
     from deploy.run.phase import run_phase
@@ -175,6 +176,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def _evaluate(run_dir: Path, n_envs: int) -> int:
+    from bus_schema.files import atomic_write_text
     from deploy.run.layout import Phase
     from deploy.run.metrics import eval_table, summarize_eval
     from deploy.run.phase import run_phase

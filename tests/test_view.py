@@ -1,0 +1,326 @@
+"""``lcdm view``: the page served at once, a recording played with pause, seek and speed, and a
+live deployment followed over the bus in a real headless Chromium.
+
+The browser test starts a short FAST deployment (E = 1, recorded, its router restarted in
+episode 1) and ``lcdm view --run-dir`` beside it, opens the page in Debian's chromium through
+selenium and chromedriver, waits until three hours have been cleared, then until an hour after
+the router's restart is shown, and checks from the DOM that the shown hour advanced and that
+the DLMP the page shows at bus 12 is, both times, the one the DSO published for that hour
+(read back from the run's recording); then that the page is still served after the run ended.
+It skips, saying why, where chromium or chromedriver is absent
+(``.ci/run`` installs them). ``LCDM_VIEW_SCREENSHOT=FILE`` also saves the page there (how
+docs/view.png was made).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from bus_schema import (
+    EpisodeStart,
+    Signal,
+    alive_dso_key,
+    children,
+    decode,
+    encode,
+    episode_key,
+    signal_key,
+)
+from deploy.cli.main import main
+from deploy.recording.format import Recorded, RecordingMeta, RecordingReader, RecordingWriter
+from deploy.scenario.model import load_scenario
+from deploy.view.playback import Player, dso_samples
+from deploy.view.server import Hub
+from tests.runs import up_argv
+
+START_S = 2.0  # lcdm view must answer on its URL within this of its start
+URL_RE = re.compile(r"lcdm view: (http://127\.0\.0\.1:\d+/)")
+SCN = load_scenario("ieee33")
+RUN = "rview"
+
+
+def _wait(what: str, cond: Callable[[], Any], timeout_s: float, every_s: float = 0.05) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        got = cond()
+        if got:
+            return got
+        time.sleep(every_s)
+    raise AssertionError(f"{what}: not within {timeout_s} s")
+
+
+def _get(url: str) -> bytes:
+    with urllib.request.urlopen(url, timeout=10) as r:
+        return r.read()
+
+
+def _post(url: str, body: dict[str, Any]) -> tuple[int, bytes]:
+    req = urllib.request.Request(url, json.dumps(body).encode(), method="POST")
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as err:
+        return err.code, err.read()
+
+
+def _state(url: str) -> dict[str, Any]:
+    return json.loads(_get(url + "state"))
+
+
+class View:
+    """``lcdm view ARGS`` as a process: its URL, found on its stdout."""
+
+    def __init__(self, *args: str) -> None:
+        self.t0 = time.monotonic()
+        self.proc = children.spawn(
+            [sys.executable, "-m", "deploy.cli", "view", "--port", "0", *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        m = URL_RE.search(line)
+        assert m, f"no URL printed: {line!r} {self.proc.stderr.read() if self.proc.stderr else ''}"
+        self.url = m.group(1)
+        self.serving_s = _wait("the page", self._answers, 30.0, 0.01)
+
+    def _answers(self) -> float | None:
+        try:
+            _get(self.url)
+        except OSError:
+            return None
+        return time.monotonic() - self.t0
+
+    def stop(self) -> int:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(20)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+
+
+# -- a recording made here: episode 0, hours 0..2 of horizon 3, one Signal per 0.2 s --------
+
+
+def _signal(t: int) -> Signal:
+    a = len(SCN.agent_ids)
+    cleared = None
+    if t > 0:
+        cleared = {
+            "dlmp_usd_per_mwh": np.full((1, a), 10.0 * t),
+            "ci_t_per_mwh": np.full((1, a), 0.5),
+            "demand_mw": np.full((1, a), 1.0),
+            "imputed": np.zeros((1, a), bool),
+            "not_cleared": np.zeros(1, bool),
+            "shed_mw": np.zeros((1, a)),
+            "v_pu_min": np.full(1, 0.96),
+        }
+    forecast = None
+    if t < 3:
+        forecast = {
+            "hour_of_day": t,
+            "price_usd_per_mwh": np.full(1, 40.0),
+            "grid_ci_t_per_mwh": np.full(1, 0.5),
+            "res_avail_mw": np.zeros((1, 0)),
+        }
+    return Signal(
+        run=RUN, episode=0, t=t, horizon=3, agent_ids=SCN.agent_ids, cleared=cleared,
+        forecast=forecast,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("view") / "rec.mcap"
+    t0 = 1_000_000_000_000
+    start = EpisodeStart(run=RUN, episode=0, split="train", days=np.array([3]), seed=1, horizon=3)
+    with RecordingWriter(path, RecordingMeta(run=RUN, scenario="ieee33", algo="cmacpo")) as w:
+        w.write(Recorded(f"lcdm/{RUN}/alive/agent/12", "liveliness", t0 - 10**9, t0, alive=True))
+        w.write(Recorded(alive_dso_key(RUN), "liveliness", t0, t0, alive=True))
+        w.write(Recorded(episode_key(RUN), "put", t0, t0, encode(start)))
+        for t in range(4):
+            ns = t0 + (t + 1) * 200_000_000
+            w.write(Recorded(signal_key(RUN), "put", ns, ns, encode(_signal(t))))
+        w.write(Recorded(f"lcdm/{RUN}/agent/12/bid", "put", ns, ns, b"not the view's"))
+    return path
+
+
+def test_playback_follows_the_clock_and_pause_seek_and_rate_move_it(recording: Path) -> None:
+    samples = dso_samples(recording, RUN)
+    assert [s.key.rsplit("/", 1)[1] for s in samples] == ["dso", "episode", *["signal"] * 4]
+    assert [s.offset_s for s in samples] == pytest.approx([0, 0, 0.2, 0.4, 0.6, 0.8])
+    hub = Hub()
+    p = Player(samples, RUN, SCN, hub, stop=None, returns=lambda: {0: -7.0})  # type: ignore[arg-type]
+    p.control({"action": "pause"})
+    p.control({"action": "seek", "value": 0.5})  # Signals 0 and 1 (0.2, 0.4 s)
+    doc = json.loads(hub.latest()[1])
+    assert doc["playback"] == {"position_s": 0.5, "duration_s": 0.8, "rate": 1.0, "playing": False}
+    assert doc["state"]["hour"] == 0 and doc["state"]["dso_alive"] is True
+    assert doc["state"]["dlmp_usd_per_mwh"] == [10.0] * 5
+    p.control({"action": "seek", "value": 0.8})
+    assert json.loads(hub.latest()[1])["state"]["episodes"][0]["return_usd"] == -7.0
+    p.control({"action": "seek", "value": 0.1})  # backwards: rebuilt from the start
+    doc = json.loads(hub.latest()[1])["state"]
+    assert doc["hour"] is None and doc["episodes"] == [] and doc["episode"] == 0
+    p.control({"action": "rate", "value": 4.0})
+    p.control({"action": "play"})
+    time.sleep(0.3)  # the clock runs at 4x: 0.1 + 4 x 0.3 s passes the end (0.8 s)
+    p.control({"action": "rate", "value": 4.0})
+    doc = json.loads(hub.latest()[1])
+    assert doc["playback"]["playing"] is False and doc["playback"]["position_s"] == 0.8
+    assert doc["state"]["hour"] == 2
+    for bad, match in [
+        ({"action": "seek", "value": 9}, "seek: value 9.0 outside 0..0.8"),
+        ({"action": "rate", "value": 0}, "rate: value 0.0 must be"),
+        ({"action": "jump"}, "action: 'jump'"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            p.control(bad)
+
+
+def test_the_command_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["view"]) == 2
+    assert "give a recording FILE.mcap or --run-dir DIR" in capsys.readouterr().err
+    assert main(["view", str(tmp_path / "none.mcap")]) == 2
+    assert "none.mcap: no such recording" in capsys.readouterr().err
+    assert main(["view", "--run-dir", str(tmp_path), "--port", "70000"]) == 2
+    assert "--port: 70000 is not a port number" in capsys.readouterr().err
+
+
+@pytest.mark.integration
+def test_a_recording_is_served_at_once_offline_and_controlled_from_the_page(
+    recording: Path,
+) -> None:
+    v = View(str(recording))
+    try:
+        assert v.serving_s < START_S, f"the page answered {v.serving_s:.2f} s after the start"
+        page = _get(v.url).decode()
+        assert '<script src="/plotly.min.js">' in page and "http" not in page.split("<body>")[0]
+        assert _get(v.url + "plotly.min.js").startswith(b"/**")  # from the plotly package
+        doc = _wait("the recording loaded", lambda: _state(v.url).get("playback"), 30.0)
+        assert doc["duration_s"] == pytest.approx(0.8)
+        status, body = _post(v.url + "control", {"action": "seek", "value": 0.3})
+        assert status == 200
+        status, body = _post(v.url + "control", {"action": "pause"})
+        state = json.loads(body)
+        assert state["playback"]["playing"] is False
+        hour = state["state"]["hour"]
+        time.sleep(0.5)
+        assert _state(v.url)["state"]["hour"] == hour  # paused: the clock stands still
+        status, body = _post(v.url + "control", {"action": "seek", "value": 99})
+        assert status == 400 and b"seek: value 99.0" in body
+    finally:
+        assert v.stop() == 0
+
+
+# -- live, in a real browser ------------------------------------------------------------------
+
+
+def _browser() -> Any:
+    chromium, driver = shutil.which("chromium"), shutil.which("chromedriver")
+    if chromium is None or driver is None:
+        pytest.skip(
+            "needs Debian's chromium and chromium-driver (apt-get install chromium chromium-driver)"
+        )
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chromium
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                "--window-size=1280,1200"):  # fmt: skip
+        opts.add_argument(arg)
+    return webdriver.Chrome(service=Service(driver), options=opts)
+
+
+_SHOWN = """
+const h = document.getElementById("hour"), r = document.getElementById("agent-12");
+return r === null ? null : {
+  cleared: Number(document.getElementById("hours-cleared").textContent),
+  hour: [h.dataset.episode, h.dataset.attempt, h.dataset.hour, h.textContent],
+  row: [r.dataset.episode, r.dataset.attempt, r.dataset.hour, r.dataset.dlmp,
+        r.cells[1].textContent],
+};
+"""
+
+
+def _published_dlmp(recording: Path, episode: int, attempt: int, hour: int, agent: str) -> float:
+    """The DLMP at ``agent``'s bus of the first day that the DSO published for ``hour``."""
+    for s in RecordingReader(recording):
+        if s.kind == "put" and s.key.endswith("/dso/signal"):
+            msg = decode(s.key, s.payload)
+            assert isinstance(msg, Signal)
+            if (msg.episode, msg.attempt, msg.t) == (episode, attempt, hour + 1) and msg.cleared:
+                return float(msg.cleared.dlmp_usd_per_mwh[0, msg.agent_ids.index(agent)])
+    raise AssertionError(f"no Signal of episode {episode} attempt {attempt} hour {hour + 1}")
+
+
+@pytest.fixture
+def browser() -> Iterator[Any]:
+    b = _browser()
+    try:
+        yield b
+    finally:
+        b.quit()
+
+
+RESTART_ROUTER = '[[fault]]\nkind = "restart-router"\nat_episode = 1\nat_hour = 4\n'
+"""The router killed and started again by the supervisor in episode 1: the view reconnects."""
+
+
+@pytest.mark.integration
+def test_the_page_follows_a_deployment_in_a_browser(tmp_path: Path, browser: Any) -> None:
+    rec = tmp_path / "run.mcap"
+    argv = up_argv(tmp_path, "run", 40, RESTART_ROUTER, extra=["--record", str(rec)])
+    up = children.spawn(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    view = View("--run-dir", str(tmp_path / "run"))
+    try:
+        assert view.serving_s < START_S, f"the page answered {view.serving_s:.2f} s after start"
+        browser.get(view.url)
+        first = _wait(
+            "three hours cleared on the page",
+            lambda: (s := browser.execute_script(_SHOWN)) and s["cleared"] >= 3 and s,
+            240.0,
+        )
+        later = _wait(
+            "an hour shown after the router's restart in episode 1",
+            lambda: (s := browser.execute_script(_SHOWN)) and int(s["hour"][0]) >= 2 and s,
+            120.0,
+        )
+        if os.environ.get("LCDM_VIEW_SCREENSHOT"):
+            time.sleep(2.0)  # a few episodes on the per-episode chart
+            browser.save_screenshot(os.environ["LCDM_VIEW_SCREENSHOT"])
+    finally:
+        up.send_signal(signal.SIGTERM)
+        _, err = up.communicate(timeout=120)
+    assert (
+        json.loads((tmp_path / "run" / "train_result.json").read_text())["restarts"]["router"] == 1
+    )
+    assert int(first["hour"][0]) <= 1, first  # the page showed hours before the restart too
+    for shown in (first, later):
+        episode, attempt, hour, dlmp, text = shown["row"]
+        published = _published_dlmp(rec, int(episode), int(attempt), int(hour), "12")
+        assert float(dlmp) == published, (shown, published)  # the very number published
+        assert text == f"{published:.2f}"
+    # The deployment has ended: the page is still served and shows what it had.
+    status = _wait("the DSO gone", lambda: _state(view.url)["state"]["dso_alive"] is False, 30.0)
+    assert status
+    assert view.proc.poll() is None
+    assert browser.execute_script(_SHOWN)["cleared"] >= later["cleared"]
+    assert view.stop() == 0
