@@ -216,6 +216,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def _replay_into_dso(args: argparse.Namespace) -> int:
     """``lcdm replay FILE --into dso``: the report as JSON and a short table; exit 1 if the
     DSO failed or left the recorded protocol."""
+    from bus_schema.files import atomic_write_text
     from deploy.experiments.replay_dso import REPORT_FILE, replay_into_dso
     from deploy.recording.follow import FollowOptions
     from deploy.run.spec import parse_settings
