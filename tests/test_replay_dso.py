@@ -154,3 +154,23 @@ def test_a_raised_voltage_limit_moves_the_prices_where_it_binds(
             assert h.v_min.abs > 0.004, (h, recorded)
     assert binding and unbound, (binding, unbound)
     print(f"v_min 0.95: {binding} hours where the limit binds, {unbound} unbound unchanged")
+
+
+def test_bad_replay_arguments_are_refused_before_anything_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from deploy.cli.main import main
+    from deploy.recording.format import RecordingMeta, RecordingWriter
+
+    rec = tmp_path / "a.mcap"
+    with RecordingWriter(rec, RecordingMeta(run="r1", scenario="ieee33")) as w:
+        w.write(Recorded("lcdm/r1/agent/12/bid", "put", 1, 1, b"x"))
+    for argv, message in [
+        (["--set", "v_min_pu=0.9"], "--set: only with --into dso"),
+        (["--into", "dso", "--keys", "agent/*/bid"], "--keys: not with --into dso"),
+        (["--into", "dso", "--rate", "2", "--max"], "--rate and --max: give one"),
+        (["--into", "dso", "--set", "vmin=0.9"], "--set vmin: not a grid field"),
+        (["--into", "dso"], "the recording holds no episode of the DSO"),
+    ]:
+        assert main(["replay", str(rec), *argv]) == 2, argv
+        assert message in capsys.readouterr().err, argv
