@@ -1,7 +1,8 @@
 """The router's access-control policy, generated from the roles and the communication graph.
 
 The router enforces the privacy split (docs/design.md#access-control): default deny, then one
-subject per process (matched by its Zenoh username) with allow rules for exactly what it may do.
+subject per process (matched by its Zenoh user name or, over TLS, its certificate's common
+name) with allow rules for exactly what it may do.
 
 How Zenoh 1.10 applies the rules on the router (each point verified by experiment; the tests in
 tests/test_router_acl.py exercise the resulting policy):
@@ -26,7 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 
@@ -167,14 +168,21 @@ def _role_rules(name: str, role: Role, others: list[Role]) -> list[dict[str, Any
     return rules
 
 
+Identified = Literal["usernames", "cert_common_names"]
+"""How the router knows a process: its Zenoh user name (``--transport tcp``) or the common
+name of its TLS client certificate (``--transport tls``); either way, its process name."""
+
+
 def access_control(
     speakers: Mapping[str, Sequence[str]],
     edges: Sequence[tuple[str, str]],
     run: str = keys.ANY_RUN,
     replay_run: str | None = None,
+    by: Identified = "usernames",
 ) -> dict[str, Any]:
     """The router's ``access_control`` config section (Zenoh 1.x schema): default deny, one
-    subject per process (its username) allowed exactly what its ``roles`` entry says."""
+    subject per process (its user name, or its certificate's common name: ``by``) allowed
+    exactly what its ``roles`` entry says."""
     by_name = roles(speakers, edges, run, replay_run)
     role_rules = {
         name: _role_rules(name, role, [r for n, r in by_name.items() if n != name])
@@ -184,7 +192,7 @@ def access_control(
         "enabled": True,
         "default_permission": "deny",
         "rules": [r for rs in role_rules.values() for r in rs],
-        "subjects": [{"id": p, "usernames": [p]} for p in role_rules],
+        "subjects": [{"id": p, by: [p]} for p in role_rules],
         "policies": [
             {"id": p, "subjects": [p], "rules": [r["id"] for r in rs]}
             for p, rs in role_rules.items()

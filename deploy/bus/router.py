@@ -2,12 +2,15 @@
 
 ``write_router_files`` generates, under ``<run_dir>/zenoh/`` (directory mode 0700, files 0600):
 
-- ``credentials.txt``: the router's user/password dictionary (``user:password`` per line);
+- ``credentials.txt`` (``--transport tcp``): the router's user/password dictionary
+  (``user:password`` per line);
+- ``tls/`` (``--transport tls``): a CA made for the run (its key is not kept), and one key and
+  certificate per process with its name as common name (``deploy.bus.tls``), the router's too;
 - ``router.json5``: the router's own config (listen endpoint, no scouting, auth, ACL);
 - ``<process>.json5``: one client config per process (``dso``, ``agent-<id>``, ``recorder``,
   ``view``),
   client mode, connecting only to the router, multicast and gossip scouting off, and the
-  process's own user and password.
+  process's own user and password, or its own key and certificate (mutual TLS).
 
 The router is a Python Zenoh session in router mode (``serve``), run as its own OS process by
 ``start_router_process`` (``python -m deploy.bus.router --config <run_dir>/zenoh/router.json5``).
@@ -31,17 +34,22 @@ import threading
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 from pydantic import BaseModel, Field
 
 from bus_schema import children, keys
-from deploy.bus import acl
+from deploy.bus import acl, tls
 from deploy.scenario import processes
 
 LOCALHOST = "127.0.0.1"
-_ROUTER_USER = "router"
+ROUTER = "router"
+"""The router's own Zenoh user name and certificate common name."""
+Transport = Literal["tcp", "tls"]
+"""tcp: user/password authentication, payloads in clear; tls: every link mutual TLS, each
+process known by its certificate's common name, no passwords."""
+WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::")
 
 
 class RouterFiles(BaseModel):
@@ -51,7 +59,7 @@ class RouterFiles(BaseModel):
     endpoint: str
     listen: str
     router_config: Path
-    credentials: Path
+    credentials: Path | None = Field(description="the user/password dictionary (tcp only)")
     clients: dict[str, Path]
 
 
@@ -70,8 +78,25 @@ def _no_scouting() -> dict[str, Any]:
     return {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
 
 
-def client_config(user: str, password: str | None, connect: str) -> dict[str, Any]:
-    """Config of one client process; ``password=None`` leaves authentication out."""
+def tls_link(identity: tls.Identity, side: Literal["listen", "connect"]) -> dict[str, Any]:
+    """The ``transport.link.tls`` section of a process holding ``identity``: mutual TLS (the
+    router asks every client for a certificate from the CA, each client checks the router's
+    against the host it connects to), and a link whose certificate expires is closed."""
+    return {
+        "root_ca_certificate": str(identity.root),
+        f"{side}_private_key": str(identity.key),
+        f"{side}_certificate": str(identity.certificate),
+        "enable_mtls": True,
+        "verify_name_on_connect": True,
+        "close_link_on_expiration": True,
+    }
+
+
+def client_config(
+    user: str, password: str | None, connect: str, identity: tls.Identity | None = None
+) -> dict[str, Any]:
+    """Config of one client process: authenticated by ``password`` or, over TLS, by
+    ``identity``; with neither, no authentication at all."""
     cfg: dict[str, Any] = {
         "mode": "client",
         "connect": {"endpoints": [connect]},
@@ -80,6 +105,8 @@ def client_config(user: str, password: str | None, connect: str) -> dict[str, An
     }
     if password is not None:
         cfg["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+    if identity is not None:
+        cfg.setdefault("transport", {})["link"] = {"tls": tls_link(identity, "connect")}
     return cfg
 
 
@@ -95,35 +122,58 @@ its socket apart from Python, so only a stopped or cut one is closed (it rejoins
 
 
 def router_config(
-    listen: str, dictionary_file: Path, password: str, access_control: Mapping[str, Any]
+    listen: str,
+    access_control: Mapping[str, Any],
+    dictionary_file: Path | None = None,
+    password: str | None = None,
+    identity: tls.Identity | None = None,
 ) -> dict[str, Any]:
-    """Config of the router: listens on ``listen`` only, no scouting, user/password auth, ACL,
-    and a client it cannot write to for ``BLOCKED_CLOSE_US`` is dropped. Its admin space is on,
-    read-only, for ``serve`` to learn the port it bound (the ACL keeps clients out of it)."""
+    """Config of the router: listens on ``listen`` only, no scouting, user/password auth
+    (``dictionary_file``, its own ``password``) or mutual TLS (``identity``: only ``tls``
+    links accepted), the ACL, and a client it cannot write to for ``BLOCKED_CLOSE_US`` is
+    dropped. Its admin space is on, read-only, for ``serve`` to learn the port it bound (the
+    ACL keeps clients out of it)."""
+    link: dict[str, Any] = {
+        "tx": {"queue": {"congestion_control": {"block": {"wait_before_close": BLOCKED_CLOSE_US}}}}
+    }
+    transport: dict[str, Any] = {"link": link}
+    if dictionary_file is not None:
+        transport["auth"] = {
+            "usrpwd": {
+                "user": ROUTER,
+                "password": password,
+                "dictionary_file": str(dictionary_file),
+            }
+        }
+    if identity is not None:
+        link["protocols"] = ["tls"]
+        link["tls"] = tls_link(identity, "listen")
     return {
         "mode": "router",
         "listen": {"endpoints": [listen]},
         "connect": {"endpoints": []},
         "scouting": _no_scouting(),
         "adminspace": {"enabled": True, "permissions": {"read": True, "write": False}},
-        "transport": {
-            "auth": {
-                "usrpwd": {
-                    "user": _ROUTER_USER,
-                    "password": password,
-                    "dictionary_file": str(dictionary_file),
-                }
-            },
-            "link": {
-                "tx": {
-                    "queue": {
-                        "congestion_control": {"block": {"wait_before_close": BLOCKED_CLOSE_US}}
-                    }
-                }
-            },
-        },
+        "transport": transport,
         "access_control": dict(access_control),
     }
+
+
+def endpoint_host(endpoint: str) -> str:
+    """The host of ``<proto>/<host>:<port>`` (an IPv6 address without its brackets)."""
+    _, sep, address = endpoint.partition("/")
+    host, colon, port = address.rpartition(":")
+    if not sep or not colon or not host or not port.isdigit():
+        raise ValueError(f"endpoint {endpoint!r}: expected tcp/HOST:PORT or tls/HOST:PORT")
+    return host.removeprefix("[").removesuffix("]")
+
+
+def router_hosts(*endpoints: str) -> list[str]:
+    """The hosts a router certificate names: those of ``endpoints`` that are not wildcards."""
+    hosts = sorted({h for e in endpoints if (h := endpoint_host(e)) not in WILDCARD_HOSTS})
+    if not hosts:
+        raise ValueError(f"router endpoints {list(endpoints)}: no host for its certificate")
+    return hosts
 
 
 def _write_private(path: Path, text: str) -> None:
@@ -147,32 +197,48 @@ def write_router_files(
     connect: str | None = None,
     host: str = LOCALHOST,
     replay_run: str | None = None,
+    transport: Transport = "tcp",
+    authority: tls.Authority | None = None,
 ) -> RouterFiles:
     """Generate fresh credentials, the router config and one client config per process.
 
-    The router listens on ``tcp/<host>:<port>`` (the OS's pick if ``port`` is None; ``host``
-    ``0.0.0.0`` to serve other machines); clients connect there, or to ``connect`` (e.g.
-    ``tcp/HOST:PORT`` as seen from the clients' machine).
-    Processes: ``dso``, ``recorder``, ``view``, every key of ``speakers`` and, if ``replay_run`` is
-    given, ``replay`` (see ``deploy.bus.acl``).
+    The router listens on ``<transport>/<host>:<port>`` (the OS's pick if ``port`` is None;
+    ``host`` ``0.0.0.0`` to serve other machines); clients connect there, or to ``connect``
+    (e.g. ``tls/HOST:PORT`` as seen from the clients' machine; its host goes into the router's
+    certificate). Processes: ``dso``, ``recorder``, ``view``, every key of ``speakers`` and, if
+    ``replay_run`` is given, ``replay`` (see ``deploy.bus.acl``). Over TLS the certificates
+    are issued by ``authority``, by default a CA made here whose key is then forgotten.
     """
-    policy = acl.access_control(speakers, edges, run, replay_run)
-    listen = f"tcp/{host}:{port if port is not None else 0}"
+    by: acl.Identified = "cert_common_names" if transport == "tls" else "usernames"
+    policy = acl.access_control(speakers, edges, run, replay_run, by)
+    listen = f"{transport}/{host}:{port if port is not None else 0}"
     endpoint = connect or listen
     zdir = Path(run_dir) / "zenoh"
     zdir.mkdir(parents=True, exist_ok=True)
     os.chmod(zdir, 0o700)
 
     processes = [acl.DSO, acl.RECORDER, acl.VIEW, *speakers, *([acl.REPLAY] if replay_run else [])]
-    passwords = {p: secrets.token_urlsafe(24) for p in [_ROUTER_USER, *processes]}
-    credentials = zdir / "credentials.txt"
-    _write_private(credentials, "".join(f"{p}:{passwords[p]}\n" for p in processes))
-    clients = {}
-    for p in processes:
-        clients[p] = zdir / f"{p}.json5"
-        _write_private(clients[p], json.dumps(client_config(p, passwords[p], endpoint), indent=2))
     router_path = zdir / "router.json5"
-    cfg = router_config(listen, credentials.resolve(), passwords[_ROUTER_USER], policy)
+    clients = {p: zdir / f"{p}.json5" for p in processes}
+    credentials: Path | None = None
+    if transport == "tls":
+        tls.require_cryptography()
+        ca = authority or tls.new_authority()
+        tdir = (zdir / "tls").resolve()
+        tdir.mkdir(mode=0o700, exist_ok=True)
+        hosts = router_hosts(listen, endpoint)
+        for p in processes:
+            cfg = client_config(p, None, endpoint, tls.write_identity(ca, p, tdir))
+            _write_private(clients[p], json.dumps(cfg, indent=2))
+        cfg = router_config(listen, policy, identity=tls.write_identity(ca, ROUTER, tdir, hosts))
+    else:
+        passwords = {p: secrets.token_urlsafe(24) for p in [ROUTER, *processes]}
+        credentials = zdir / "credentials.txt"
+        _write_private(credentials, "".join(f"{p}:{passwords[p]}\n" for p in processes))
+        for p in processes:
+            cfg = client_config(p, passwords[p], endpoint)
+            _write_private(clients[p], json.dumps(cfg, indent=2))
+        cfg = router_config(listen, policy, credentials.resolve(), passwords[ROUTER])
     _write_private(router_path, json.dumps(cfg, indent=2))
     return RouterFiles(
         endpoint=endpoint,
@@ -215,6 +281,10 @@ def serve(config_path: Path) -> None:
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
     configured = json.loads(config_path.read_text())["listen"]["endpoints"][0]
+    # Zenoh logs on stdout: there, with the router's own lines, a refused client (its
+    # certificate, say) is a warning in the launcher's logs/router.stderr
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
+    zenoh.init_log_from_env_or("warn")
     try:
         with zenoh.open(zenoh.Config.from_file(str(config_path))) as session:
             listen = _bound(session, configured)
@@ -244,6 +314,7 @@ def run_router(
     connect: str | None = None,
     host: str = LOCALHOST,
     replay_run: str | None = None,
+    transport: Transport = "tcp",
 ) -> None:
     """``lcdm router``: write the client configs under ``run_dir/zenoh`` and serve until
     SIGTERM/SIGINT (it says where it listens on stderr). See ``write_router_files`` for the
@@ -257,6 +328,7 @@ def run_router(
         connect,
         host,
         replay_run,
+        transport,
     )
     serve(files.router_config)
 
@@ -298,6 +370,7 @@ def start_router_process(
     host: str = LOCALHOST,
     timeout_s: float = 20.0,
     replay_run: str | None = None,
+    transport: Transport = "tcp",
 ) -> tuple[subprocess.Popen, str]:
     """Write the router files, spawn the router as its own OS process, wait until it listens.
 
@@ -313,6 +386,7 @@ def start_router_process(
         connect,
         host,
         replay_run,
+        transport,
     )
     proc = children.spawn(router_argv(files.router_config))
     return proc, wait_until_serving(proc, files, timeout_s)

@@ -8,8 +8,13 @@ import secrets
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from deploy.cli.bus import add_transport, check_transport
 from deploy.cli.faults import checked_plan
+
+if TYPE_CHECKING:
+    from deploy.bus.router import Transport
 
 
 def add_training_args(p: argparse.ArgumentParser, algos: list[str], seed_help: str) -> None:
@@ -91,6 +96,7 @@ def add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list
         help="local: every process on loopback; netns: each in its own network namespace "
         "with its own address on a bridge (needs root and ip netns)",
     )
+    add_transport(up)
     up.set_defaults(func=cmd_up)
 
 
@@ -111,6 +117,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     n_agents = len(load_scenario(args.scenario).agents)  # fail early, naming the field
     check_tensorboard(args)
+    check_transport(args)
     learner = parse_settings(args.set)
     check_learner_overrides(args.algo, learner)
     plan = None if args.faults is None else checked_plan(args.faults, args.scenario, args.algo)
@@ -159,6 +166,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         plan=plan,
         hosts=args.hosts,
         tensorboard=args.tensorboard,
+        transport=args.transport,
     )
     atomic_write_text(run_dir / "train_result.json", result.model_dump_json(indent=1))
     if not result.ok:
@@ -172,10 +180,10 @@ def cmd_up(args: argparse.Namespace) -> int:
         return 1
     if args.no_eval:
         return 0
-    return _evaluate(run_dir, args.eval_n_envs)
+    return _evaluate(run_dir, args.eval_n_envs, args.transport)
 
 
-def _evaluate(run_dir: Path, n_envs: int) -> int:
+def _evaluate(run_dir: Path, n_envs: int, transport: Transport) -> int:
     from bus_schema.files import atomic_write_text
     from deploy.run.layout import Phase
     from deploy.run.metrics import eval_table, summarize_eval
@@ -197,7 +205,7 @@ def _evaluate(run_dir: Path, n_envs: int) -> int:
     for path in stale:
         path.unlink(missing_ok=True)
     print(f"lcdm eval: {n_test} test days, {episodes} episode(s) x {n_envs}", file=sys.stderr)
-    result = run_phase(spec, phase, episodes, n_envs)
+    result = run_phase(spec, phase, episodes, n_envs, transport=transport)
     if not result.ok:
         print(f"evaluation did not finish: {result.exit_codes}", file=sys.stderr)
         return 1
@@ -219,11 +227,13 @@ def add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev.add_argument(
         "--envs", dest="n_envs", type=int, default=0, help="days per episode (default: all)"
     )
+    add_transport(ev)
     ev.set_defaults(func=cmd_eval)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    return _evaluate(Path(args.run_dir), args.n_envs)
+    check_transport(args)
+    return _evaluate(Path(args.run_dir), args.n_envs, args.transport)
 
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list[str]) -> None:

@@ -24,7 +24,13 @@ from bus_schema.files import atomic_write_text
 from bus_schema.jsonlog import LogTail, read_log
 from deploy.bus import acl
 from deploy.bus.netns import PORT, ROUTER, Hosts
-from deploy.bus.router import RouterFiles, router_argv, wait_until_serving, write_router_files
+from deploy.bus.router import (
+    RouterFiles,
+    Transport,
+    router_argv,
+    wait_until_serving,
+    write_router_files,
+)
 from deploy.faults.evidence import fault_counts
 from deploy.faults.plan import FaultPlan
 from deploy.faults.supervisor import FaultSchedule
@@ -198,6 +204,7 @@ def run_phase(
     plan: FaultPlan | None = None,
     hosts: Literal["local", "netns"] = "local",
     tensorboard: Path | None = None,
+    transport: Transport = "tcp",
 ) -> PhaseResult:
     """Run one phase to the end of the DSO's episodes; stop everything on return or signal.
 
@@ -206,7 +213,8 @@ def run_phase(
     the DSO's clock and the phase directory gets ``faults.json``: what was injected. With
     ``hosts="netns"`` every process runs in its own network namespace (``deploy.bus.netns``),
     removed when the phase ends however it ends. With ``tensorboard``, each process writes its
-    TensorBoard scalars into ``tensorboard/<process>``."""
+    TensorBoard scalars into ``tensorboard/<process>``. With ``transport="tls"`` every link is
+    mutual TLS and the router knows each process by its certificate (``deploy.bus.tls``)."""
     scn = load_scenario(spec.scenario)
     run = spec.run if phase.split == "train" else f"{spec.run}-eval"
     procs_of = speakers(scn.agent_ids, spec.algo)
@@ -217,10 +225,16 @@ def run_phase(
     )
     check_resumable(phase, [files[process] for process in procs_of])
     if netns is None:
-        rfiles = write_router_files(phase.dir, procs_of, scn.edges, run)
+        rfiles = write_router_files(phase.dir, procs_of, scn.edges, run, transport=transport)
     else:
         rfiles = write_router_files(
-            phase.dir, procs_of, scn.edges, run, port=PORT, host=netns.address[ROUTER]
+            phase.dir,
+            procs_of,
+            scn.edges,
+            run,
+            port=PORT,
+            host=netns.address[ROUTER],
+            transport=transport,
         )
 
     def on_host(name: str, argv: list[str]) -> list[str]:
