@@ -271,6 +271,13 @@ def _published_dlmp(recording: Path, episode: int, attempt: int, hour: int, agen
     raise AssertionError(f"no Signal of episode {episode} attempt {attempt} hour {hour + 1}")
 
 
+def _after_restart(shown: dict[str, Any]) -> bool:
+    """An hour cleared after the router's restart in episode 1: of a newer attempt of
+    episode 1 (the restart voided the one in progress) or of a later episode."""
+    episode, attempt = int(shown["hour"][0]), int(shown["hour"][1])
+    return episode >= 2 or (episode == 1 and attempt >= 1)
+
+
 @pytest.fixture
 def browser() -> Iterator[Any]:
     b = _browser()
@@ -300,7 +307,7 @@ def test_the_page_follows_a_deployment_in_a_browser(tmp_path: Path, browser: Any
         )
         later = _wait(
             "an hour shown after the router's restart in episode 1",
-            lambda: (s := browser.execute_script(_SHOWN)) and int(s["hour"][0]) >= 2 and s,
+            lambda: (s := browser.execute_script(_SHOWN)) and _after_restart(s) and s,
             120.0,
         )
         if os.environ.get("LCDM_VIEW_SCREENSHOT"):
