@@ -1,9 +1,10 @@
 """The router's authentication and access control, over real OS processes and a real router.
 
 One router and one client process per role (dso, agents 12 17 19 22 25 on a ring graph,
-recorder, view) serve the whole module. Every negative check is paired with a positive control in
-the same test (a put that must arrive through the same processes, after the forbidden one),
-so it cannot pass because the bus was down.
+recorder) serve the whole module; the view's client is started by its own test. Every
+negative check is paired with a positive control in the same test (a put that must arrive
+through the same processes, after the forbidden one), so it cannot pass because the bus was
+down.
 """
 
 from __future__ import annotations
@@ -38,14 +39,13 @@ class Bus:
     dso: Client
     agents: dict[str, Client]
     recorder: Client
-    view: Client
 
     def config(self, process: str) -> Path:
         return self.run_dir / "zenoh" / f"{process}.json5"
 
     @property
     def everyone(self) -> list[Client]:
-        return [self.dso, *self.agents.values(), self.recorder, self.view]
+        return [self.dso, *self.agents.values(), self.recorder]
 
 
 def received(c: Client, payload: str, timeout_s: float = DELIVER_S) -> bool:
@@ -68,7 +68,6 @@ def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bus]:
             Client(zdir / "dso.json5"),
             {a: Client(zdir / f"agent-{a}.json5") for a in AGENTS},
             Client(zdir / "recorder.json5"),
-            Client(zdir / "view.json5"),
         )
         clients = b.everyone
         assert all(c.opened() for c in clients)
@@ -89,20 +88,6 @@ def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bus]:
             c.call("watch", key=keys.alive_dso_key(RUN))
             c.call("token", key=keys.alive_agent_key(RUN, a))
         b.recorder.call("sub", key=keys.everything(RUN))
-        # The view asks for everything it must not hear too: only dso/** may arrive.
-        b.view.call("sub", key=keys.dso_messages(RUN))
-        for key in (
-            keys.bid_key(RUN, keys.ANY_AGENT),
-            keys.ready_key(RUN, keys.ANY_AGENT),
-            keys.critic_key(RUN, keys.ANY_AGENT),
-            keys.bid_key(RUN, "12"),
-            keys.critic_key(RUN, "12"),
-            keys.agent_messages(RUN, "17"),
-            keys.everything(RUN),
-        ):
-            b.view.call("sub", key=key)
-        b.view.call("watch", key=keys.alive_dso_key(RUN))
-        b.view.call("watch", key=keys.alive_agent_key(RUN, "12"))
         yield b
     finally:
         codes = [c.close() for c in clients]
@@ -231,31 +216,55 @@ def test_recorder_cannot_publish(bus: Bus) -> None:
 
 @pytest.mark.integration
 def test_the_view_hears_the_dsos_messages_and_never_a_bid_ready_or_critic(bus: Bus) -> None:
-    for a, c in bus.agents.items():
-        for key in (keys.bid_key(RUN, a), keys.ready_key(RUN, a), keys.critic_key(RUN, a)):
-            c.call("pub", key=key, payload=f"private {key}", wait=DELIVER_S)
-    for a in AGENTS:  # positive: the bids went through the router
-        assert received(bus.dso, f"private {keys.bid_key(RUN, a)}"), a
-        assert received(bus.recorder, f"private {keys.critic_key(RUN, a)}"), a
-    for key, payload in [
-        (keys.episode_key(RUN), "view episode"),
-        (keys.signal_key(RUN), "view signal"),
-    ]:
-        assert bus.dso.call("pub", key=key, payload=payload, wait=DELIVER_S)["matched"]
-        assert received(bus.view, payload), payload  # positive: the view hears the DSO
-    assert bus.view.wait_for(lambda e: e.get("key") == keys.alive_dso_key(RUN), DELIVER_S)
-    bus.view.call("pub", key=keys.signal_key(RUN), payload="view forged signal", wait=0.0)
-    bus.view.call("pub", key=keys.bid_key(RUN, "12"), payload="view forged bid", wait=0.0)
-    bus.dso.call("pub", key=keys.signal_key(RUN), payload="control after view", wait=DELIVER_S)
-    assert received(bus.agents["12"], "control after view")
-    time.sleep(GRACE_S)
-    # data and liveliness samples, less its own forged puts (delivered locally in its session)
-    heard = {e["key"] for e in bus.view.samples() if not e["payload"].startswith("view forged")}
-    public = {keys.episode_key(RUN), keys.signal_key(RUN), keys.alive_dso_key(RUN)}
-    assert heard == public, heard - public
-    for c in [bus.dso, *bus.agents.values()]:
-        assert not c.samples(payload="view forged signal"), c.config.name
-        assert not c.samples(payload="view forged bid"), c.config.name
+    view = Client(bus.config("view"))  # its own process, after the module's (less contention)
+    try:
+        assert view.opened()
+        # It asks for everything it must not hear too: only dso/** and alive/dso may arrive.
+        for key in (
+            keys.dso_messages(RUN),
+            keys.bid_key(RUN, keys.ANY_AGENT),
+            keys.ready_key(RUN, keys.ANY_AGENT),
+            keys.critic_key(RUN, keys.ANY_AGENT),
+            keys.bid_key(RUN, "12"),
+            keys.critic_key(RUN, "12"),
+            keys.agent_messages(RUN, "17"),
+            keys.everything(RUN),
+        ):
+            view.call("sub", key=key)
+        view.call("watch", key=keys.alive_dso_key(RUN))
+        view.call("watch", key=keys.alive_agent_key(RUN, "12"))
+        # Positive first: the DSO's signals reach it (a put right after a new subscription
+        # may be lost, so until one arrives), and the DSO's token.
+        for i in range(40):
+            bus.dso.call("pub", key=keys.signal_key(RUN), payload=f"view probe {i}", wait=0.0)
+            if received(view, f"view probe {i}", 0.25):
+                break
+        else:
+            pytest.fail("the view never received the DSO's signal")
+        bus.dso.call("pub", key=keys.episode_key(RUN), payload="view episode", wait=DELIVER_S)
+        assert received(view, "view episode")
+        assert view.wait_for(lambda e: e.get("key") == keys.alive_dso_key(RUN), DELIVER_S)
+        for a, c in bus.agents.items():
+            for key in (keys.bid_key(RUN, a), keys.ready_key(RUN, a), keys.critic_key(RUN, a)):
+                c.call("pub", key=key, payload=f"private {key}", wait=DELIVER_S)
+        for a in AGENTS:  # positive: they went through the router
+            assert received(bus.dso, f"private {keys.bid_key(RUN, a)}"), a
+            assert received(bus.recorder, f"private {keys.critic_key(RUN, a)}"), a
+        view.call("pub", key=keys.signal_key(RUN), payload="view forged signal", wait=0.0)
+        view.call("pub", key=keys.bid_key(RUN, "12"), payload="view forged bid", wait=0.0)
+        bus.dso.call("pub", key=keys.signal_key(RUN), payload="control after view", wait=DELIVER_S)
+        assert received(bus.agents["12"], "control after view")
+        assert received(view, "control after view")
+        time.sleep(GRACE_S)
+        # data and liveliness samples, less its own forged puts (delivered in its session)
+        heard = {e["key"] for e in view.samples() if not e["payload"].startswith("view forged")}
+        public = {keys.episode_key(RUN), keys.signal_key(RUN), keys.alive_dso_key(RUN)}
+        assert heard == public, heard - public
+        for c in [bus.dso, *bus.agents.values()]:
+            assert not c.samples(payload="view forged signal"), c.config.name
+            assert not c.samples(payload="view forged bid"), c.config.name
+    finally:
+        assert view.close() == 0
 
 
 # -- authentication -----------------------------------------------------------------------
