@@ -40,9 +40,11 @@ from bus_schema import (
     episode_key,
     signal_key,
 )
+from deploy.bus.router import SERVING_FILE
 from deploy.cli.main import main
 from deploy.recording.format import Recorded, RecordingMeta, RecordingReader, RecordingWriter
 from deploy.scenario.model import load_scenario
+from deploy.view.live import _phases, _serving_now
 from deploy.view.playback import Player, dso_samples
 from deploy.view.server import Hub
 from tests.runs import up_argv
@@ -194,6 +196,19 @@ def test_playback_follows_the_clock_and_pause_seek_and_rate_move_it(recording: P
             p.control(bad)
 
 
+def test_the_follower_takes_the_latest_phase_whose_router_serves(tmp_path: Path) -> None:
+    phases = _phases(tmp_path, "r1")
+    assert [(p.run, p.split) for p in phases] == [("r1", "train"), ("r1-eval", "eval")]
+    assert _serving_now(phases) is None  # no router yet: wait
+    (tmp_path / "zenoh").mkdir()
+    (tmp_path / "zenoh" / SERVING_FILE).write_text("train router")
+    assert _serving_now(phases) == (phases[0], "train router")
+    assert phases[0].config == tmp_path / "zenoh" / "view.json5"
+    (tmp_path / "eval" / "zenoh").mkdir(parents=True)
+    (tmp_path / "eval" / "zenoh" / SERVING_FILE).write_text("eval router")
+    assert _serving_now(phases) == (phases[1], "eval router")
+
+
 def test_the_command_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["view"]) == 2
     assert "give a recording FILE.mcap or --run-dir DIR" in capsys.readouterr().err
@@ -225,6 +240,22 @@ def test_a_recording_is_served_at_once_offline_and_controlled_from_the_page(
         assert _state(v.url)["state"]["hour"] == hour  # paused: the clock stands still
         status, body = _post(v.url + "control", {"action": "seek", "value": 99})
         assert status == 400 and b"seek: value 99.0" in body
+        # Played from the start, the stream carries every cleared hour (one per 0.2 s).
+        hours, played = set(), False
+        with urllib.request.urlopen(v.url + "events", timeout=10) as stream:
+            _post(v.url + "control", {"action": "seek", "value": 0.0})
+            _post(v.url + "control", {"action": "play"})
+            deadline = time.monotonic() + 20.0
+            while time.monotonic() < deadline:
+                line = stream.readline()
+                if line.startswith(b"data: "):
+                    doc = json.loads(line[6:])
+                    played = played or doc["playback"]["playing"]
+                    if played:
+                        hours.add(doc["state"]["hour"])
+                        if not doc["playback"]["playing"]:
+                            break
+        assert {0, 1, 2} <= hours, hours
     finally:
         assert v.stop() == 0
 
