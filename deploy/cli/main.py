@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from deploy.cli import bus, experiments, faults, recording, run, view
+from deploy.cli import bus, experiments, faults, recording, run, sites, view
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     faults.add_faults(sub, algos)
     recording.add_parsers(sub)
     view.add_view(sub)
+    sites.add_sites(sub, algos)
     return parser
 
 

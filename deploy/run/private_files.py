@@ -73,7 +73,7 @@ def write_private(path: Path, model: BaseModel) -> Path:
     return path
 
 
-def write_private_files(
+def private_configs(
     spec: RunSpec,
     scn: Scenario,
     phase: Phase,
@@ -83,13 +83,12 @@ def write_private_files(
     plan: FaultPlan | None = None,
     links: bool = False,
     tensorboard: Path | None = None,
-) -> dict[str, Path]:
+) -> dict[str, DSOConfig | AgentConfig]:
     """Split the scenario: one private config per process, each with only what it may know
     (and, with a fault plan, the message faults it applies to what it receives; with
-    ``tensorboard``, its own directory ``tensorboard/<process>`` of TensorBoard scalars)."""
-    for d in (phase.private, phase.logs, phase.metrics):
-        d.mkdir(parents=True, exist_ok=True)
-    os.chmod(phase.private, 0o700)
+    ``tensorboard``, its own directory ``tensorboard/<process>`` of TensorBoard scalars), its
+    files where ``phase`` lays them out (relative to the process's working directory when
+    ``phase`` is: ``lcdm sites plan``)."""
     zenoh = phase.dir / "zenoh"
     procs_of = speakers(scn.agent_ids, spec.algo)
 
@@ -101,24 +100,21 @@ def write_private_files(
     def scalars(process: str) -> Path | None:
         return None if tensorboard is None else tensorboard / process
 
-    files = {
-        "dso": write_private(
-            phase.private / "dso.json",
-            dso_config(
-                scn,
-                run=run,
-                zenoh_config=zenoh / "dso.json5",
-                episodes=episodes,
-                n_envs=n_envs,
-                split=phase.split,
-                seed=spec.seed,
-                clear_groups=spec.clear_groups,
-                state_dir=phase.dso_state,
-                results_file=phase.dso_results,
-                log_file=phase.logs / "dso.jsonl",
-                tensorboard_dir=scalars("dso"),
-                faults=faults("dso"),
-            ),
+    configs: dict[str, DSOConfig | AgentConfig] = {
+        "dso": dso_config(
+            scn,
+            run=run,
+            zenoh_config=zenoh / "dso.json5",
+            episodes=episodes,
+            n_envs=n_envs,
+            split=phase.split,
+            seed=spec.seed,
+            clear_groups=spec.clear_groups,
+            state_dir=phase.dso_state,
+            results_file=phase.dso_results,
+            log_file=phase.logs / "dso.jsonl",
+            tensorboard_dir=scalars("dso"),
+            faults=faults("dso"),
         )
     }
     n_res = len(load_assets(scn.network).res)
@@ -128,26 +124,42 @@ def write_private_files(
     for k, (process, ids) in enumerate(procs_of.items()):
         specs = [by_id[a] for a in ids]
         own = ids[0]
-        files[process] = write_private(
-            phase.private / f"{process}.json",
-            AgentConfig(
-                run=run,
-                process=process,
-                zenoh_config=zenoh / f"{process}.json5",
-                agent_ids=scn.agent_ids,
-                loads=[s.model_dump(exclude={"profile", "connection_mw"}) for s in specs],
-                uc_mw=[s.meter_mw().tolist() for s in specs],
-                n_res=n_res,
-                learner=learner_config(spec.algo, spec.seed, k, spec.learner),
-                neighbours=sorted(graph[own]) if shares else [],
-                weights=weights_row(own, scn.agent_ids, scn.edges) if shares else {},
-                timing=scn.timing,
-                checkpoint_dir=phase.checkpoints(process),
-                metrics_file=phase.metrics / f"{process}.csv",
-                eval_file=phase.eval_file(process),
-                log_file=phase.logs / f"{process}.jsonl",
-                tensorboard_dir=scalars(process),
-                faults=faults(process),
-            ),
+        configs[process] = AgentConfig(
+            run=run,
+            process=process,
+            zenoh_config=zenoh / f"{process}.json5",
+            agent_ids=scn.agent_ids,
+            loads=[s.model_dump(exclude={"profile", "connection_mw"}) for s in specs],
+            uc_mw=[s.meter_mw().tolist() for s in specs],
+            n_res=n_res,
+            learner=learner_config(spec.algo, spec.seed, k, spec.learner),
+            neighbours=sorted(graph[own]) if shares else [],
+            weights=weights_row(own, scn.agent_ids, scn.edges) if shares else {},
+            timing=scn.timing,
+            checkpoint_dir=phase.checkpoints(process),
+            metrics_file=phase.metrics / f"{process}.csv",
+            eval_file=phase.eval_file(process),
+            log_file=phase.logs / f"{process}.jsonl",
+            tensorboard_dir=scalars(process),
+            faults=faults(process),
         )
-    return files
+    return configs
+
+
+def write_private_files(
+    spec: RunSpec,
+    scn: Scenario,
+    phase: Phase,
+    episodes: int,
+    n_envs: int,
+    run: str,
+    plan: FaultPlan | None = None,
+    links: bool = False,
+    tensorboard: Path | None = None,
+) -> dict[str, Path]:
+    """``private_configs`` written to ``phase.private/<process>.json`` (directory 0700)."""
+    for d in (phase.private, phase.logs, phase.metrics):
+        d.mkdir(parents=True, exist_ok=True)
+    os.chmod(phase.private, 0o700)
+    configs = private_configs(spec, scn, phase, episodes, n_envs, run, plan, links, tensorboard)
+    return {p: write_private(phase.private / f"{p}.json", c) for p, c in configs.items()}

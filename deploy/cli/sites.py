@@ -1,0 +1,103 @@
+"""``lcdm sites plan`` and ``lcdm sites check``: a deployment across machines, one folder per
+party (docs/deployment.md)."""
+
+from __future__ import annotations
+
+import argparse
+import secrets
+import sys
+from pathlib import Path
+
+
+def add_sites(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list[str]) -> None:
+    sites = sub.add_parser(
+        "sites",
+        help="per-party bundles for a deployment across machines, and their check",
+        description="plan: write one folder per party (router, DSO, each agent, recorder, "
+        "replay) with its configs, only its own credentials and the command that starts it; "
+        "check: validate such a bundle.",
+    )
+    verbs = sites.add_subparsers(dest="sites_command", required=True, metavar="VERB")
+    pl = verbs.add_parser(
+        "plan",
+        help="write the bundle of a training across machines",
+        description="Write DIR/<party>/ for every party of a training of --scenario: its Zenoh "
+        "config, private config, credentials (mode 0600), start.sh and a systemd unit, and "
+        "DIR/site.json. With --router tls/HOST:PORT every link is mutual TLS with a "
+        "certificate per party from a CA made into DIR/ca/ (or --ca).",
+    )
+    pl.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
+    pl.add_argument("--algo", default="cmacpo", choices=algos, help="learner (default cmacpo)")
+    pl.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
+    pl.add_argument(
+        "--envs", dest="n_envs", type=int, default=8, help="parallel days per episode E (default 8)"
+    )
+    pl.add_argument("--seed", type=int, default=0, help="seed of the DSO and the learners")
+    pl.add_argument(
+        "--router",
+        required=True,
+        metavar="ENDPOINT",
+        help="where every party reaches the router: tcp/HOST:PORT (passwords, in clear) or "
+        "tls/HOST:PORT (mutual TLS; HOST goes into the router's certificate)",
+    )
+    pl.add_argument(
+        "--listen",
+        default=None,
+        metavar="ENDPOINT",
+        help="where the router listens on its machine (default: the --router port on every "
+        "address, e.g. tls/0.0.0.0:7447)",
+    )
+    pl.add_argument(
+        "--ca", type=Path, default=None, help="a CA directory of your own (ca.pem, ca.key)"
+    )
+    pl.add_argument("--out", type=Path, required=True, help="the bundle's directory (new)")
+    pl.add_argument(
+        "--python", default="/usr/bin/python3", help="the interpreter on the parties' machines"
+    )
+    pl.add_argument(
+        "--install-dir",
+        default="/opt/lcdm",
+        help="where each party's folder goes on its machine (the units' working directory)",
+    )
+    pl.set_defaults(func=cmd_plan)
+    ck = verbs.add_parser(
+        "check",
+        help="validate a bundle: certificates, endpoints, ACL",
+        description="Validate a bundle of lcdm sites plan: every folder and file in place and "
+        "private, certificates matching their keys, the CA and their party, clients pointing at "
+        "the router, the router's ACL the scenario's, and the router reachable. Exit 1 with one "
+        "line per finding, naming the file and the reason.",
+    )
+    ck.add_argument("dir", type=Path, help="the bundle's directory")
+    ck.add_argument(
+        "--offline", action="store_true", help="do not try to reach the router's endpoint"
+    )
+    ck.set_defaults(func=cmd_check)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from deploy.run.spec import RunSpec
+    from deploy.sites.plan import START, plan_sites
+
+    spec = RunSpec(
+        scenario=args.scenario, algo=args.algo, episodes=args.episodes, n_envs=args.n_envs,
+        seed=args.seed, run=f"r{secrets.token_hex(4)}",
+    )  # fmt: skip
+    plan = plan_sites(
+        spec, args.router, args.out, args.listen, args.ca, args.python, args.install_dir
+    )
+    print(f"bundle of run {plan.run} ({plan.transport}) in {args.out}:")
+    for party in plan.parties:
+        print(f"  {party.name:<14} {args.out / party.name / START}")
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from deploy.sites.check import check_sites
+
+    errors = check_sites(args.dir, args.offline)
+    for line in errors:
+        print(line, file=sys.stderr)
+    if not errors:
+        print(f"{args.dir}: ok")
+    return 1 if errors else 0
