@@ -26,14 +26,16 @@ _prctl.argtypes = [ctypes.c_int, ctypes.c_ulong]
 _prctl.restype = ctypes.c_int
 
 
+def die_with(parent: int) -> None:
+    """In a forked child: SIGKILL me when ``parent``'s forking thread ends (at once if it
+    already has)."""
+    if _prctl(PR_SET_PDEATHSIG, signal.SIGKILL) != 0 or os.getppid() != parent:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
 def _dies_with(parent: int) -> Callable[[], None]:
-    """The child's pre-exec step: SIGKILL me when ``parent``'s forking thread ends."""
-
-    def pre_exec() -> None:
-        if _prctl(PR_SET_PDEATHSIG, signal.SIGKILL) != 0 or os.getppid() != parent:
-            os.kill(os.getpid(), signal.SIGKILL)
-
-    return pre_exec
+    """The child's pre-exec step: ``die_with(parent)``."""
+    return lambda: die_with(parent)
 
 
 def spawn(argv: Sequence[str], **popen: Any) -> subprocess.Popen:

@@ -12,6 +12,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from bus_schema.fault_gates import FaultGates
 from bus_schema.faults import MessageFaults
 from bus_schema.timing import Timing
 from dso_service.grid_changes import GridChanges
@@ -57,6 +58,9 @@ class DSOConfig(BaseModel):
     )
     faults: MessageFaults | None = Field(
         None, description="message faults of a fault plan this process applies to what it receives"
+    )
+    fault_gates: FaultGates | None = Field(
+        None, description="process faults of a fault plan: hours to hold until they have fired"
     )
 
     @model_validator(mode="after")

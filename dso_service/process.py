@@ -41,6 +41,7 @@ from bus_schema import (
     ready_key,
     signal_key,
 )
+from bus_schema.fault_gates import Gatekeeper
 from bus_schema.faults import Injector
 from bus_schema.inbox import Inbox, Liveliness, Received
 from bus_schema.jsonlog import log_event, setup_logging
@@ -134,6 +135,7 @@ class DSOService:
         self.agent_bus = np.array([self.grid.bus_index(a) for a in cfg.agent_ids])
         self.state = load_state(cfg.state_dir, cfg.seed)
         self.rng = np.random.default_rng()
+        self.gatekeeper = Gatekeeper(cfg.fault_gates) if cfg.fault_gates else None
         self.rng.bit_generator.state = self.state.rng
         self.book = BidBook(cfg.agent_ids, cfg.n_envs, cfg.horizon)
         if self.state.bid_book is not None:
@@ -502,11 +504,11 @@ class DSOService:
         started = time.monotonic()
         days = run.start.days
         inputs = hour_inputs(self.grid, self.profiles, days, 0)
+        self._open_hour(run, 0)
         slots = [self._signal(pubs, run, 0, start, None, rows(inputs, start, size))
                  for start, size in self.groups]  # fmt: skip
         last: list[Signal] = []  # the last signals wait for the verdict on the whole attempt
         for t in range(cfg.horizon):
-            log_event(self.logger, "hour open", episode=run.start.episode, t=t)
             following = (
                 hour_inputs(self.grid, self.profiles, days, t + 1) if t + 1 < cfg.horizon else None
             )
@@ -522,6 +524,8 @@ class DSOService:
                 if following is None:
                     last.append(self._make_signal(run, cfg.horizon, start, cleared, None))
                 else:
+                    if g == 0:  # hour t + 1 opens with its first signal
+                        self._open_hour(run, t + 1)
                     nxt = rows(following, start, size)
                     slots[g] = self._signal(pubs, run, t + 1, start, cleared, nxt)
             if run.aborted:
@@ -534,6 +538,14 @@ class DSOService:
         self.attendance.end_attempt()
         self._log_attempt(run, ready, time.monotonic() - started)
         return run
+
+    def _open_hour(self, run: Attempt, t: int) -> None:
+        """Log that hour ``t`` opens (the supervisor's clock) and, under a fault plan, hold it
+        until the process faults due by then have fired: they land on their hour."""
+        log_event(self.logger, "hour open", episode=run.start.episode, t=t)
+        if self.gatekeeper is not None:
+            for entry in self.gatekeeper.hold(run.start.episode, t):
+                log_event(self.logger, "fault not confirmed", logging.WARNING, plan_entry=entry)
 
     def _clear_slot(
         self, inbox: Inbox, pubs: Publishers, run: Attempt, slot: Slot, inputs: HourInputs

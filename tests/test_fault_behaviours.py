@@ -214,16 +214,14 @@ def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(
     done_at = {e["episode"]: e["time"] for e in _events(run, "dso", "episode done")}
     for w in waits:
         assert min(abs(w["time"] - t) for t in done_at.values()) < 1.0, w
-    # nothing it sent for a past hour was used: from the first hour imputed for it, every
-    # later hour of the episode too (the supervisor stops it on reading the DSO's log, so on a
-    # loaded machine the stop may land a few hours after the one it was asked for)
+    # the stop landed on its hour (the DSO held the hour's signals until it had), and nothing
+    # it sent for a past hour was used: that hour and every later one of the episode imputed
+    # (with two groups, hour 2 opens once the first has cleared hour 1: the second group's
+    # hour 1 may miss its bid too)
+    assert (stop["episode"], stop["hour"]) == (1, 2), stop
     hours = [json.loads(line) for line in (run / "dso_results.jsonl").read_text().splitlines()]
-    ep1 = [h for h in hours if h["episode"] == 1]
-    first = min(h["t"] for h in ep1 if "17" in h["imputed"])
-    assert stop["hour"] <= first <= stop["hour"] + 6, (stop, first)
-    for h in ep1:
-        if h["t"] >= first:
-            assert "17" in h["imputed"], h
+    imputed = [h["t"] for h in hours if h["episode"] == 1 and "17" in h["imputed"]]
+    assert imputed[-22:] == list(range(2, 24)) and imputed[:-22] in ([], [1][: groups - 1])
     # it rejoined: it trained AFTER_REJOIN episodes in a row after the one it was stopped in,
     # every one an episode the DSO ran
     episodes = [int(r["episode"]) for r in _metrics(run, "agent-17")]

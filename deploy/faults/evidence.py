@@ -14,9 +14,9 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
+from bus_schema.fault_gates import FAULT_INJECTED
 from bus_schema.jsonlog import read_log
 
-INJECTED = "fault injected"
 VOID = "episode void"
 """The start of the DSO's event for a void attempt (docs/design.md#episode-protocol: more than
 ``void_imputed_share`` of its agent-hours imputed, or nobody left to wait for)."""
@@ -28,7 +28,7 @@ def fault_counts(log_dir: Path) -> dict[str, Any]:
     by_target: defaultdict[str, Counter[str]] = defaultdict(Counter)
     for path in sorted(Path(log_dir).glob("*.jsonl")):
         for e in read_log(path):
-            if e.get("event") != INJECTED:
+            if e.get("event") != FAULT_INJECTED:
                 continue
             target = str(e.get("target", e.get("process", path.stem)))
             by_kind[e["kind"]] += 1

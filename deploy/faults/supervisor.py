@@ -5,7 +5,9 @@ SIGSTOP, then SIGCONT after ``duration_s``; ``restart-router`` kills the router 
 again on the same endpoint, with the same credentials, after ``duration_s``; ``partition``
 takes the target's network link down for ``duration_s`` with ``--hosts netns`` (without it,
 the processes cut the traffic themselves, see ``deploy.faults.plan.message_faults``). A fault
-fires once, when the DSO opens hour ``at_hour`` of episode ``at_episode`` or anything later.
+fires once, when the DSO opens hour ``at_hour`` of episode ``at_episode`` or anything later;
+the DSO holds that hour's signals until the fault is in this log (``bus_schema.fault_gates``), so
+it lands on its hour however loaded the machine.
 Every fault is a ``fault injected`` line in ``logs/supervisor.jsonl`` (kind, target, episode,
 hour), and its end a ``fault ended`` line.
 """
@@ -20,8 +22,8 @@ from functools import partial
 from pathlib import Path
 from typing import Protocol
 
+from bus_schema.fault_gates import FAULT_INJECTED, FAULT_MISSED
 from bus_schema.jsonlog import LogTail, append_event
-from deploy.faults.evidence import INJECTED
 from deploy.faults.plan import ROUTER, FaultPlan, ProcessFault
 
 SUPERVISOR = "supervisor"
@@ -118,7 +120,7 @@ class FaultSchedule:
             self.links.link(target, up=False)
             undo = partial(self.links.link, target, up=True)
         self._log(
-            INJECTED if done else "fault missed: process not running",
+            FAULT_INJECTED if done else FAULT_MISSED,
             kind=fault.kind,
             target=target,
             episode=clock[0],

@@ -35,6 +35,7 @@ from deploy.faults.evidence import fault_counts
 from deploy.faults.plan import FaultPlan
 from deploy.faults.supervisor import FaultSchedule
 from deploy.run.deployment import Deployment
+from deploy.run.forkserver import ForkServer
 from deploy.run.layout import Phase
 from deploy.run.private_files import write_private_files
 from deploy.run.spec import RunSpec, check_resumable
@@ -241,6 +242,7 @@ def run_phase(
         return argv if netns is None else netns.wrap(name, argv)
 
     argv = _process_argv(spec, phase, run, files, list(procs_of), record)
+    forks = ForkServer() if netns is None else None  # (a fork cannot enter a namespace)
     procs = _Processes(
         Supervised(
             "router",
@@ -248,7 +250,7 @@ def run_phase(
             phase.logs / "router.stderr",
         ),
         {
-            name: Supervised(name, on_host(name, args), phase.logs / f"{name}.stderr")
+            name: Supervised(name, on_host(name, args), phase.logs / f"{name}.stderr", forks=forks)
             for name, args in argv.items()
         },
     )
@@ -277,6 +279,8 @@ def run_phase(
             if schedule is not None:
                 schedule.finish()
             procs.stop()
+            if forks is not None:
+                forks.close()
             if netns is not None:
                 netns.remove()
             if plan is not None:

@@ -9,6 +9,7 @@ from typing import Literal
 
 from pydantic import BaseModel
 
+from bus_schema.fault_gates import FaultGates
 from bus_schema.faults import MessageFaults
 from bus_schema.files import atomic_write_text
 from deploy.faults.plan import FaultPlan, message_faults
@@ -73,6 +74,12 @@ def write_private(path: Path, model: BaseModel) -> Path:
     return path
 
 
+def _fault_gates(plan: FaultPlan | None, phase: Phase) -> FaultGates | None:
+    """The DSO's side of the plan's process faults (none without any)."""
+    due = [(i, f.at_episode, f.at_hour) for i, f in plan.process_faults] if plan else []
+    return FaultGates(supervisor_log=phase.logs / "supervisor.jsonl", due=due) if due else None
+
+
 def private_configs(
     spec: RunSpec,
     scn: Scenario,
@@ -115,6 +122,7 @@ def private_configs(
             log_file=phase.logs / "dso.jsonl",
             tensorboard_dir=scalars("dso"),
             faults=faults("dso"),
+            fault_gates=_fault_gates(plan, phase),
         )
     }
     n_res = len(load_assets(scn.network).res)

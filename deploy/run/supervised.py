@@ -12,6 +12,7 @@ from pathlib import Path
 
 from bus_schema import children
 from bus_schema.process_main import FINAL_EXIT_CODES
+from deploy.run.forkserver import Forked, ForkServer
 
 
 @dataclass
@@ -22,7 +23,8 @@ class Supervised:
     argv: list[str]
     stderr_path: Path
     max_restarts: int = 5
-    proc: subprocess.Popen | None = None
+    forks: ForkServer | None = None  # fork it from this warm interpreter instead of exec
+    proc: subprocess.Popen | Forked | None = None
     restarts: int = 0
     restart_at: float | None = None
     stopping: bool = False
@@ -31,6 +33,9 @@ class Supervised:
 
     def start(self) -> None:
         self.stderr_path.parent.mkdir(parents=True, exist_ok=True)
+        if self.forks is not None:
+            self.proc = self.forks.spawn(self.argv, self.stderr_path)
+            return
         with self.stderr_path.open("ab") as err:
             self.proc = children.spawn(
                 self.argv, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True
