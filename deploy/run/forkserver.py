@@ -109,10 +109,16 @@ def serve(preload: tuple[str, ...] = PRELOAD) -> _Request:
             pending = lines.pop()
             for line in lines:
                 req = _Request.model_validate_json(line)
+                set_up = os.pipe()  # closed by the child once it is set up (or dead)
                 pid = os.fork()
                 if pid == 0:
+                    os.close(set_up[0])
                     _become_child(req, server, wake)
+                    os.close(set_up[1])
                     return req
+                os.close(set_up[1])
+                os.read(set_up[0], 1)
+                os.close(set_up[0])
                 _write(out, _Report(pid=pid))
 
 
@@ -174,7 +180,8 @@ class ForkServer:
             self._changed.notify_all()
 
     def spawn(self, argv: list[str], stderr: Path) -> Forked:
-        """Fork ``argv`` (``[python, -m, module, *args]``) with stderr appended to ``stderr``."""
+        """Fork ``argv`` (``[python, -m, module, *args]``) with stderr appended to ``stderr``;
+        returns once the child is in its own session with its stderr and death signal set."""
         if argv[:2] != [sys.executable, "-m"]:
             raise ValueError(f"argv: not a `python -m` command line: {argv}")
         req = _Request(module=argv[2], args=argv[3:], stderr=stderr)

@@ -40,6 +40,7 @@ def dso_config(
     log_file: Path,
     tensorboard_dir: Path | None = None,
     faults: MessageFaults | None = None,
+    fault_gates: FaultGates | None = None,
     grid_changes: GridChanges | None = None,
 ) -> DSOConfig:
     """The DSO's private config: the scenario's network, agent ids (not their loads), timing
@@ -65,6 +66,7 @@ def dso_config(
         connection_limit_mw={a.agent_id: a.connection_limit_mw for a in scn.agents},
         grid_changes=grid_changes,
         faults=faults,
+        fault_gates=fault_gates,
     )
 
 
