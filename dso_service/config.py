@@ -17,6 +17,7 @@ from bus_schema.faults import MessageFaults
 from bus_schema.timing import Timing
 from dso_service.grid_changes import GridChanges
 from dso_service.network_names import NetworkName
+from dso_service.opf_paths import DEFAULT_THREADS, OPFPath
 
 
 class DSOConfig(BaseModel):
@@ -41,6 +42,12 @@ class DSOConfig(BaseModel):
         le=365,
         description="groups of days cleared apart within each hour, so the "
         "OPF of one group overlaps the agents' bids for the next (at most E)",
+    )
+    opf: OPFPath = Field(
+        "fast", description="OPF path: fast (one problem per day) or reference (cvxpy block)"
+    )
+    opf_threads: int = Field(
+        DEFAULT_THREADS, ge=1, le=64, description="worker threads of the fast OPF path"
     )
     connection_limit_mw: dict[str, float] = Field(
         default_factory=dict,

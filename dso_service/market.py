@@ -13,7 +13,7 @@ import numpy as np
 from bus_schema import group_starts
 from dso_service.carbon import nodal_intensity
 from dso_service.grid import Grid
-from dso_service.opf import OPF, OPFResult
+from dso_service.opf import OPFResult, OPFSolver
 from dso_service.profiles import Profiles
 
 
@@ -96,7 +96,7 @@ def rows(inputs: HourInputs, start: int, size: int) -> HourInputs:
 
 
 def clear_hour(
-    opf: OPF,
+    opf: OPFSolver,
     grid: Grid,
     inputs: HourInputs,
     agent_bus: np.ndarray,

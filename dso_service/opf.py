@@ -25,6 +25,7 @@ max |I tau v - P^2 - Q^2| so that any inexact hour is visible.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, replace
 
 import cvxpy as cp
@@ -177,17 +178,49 @@ class _Block:
         self.grid, self.n_envs = grid, n_envs
 
 
-class OPF:
-    """SOCP DistFlow OPF of one grid; ``solve`` clears one hour, ``solve_batch`` E at once."""
+def model_bounds(
+    grid: Grid, p_load: np.ndarray, q_load: np.ndarray, avail: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The parameters of ``_Block`` for hours in MW (loads, the shedding bound, available
+    renewable output, all [n, k]) in per unit: what both paths write into the problem."""
+    base = grid.base_mva
+    return {
+        "p_load": p_load / base,
+        "q_load": q_load / base,
+        "shed_max": np.maximum(p_load, 0) / base,
+        "res_avail": np.clip(avail, 0, None) / base,
+    }
 
-    def __init__(self, grid: Grid) -> None:
+
+@dataclass(frozen=True)
+class Solved:
+    """The optimal points of n hours in the model's per unit, hour-major ([n, k], [n] for the
+    grid's import); ``dual_p`` is the dual of (12) in the objective's units (COST_SCALE $ per
+    p.u.), which ``OPFSolver.results`` turns into the DLMP."""
+
+    v: np.ndarray
+    P: np.ndarray
+    Q: np.ndarray
+    i_sq: np.ndarray
+    pg: np.ndarray
+    qg: np.ndarray
+    pre: np.ndarray
+    shed: np.ndarray
+    p_grid: np.ndarray
+    q_grid: np.ndarray
+    dual_p: np.ndarray
+
+
+class OPFSolver(ABC):
+    """SOCP DistFlow OPF of one grid; ``solve`` clears one hour, ``solve_batch`` E at once.
+
+    This base checks the inputs, fails non-finite ones and turns optimal points into
+    ``OPFResult``; a subclass clears: ``OPF`` (the cvxpy reference) or
+    ``dso_service.opf_fast.FastOPF`` (the same conic program, cvxpy out of the loop)."""
+
+    def __init__(self, grid: Grid, opts: dict[str, float | int] | None = None) -> None:
         self.grid = grid
-        self._blocks: dict[int, _Block] = {}
-
-    def _block(self, n_envs: int) -> _Block:
-        if n_envs not in self._blocks:
-            self._blocks[n_envs] = _Block(self.grid, n_envs)
-        return self._blocks[n_envs]
+        self.opts = dict(CLARABEL_OPTS if opts is None else opts)  # Clarabel's settings
 
     def solve(
         self,
@@ -215,8 +248,8 @@ class OPF:
         price_usd_per_mwh: np.ndarray,
         grid_ci_t_per_mwh: np.ndarray,
     ) -> list[OPFResult]:
-        """Clear E independent hours in one Clarabel call; arrays are [E, n_bus], [E, n_res]
-        and [E]. Never raises on a solver failure: the results carry the status."""
+        """Clear E independent hours; arrays are [E, n_bus], [E, n_res] and [E]. Never raises
+        on a solver failure: the results carry the status."""
         g = self.grid
         p_load = np.asarray(p_load_mw, dtype=float)
         q_load = np.asarray(q_load_mvar, dtype=float)
@@ -239,58 +272,39 @@ class OPF:
         if bad:
             status = f"solver_error: non-finite input {', '.join(bad)}"
             return [
-                self._failed(status, p_load[e], q_load[e], price[e], grid_ci[e])
+                self.failed(status, p_load[e], q_load[e], price[e], grid_ci[e])
                 for e in range(n_envs)
             ]
-        blk = self._block(n_envs)
-        base = g.base_mva
-        blk.p_load.value = p_load.reshape(-1) / base
-        blk.q_load.value = q_load.reshape(-1) / base
-        blk.shed_max.value = np.maximum(p_load, 0).reshape(-1) / base
-        blk.res_avail.value = np.clip(avail, 0, None).reshape(-1) / base
-        blk.price.value = price
-        try:
-            blk.problem.solve(solver=cp.CLARABEL, **CLARABEL_OPTS)
-            status = str(blk.problem.status)
-        except (cp.SolverError, ValueError, ArithmeticError) as exc:
-            status = f"solver_error: {type(exc).__name__}: {exc}"
-        if status not in ("optimal", "optimal_inaccurate"):
-            if not status.startswith("solver_error"):
-                status = f"solver_error: {status}"
-            return [
-                self._failed(status, p_load[e], q_load[e], price[e], grid_ci[e])
-                for e in range(n_envs)
-            ]
-        solve_time = float(blk.problem.solver_stats.solve_time or 0.0) / n_envs
-        if status == "optimal_inaccurate" and n_envs > 1:
-            # One near-degenerate hour (e.g. a price equal to k_re) can stall the whole block
-            # just short of full accuracy; re-clear hour by hour, charging the block's time too.
-            singles = [
-                self.solve(p_load[e], q_load[e], avail[e], price[e], grid_ci[e])
-                for e in range(n_envs)
-            ]
-            return [replace(r, solve_time_s=r.solve_time_s + solve_time) for r in singles]
-        return self._unpack(blk, status, p_load, q_load, price, grid_ci, solve_time)
+        return self._clear(p_load, q_load, avail, price, grid_ci)
 
-    def _unpack(
+    @abstractmethod
+    def _clear(
         self,
-        blk: _Block,
-        status: str,
+        p_load: np.ndarray,
+        q_load: np.ndarray,
+        avail: np.ndarray,
+        price: np.ndarray,
+        grid_ci: np.ndarray,
+    ) -> list[OPFResult]:
+        """Clear checked, finite inputs (MW, Mvar, $/MWh, t/MWh)."""
+
+    def results(
+        self,
+        status: list[str],
+        sol: Solved,
         p_load: np.ndarray,
         q_load: np.ndarray,
         price: np.ndarray,
         grid_ci: np.ndarray,
-        solve_time: float,
+        solve_time: np.ndarray,
     ) -> list[OPFResult]:
-        g, n_envs, base = self.grid, blk.n_envs, self.grid.base_mva
-
-        def val(var: cp.Expression) -> np.ndarray:
-            return np.asarray(var.value).reshape(n_envs, -1)
-
-        v, P, Q, i_sq = val(blk.v), val(blk.P), val(blk.Q), val(blk.i_sq)
-        pg, qg, pre, shed = val(blk.pg), val(blk.qg), val(blk.pre), val(blk.shed)
-        p_grid, q_grid = val(blk.p_grid)[:, 0], val(blk.q_grid)[:, 0]
-        dlmp = np.asarray(blk.balance_p.dual_value).reshape(n_envs, -1) * COST_SCALE / base
+        """The ``OPFResult`` of each of n solved hours (status and solve time per hour)."""
+        g, base = self.grid, self.grid.base_mva
+        n_envs = len(status)
+        v, P, Q, i_sq = sol.v, sol.P, sol.Q, sol.i_sq
+        pg, qg, pre, shed = sol.pg, sol.qg, sol.pre, sol.shed
+        p_grid, q_grid = sol.p_grid, sol.q_grid
+        dlmp = sol.dual_p * COST_SCALE / base
         u_from = v[:, g.from_bus] * g.tau_from
         gap = np.abs(i_sq * u_from - P**2 - Q**2).max(axis=1)
         q_from = Q - v[:, g.from_bus] * g.b_pu / 2
@@ -311,7 +325,7 @@ class OPF:
         )
         return [
             OPFResult(
-                status=status,
+                status=status[e],
                 cost_usd_per_h=float(cost[e]),
                 dlmp_usd_per_mwh=dlmp[e],
                 v_pu=np.sqrt(np.clip(v[e], 0, None)),
@@ -332,14 +346,15 @@ class OPF:
                 price_usd_per_mwh=float(price[e]),
                 grid_ci_t_per_mwh=float(grid_ci[e]),
                 gap_pu=float(gap[e]),
-                solve_time_s=solve_time,
+                solve_time_s=float(solve_time[e]),
             )
             for e in range(n_envs)
         ]
 
-    def _failed(
+    def failed(
         self, status: str, p_load: np.ndarray, q_load: np.ndarray, price: float, grid_ci: float
     ) -> OPFResult:
+        """An hour not cleared: NaN values, the inputs and ``status`` kept."""
         g = self.grid
 
         def nan(k: int) -> np.ndarray:
@@ -369,3 +384,64 @@ class OPF:
             gap_pu=float("nan"),
             solve_time_s=float("nan"),
         )
+
+
+class OPF(OPFSolver):
+    """The reference: the parametric cvxpy problem per batch size E, solved by Clarabel through
+    cvxpy; E hours form one block problem, cleared in one solver call."""
+
+    def __init__(self, grid: Grid, opts: dict[str, float | int] | None = None) -> None:
+        super().__init__(grid, opts)
+        self._blocks: dict[int, _Block] = {}
+
+    def _block(self, n_envs: int) -> _Block:
+        if n_envs not in self._blocks:
+            self._blocks[n_envs] = _Block(self.grid, n_envs)
+        return self._blocks[n_envs]
+
+    def _clear(
+        self,
+        p_load: np.ndarray,
+        q_load: np.ndarray,
+        avail: np.ndarray,
+        price: np.ndarray,
+        grid_ci: np.ndarray,
+    ) -> list[OPFResult]:
+        n_envs = len(price)
+        blk = self._block(n_envs)
+        for name, value in model_bounds(self.grid, p_load, q_load, avail).items():
+            getattr(blk, name).value = value.reshape(-1)
+        blk.price.value = price
+        try:
+            blk.problem.solve(solver=cp.CLARABEL, **self.opts)
+            status = str(blk.problem.status)
+        except (cp.SolverError, ValueError, ArithmeticError) as exc:
+            status = f"solver_error: {type(exc).__name__}: {exc}"
+        if status not in ("optimal", "optimal_inaccurate"):
+            if not status.startswith("solver_error"):
+                status = f"solver_error: {status}"
+            return [
+                self.failed(status, p_load[e], q_load[e], price[e], grid_ci[e])
+                for e in range(n_envs)
+            ]
+        solve_time = float(blk.problem.solver_stats.solve_time or 0.0) / n_envs
+        if status == "optimal_inaccurate" and n_envs > 1:
+            # One near-degenerate hour (e.g. a price equal to k_re) can stall the whole block
+            # just short of full accuracy; re-clear hour by hour, charging the block's time too.
+            singles = [
+                self.solve(p_load[e], q_load[e], avail[e], price[e], grid_ci[e])
+                for e in range(n_envs)
+            ]
+            return [replace(r, solve_time_s=r.solve_time_s + solve_time) for r in singles]
+
+        def val(var: cp.Expression) -> np.ndarray:
+            return np.asarray(var.value).reshape(n_envs, -1)
+
+        sol = Solved(
+            *(val(x) for x in (blk.v, blk.P, blk.Q, blk.i_sq, blk.pg, blk.qg, blk.pre, blk.shed)),
+            p_grid=val(blk.p_grid)[:, 0],
+            q_grid=val(blk.q_grid)[:, 0],
+            dual_p=np.asarray(blk.balance_p.dual_value).reshape(n_envs, -1),
+        )
+        times = np.full(n_envs, solve_time)
+        return self.results([status] * n_envs, sol, p_load, q_load, price, grid_ci, times)

@@ -63,7 +63,7 @@ from dso_service.market import (
     hour_inputs,
     rows,
 )
-from dso_service.opf import OPF
+from dso_service.opf_choice import make_opf
 from dso_service.profiles import load_profiles
 from dso_service.results import hour_result, write_result
 from dso_service.state import load_state, save_state
@@ -130,7 +130,7 @@ class DSOService:
         self.logger = setup_logging("dso", cfg.log_file)
         self.scalars = Scalars(cfg.tensorboard_dir, self.logger)
         self.grid = changed_grid(load_grid(cfg.network), cfg.grid_changes)
-        self.opf = OPF(self.grid)
+        self.opf = make_opf(self.grid, cfg.opf, cfg.opf_threads)
         self.profiles = load_profiles()
         self.agent_bus = np.array([self.grid.bus_index(a) for a in cfg.agent_ids])
         self.state = load_state(cfg.state_dir, cfg.seed)

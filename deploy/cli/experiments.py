@@ -56,6 +56,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         args.eval_n_envs or None,
         progress,
         args.tensorboard,
+        args.opf,
     )
     print(json.dumps(out["result"]))
     if args.out is not None:

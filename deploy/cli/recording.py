@@ -266,6 +266,8 @@ def _replay_into_dso(args: argparse.Namespace) -> int:
 
 
 def add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from dso_service.opf_paths import OPF_PATHS
+
     vf = sub.add_parser(
         "verify",
         help="re-clear every recorded hour and compare with the published prices",
@@ -281,6 +283,12 @@ def add_verify(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     vf.add_argument(
         "--tolerance", type=float, default=1e-6, help="largest relative difference (1e-6)"
     )
+    vf.add_argument(
+        "--opf",
+        default="fast",
+        choices=list(OPF_PATHS),
+        help="the OPF path the DSO cleared on (lcdm up --opf; default fast)",
+    )
     vf.add_argument("--json", type=Path, default=None, help="also write the report here")
     vf.set_defaults(func=cmd_verify)
 
@@ -294,6 +302,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         args.scenario,
         args.tolerance,
         lambda m: print(m, file=sys.stderr, flush=True),
+        args.opf,
     )
     if args.json is not None:
         atomic_write_text(args.json, report.model_dump_json(indent=1))

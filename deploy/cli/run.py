@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 from deploy.cli.bus import add_transport, check_transport
 from deploy.cli.faults import checked_plan
+from dso_service.opf_paths import OPF_PATHS
 
 if TYPE_CHECKING:
     from deploy.bus.router import Transport
@@ -40,6 +41,13 @@ def add_training_args(p: argparse.ArgumentParser, algos: list[str], seed_help: s
         type=int,
         default=0,
         help="E of the evaluation (default: all test days)",
+    )
+    p.add_argument(
+        "--opf",
+        default="fast",
+        choices=list(OPF_PATHS),
+        help="the DSO's OPF path: fast (one small problem per day, the default) or reference "
+        "(the cvxpy block of E days)",
     )
     p.add_argument(
         "--tensorboard",
@@ -145,6 +153,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             seed=args.seed,
             run=f"r{secrets.token_hex(4)}",
             clear_groups=args.clear_groups,
+            opf=args.opf,
             learner=learner,
         )
     atomic_write_text(spec_path, spec.model_dump_json(indent=1))

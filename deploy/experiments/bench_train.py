@@ -30,7 +30,7 @@ from deploy.scenario.model import load_scenario
 from dso_service.days import episode_days
 from dso_service.grid import load_grid
 from dso_service.market import clear_hour, groups_of, hour_inputs, rows
-from dso_service.opf import OPF
+from dso_service.opf_choice import make_opf
 from dso_service.profiles import load_profiles
 
 
@@ -41,7 +41,7 @@ def bare_clearing_steps_per_s(
     batches per hour) with the OPF alone."""
     scn = load_scenario(scenario)
     grid = load_grid(scn.network)
-    opf = OPF(grid)
+    opf = make_opf(grid)
     profiles = load_profiles()
     agent_bus = np.array([grid.bus_index(a) for a in scn.agent_ids])
     rng = np.random.default_rng(0)

@@ -12,7 +12,8 @@ from deploy.scenario.model import Scenario
 from dso_service.days import EpisodeDraw
 from dso_service.grid import load_grid
 from dso_service.market import clear_hour, hour_inputs
-from dso_service.opf import OPF
+from dso_service.opf_choice import make_opf
+from dso_service.opf_paths import OPFPath
 from dso_service.profiles import load_profiles
 from load_agent.observation import ObservedClearing, PublicInputs, public_inputs
 
@@ -29,14 +30,14 @@ class ProfileDays:
 
 class RealMarket:
     """The DSO's clearing of a scenario (a ``load_agent.episode_loop.Market``): OPF prices and
-    intensities on the profile year."""
+    intensities on the profile year, cleared on the OPF path ``opf``."""
 
-    def __init__(self, scn: Scenario) -> None:
+    def __init__(self, scn: Scenario, opf: OPFPath = "fast") -> None:
         self.scn = scn
         self.agent_ids = scn.agent_ids
         self.horizon = scn.horizon
         self.grid = load_grid(scn.network)
-        self.opf = OPF(self.grid)
+        self.opf = make_opf(self.grid, opf)
         self.profiles = load_profiles()
         self.agent_bus = np.array([self.grid.bus_index(a) for a in self.agent_ids])
         self.n_res = len(self.grid.res_capacity_mw)

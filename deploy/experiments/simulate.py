@@ -33,6 +33,7 @@ from deploy.experiments.market import RealMarket
 from deploy.scenario.model import Scenario, load_scenario
 from deploy.scenario.processes import learner_config, neighbours, speakers
 from dso_service.days import draw_episode, eval_episodes
+from dso_service.opf_paths import OPFPath
 from load_agent.algos import Algo
 from load_agent.episode_loop import EpisodeLog, run_days
 from load_agent.learners import Learner
@@ -84,16 +85,18 @@ def simulate(
     eval_n_envs: int | None = None,
     progress: Callable[[dict[str, Any]], None] = lambda row: None,
     tensorboard: Path | None = None,
+    opf: OPFPath = "fast",
 ) -> dict[str, Any]:
     """Train for ``episodes`` episodes of ``n_envs`` days, then evaluate on every test day
     (``eval_n_envs`` per episode, default all at once); returns {"result", "history"}.
 
     With ``tensorboard``, TensorBoard scalars of every training episode go to
     ``tensorboard/<process>``: each agent process's metrics rows (``history[k]["metrics"]``),
-    and the DSO's OPF time, imputed hours (none here) and wall time."""
+    and the DSO's OPF time, imputed hours (none here) and wall time. ``opf`` is the OPF path
+    the market clears on (``dso_service.opf_choice``)."""
     torch.set_num_threads(1)
     scn = load_scenario(scenario)
-    market = RealMarket(scn)
+    market = RealMarket(scn, opf)
     groups = make_groups(scn, market.n_res, algo, seed, overrides)
     processes = list(speakers(scn.agent_ids, algo))
     graph = neighbours(scn.agent_ids, scn.edges)

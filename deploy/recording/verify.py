@@ -31,7 +31,9 @@ from deploy.recording.format import RecordingReader
 from deploy.scenario.model import load_scenario
 from dso_service.grid import Grid, load_grid
 from dso_service.market import BidBook, clear_hour, hour_inputs
-from dso_service.opf import OPF
+from dso_service.opf import OPFSolver
+from dso_service.opf_choice import make_opf
+from dso_service.opf_paths import OPFPath
 from dso_service.profiles import Profiles, load_profiles
 
 TOLERANCE = 1e-6
@@ -74,11 +76,13 @@ def verify(
     scenario: str,
     tolerance: float = TOLERANCE,
     progress: Callable[[str], None] = lambda _m: None,
+    opf_path: OPFPath = "fast",
 ) -> VerifyReport:
-    """Re-clear every recorded hour of ``path`` (a run of ``scenario``)."""
+    """Re-clear every recorded hour of ``path`` (a run of ``scenario``) on the OPF path the
+    DSO cleared it on."""
     scn = load_scenario(scenario)
     grid = load_grid(scn.network)
-    opf = OPF(grid)
+    opf = make_opf(grid, opf_path)
     profiles = load_profiles()
     agent_bus = np.array([grid.bus_index(a) for a in scn.agent_ids])
     limit_mw = {a.agent_id: a.connection_limit_mw for a in scn.agents}
@@ -159,7 +163,7 @@ def verify(
 
 
 def _check(
-    opf: OPF,
+    opf: OPFSolver,
     grid: Grid,
     profiles: Profiles,
     agent_bus: np.ndarray,

@@ -20,6 +20,7 @@ from deploy.scenario.processes import learner_config, neighbours, speakers
 from dso_service.assets import load_assets
 from dso_service.config import DSOConfig
 from dso_service.grid_changes import GridChanges
+from dso_service.opf_paths import OPFPath
 from load_agent.algos import ALGOS
 from load_agent.config import AgentConfig
 from load_agent.consensus import weights_row
@@ -42,6 +43,7 @@ def dso_config(
     faults: MessageFaults | None = None,
     fault_gates: FaultGates | None = None,
     grid_changes: GridChanges | None = None,
+    opf: OPFPath = "fast",
 ) -> DSOConfig:
     """The DSO's private config: the scenario's network, agent ids (not their loads), timing
     and connection limits, and where this DSO keeps its files (``lcdm up``, and the fresh DSO
@@ -59,6 +61,7 @@ def dso_config(
         agent_power_factor=scn.agent_power_factor,
         timing=scn.timing,
         clear_groups=clear_groups,
+        opf=opf,
         state_dir=state_dir,
         results_file=results_file,
         log_file=log_file,
@@ -119,6 +122,7 @@ def private_configs(
             split=phase.split,
             seed=spec.seed,
             clear_groups=spec.clear_groups,
+            opf=spec.opf,
             state_dir=phase.dso_state,
             results_file=phase.dso_results,
             log_file=phase.logs / "dso.jsonl",

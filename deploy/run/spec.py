@@ -12,6 +12,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 
 from deploy.run.layout import Phase
+from dso_service.opf_paths import OPFPath
 from dso_service.state import STATE_FILE, DSOState
 from load_agent.algos import Algo
 from load_agent.config import AgentConfig
@@ -35,6 +36,7 @@ class RunSpec(BaseModel):
     clear_groups: int = Field(
         1, ge=1, le=365, description="groups of days the DSO clears apart each hour (overlap)"
     )
+    opf: OPFPath = Field("fast", description="the DSO's OPF path (DSOConfig.opf)")
 
     @field_validator("learner")
     @classmethod
