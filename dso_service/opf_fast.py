@@ -16,9 +16,12 @@ Each day's hour is then one small problem written into a persistent Clarabel sol
 are allowed; our problem has no infinite bounds for presolve to remove), one solver per worker
 thread, days spread over ``threads`` threads. Every solver is set up on the same nominal hour,
 so its equilibration, and therefore every hour's result, does not depend on which thread or
-after which hours it was solved. The answer is the reference's to the solver's tolerance
-(docs/experiments.md#fast-opf); statuses are the reference's strings. Unlike the reference's
-block, an hour that cannot be cleared fails alone, not with the E - 1 others of its call.
+after which hours it was solved. An hour that ends ``optimal_inaccurate`` (Clarabel met only
+its reduced tolerances: about 1 in 200 random hours) is solved again by a solver set up on that
+hour, as the reference re-solves such a block hour by hour. The answer is the reference's to
+the solver's tolerance (docs/experiments.md#fast-opf); statuses are the reference's strings.
+Unlike the reference's block, an hour that cannot be cleared fails alone, not with the E - 1
+others of its call.
 """
 
 from __future__ import annotations
@@ -151,17 +154,18 @@ class HourProgram:
     def matrix(self, a_values: np.ndarray) -> sp.csc_array:
         return sp.csc_array((a_values, self.a_indices, self.a_indptr), shape=self.shape)
 
-    def new_solver(self) -> clarabel.DefaultSolver:
-        """A Clarabel solver set up on the nominal hour, open to data updates."""
+    def new_solver(self, theta: np.ndarray | None = None) -> clarabel.DefaultSolver:
+        """A Clarabel solver set up on the hour ``theta`` (default the nominal hour), open to
+        data updates."""
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         for key, value in self.opts.items():
             setattr(settings, key, value)
         settings.presolve_enable = False
         settings.input_sparse_dropzeros = False
-        t0 = self.theta0
+        t = self.theta0 if theta is None else theta
         return clarabel.DefaultSolver(
-            self.P, self.q(t0), self.matrix(self.a_values(t0)), self.b(t0), self.cones, settings
+            self.P, self.q(t), self.matrix(self.a_values(t)), self.b(t), self.cones, settings
         )
 
 
@@ -197,13 +201,20 @@ class FastOPF(OPFSolver):
         return solver
 
     def _one(self, theta: np.ndarray) -> tuple[str, np.ndarray, np.ndarray, float]:
-        prog, solver = self.program, self._solver()
+        """Solve one hour in this thread's solver; an hour that ends just short of full
+        accuracy is solved again by a solver set up (equilibrated) on that hour itself."""
+        prog = self.program
         try:
+            solver = self._solver()
             solver.update(q=prog.q(theta), A=prog.a_values(theta), b=prog.b(theta))
             sol = solver.solve()
+            took = sol.solve_time
+            if cvxpy_status(str(sol.status)) == cp.OPTIMAL_INACCURATE:
+                sol = prog.new_solver(theta).solve()
+                took += sol.solve_time
         except (ValueError, ArithmeticError) as exc:
             return f"solver_error: {type(exc).__name__}: {exc}", np.empty(0), np.empty(0), 0.0
-        return cvxpy_status(str(sol.status)), np.asarray(sol.x), np.asarray(sol.z), sol.solve_time
+        return cvxpy_status(str(sol.status)), np.asarray(sol.x), np.asarray(sol.z), took
 
     def _clear(
         self,
