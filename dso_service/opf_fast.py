@@ -50,6 +50,10 @@ SOLVER_FAILED = (
 NOMINAL_PRICE = 50.0
 """$/MWh of the nominal hour (nominal loads, half the renewable capacity) every solver is set
 up on: its equilibration is the one all hours are solved with."""
+FAST_SETTINGS: dict[str, bool] = {"iterative_refinement_enable": False}
+"""On top of the reference's: no iterative refinement of the KKT solves. It takes 45% of the
+solve time here and moves the answer by ~3e-9 relative, far below the solver's tolerance
+(docs/experiments.md#fast-opf); an hour short of full accuracy is solved again with it."""
 _PARAMS = ("p_load", "q_load", "shed_max", "res_avail", "price")
 _VARS = ("v", "P", "Q", "i_sq", "pg", "qg", "res_frac", "shed_frac", "p_grid", "q_grid")
 
@@ -155,11 +159,11 @@ class HourProgram:
         return sp.csc_array((a_values, self.a_indices, self.a_indptr), shape=self.shape)
 
     def new_solver(self, theta: np.ndarray | None = None) -> clarabel.DefaultSolver:
-        """A Clarabel solver set up on the hour ``theta`` (default the nominal hour), open to
-        data updates."""
+        """A Clarabel solver open to data updates: set up on the nominal hour with
+        ``FAST_SETTINGS``, or on the hour ``theta`` with the reference's settings alone."""
         settings = clarabel.DefaultSettings()
         settings.verbose = False
-        for key, value in self.opts.items():
+        for key, value in {**self.opts, **(FAST_SETTINGS if theta is None else {})}.items():
             setattr(settings, key, value)
         settings.presolve_enable = False
         settings.input_sparse_dropzeros = False

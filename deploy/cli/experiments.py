@@ -158,6 +158,7 @@ def add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from typing import get_args
 
     from dso_service.network_names import NetworkName
+    from dso_service.opf_paths import OPF_PATHS
 
     bn = sub.add_parser(
         "bench",
@@ -169,9 +170,12 @@ def add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     what = bn.add_subparsers(dest="what", required=True, metavar="WHAT")
     bo = what.add_parser(
         "opf",
-        help="OPF wall time per instance beside Clarabel's own solve time",
-        description="Clear --repeats batches of E seeded synthetic hours per network and E; "
-        "print the median whole and Clarabel milliseconds per instance.",
+        help="both OPF paths side by side: time per instance, Clarabel's own, speed-up",
+        description="Clear --repeats batches of E seeded synthetic hours per network and E on "
+        "every path (the reference cvxpy block, the fast path with each of --threads), the "
+        "same hours on each; print the median whole and Clarabel milliseconds per instance, "
+        "the median paired speed-up over the reference, the largest DLMP difference from it, "
+        "and this process's peak RSS.",
     )
     bo.add_argument(
         "--networks",
@@ -184,6 +188,20 @@ def add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--sizes", nargs="+", type=int, default=[1, 16], help="batch sizes E (default 1 16)"
     )
     bo.add_argument("--repeats", type=int, default=20, help="batches per size (default 20)")
+    bo.add_argument(
+        "--paths",
+        nargs="+",
+        default=list(OPF_PATHS),
+        choices=list(OPF_PATHS),
+        help="OPF paths to clear on (default both; the reference needs 8-10 GB at E=52 on ieee123)",
+    )
+    bo.add_argument(
+        "--threads",
+        nargs="+",
+        type=int,
+        default=[1, 2],
+        help="worker threads of the fast path, one row each (default 1 2)",
+    )
     bo.set_defaults(func=cmd_bench_opf)
     bt = what.add_parser(
         "train",
@@ -225,9 +243,18 @@ def add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def cmd_bench_opf(args: argparse.Namespace) -> int:
-    from dso_service.bench import bench, bench_table
+    from dso_service.bench import bench, bench_table, peak_rss_mib
 
-    print(bench_table([bench(n, e, args.repeats) for n in args.networks for e in args.sizes]))
+    if min(args.threads) < 1 or min(args.sizes) < 1 or args.repeats < 1:
+        raise ValueError("--threads, --sizes and --repeats: each must be >= 1")
+    rows = [
+        row
+        for n in args.networks
+        for e in args.sizes
+        for row in bench(n, e, args.repeats, 0, tuple(args.paths), tuple(args.threads))
+    ]
+    print(bench_table(rows))
+    print(f"peak RSS of this process: {peak_rss_mib():.0f} MiB")
     return 0
 
 
