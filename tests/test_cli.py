@@ -152,18 +152,30 @@ def test_report_prints_the_curve_and_the_eval_table(tmp_path: Path) -> None:
         rows = metrics_rows(episode, loads, ret, cost, {}, 0.0, 1, 0)
         append_metrics(tmp_path / "metrics" / "a.csv", rows)
     agent = {"profit_usd_per_day": 5.0, "emission_t_per_day": 0.7, "allowance_t": 0.8}
+    rates = {"violation_rate": 0.0, "mean_daily_excess": 0.125, "days_over": 0.5}
     summary = {
         "days": [1, 2],
-        "agents": {a: {**agent, "violation_rate": 0.0} for a in ("12", "17")},
-        "total": {**agent, "allowance_t": 1.6, "violation_rate": 0.0},
-        "network": {"v_pu_min": 0.95, "v_pu_max": 1.0, "shed_mwh": 0.0},
-    }
+        "agents": {a: {**agent, **rates} for a in ("12", "17")},
+        "total": {**agent, "allowance_t": 1.6, **rates},
+        "network": {
+            "v_pu_min": 0.95, "v_pu_max": 1.0, "shed_mwh": 0.011, "shed_mwh_by_hour": {"19": 0.011}
+        },
+    }  # fmt: skip
     (tmp_path / "eval.json").write_text(json.dumps(summary))
     out = _lcdm("report", "--run-dir", str(tmp_path), "--no-figures")
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     assert lines[1].split()[:2] == ["0", "20.00"] and lines[3].split()[:2] == ["2", "24.00"]
-    assert "total" in out.stdout and "2 test days" in out.stdout
+    assert "violation (paper)" in lines[0] and "mean daily excess" in out.stdout
+    [total] = [line.split() for line in lines if line.split()[:1] == ["total"]]
+    assert total[-3:] == ["0.0%", "12.5%", "50%"]
+    assert "2 test days" in out.stdout and "shed 0.011 MWh (MWh by hour of day: 19 h 0.011)" in (
+        out.stdout
+    )
+    del summary["total"]["mean_daily_excess"]  # an eval.json of before: not misread
+    (tmp_path / "eval.json").write_text(json.dumps(summary))
+    out = _lcdm("report", "--run-dir", str(tmp_path), "--no-figures")
+    assert out.returncode != 0 and "lcdm eval --run-dir DIR" in out.stderr
 
 
 @pytest.mark.integration
@@ -212,3 +224,15 @@ def test_router_serves_until_sigterm_then_exits_zero(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_the_papers_violation_rate_and_the_mean_daily_excess_differ_as_defined() -> None:
+    """Emissions of 1.2 and 0.6 t against 1 t: under on average (the paper's rate 0), over by
+    20% on one day of two (mean daily excess 10%)."""
+    from deploy.run.metrics import _rates
+
+    r = _rates([1.2, 0.6], 1.0)
+    assert r["violation_rate"] == 0.0 and r["days_over"] == 0.5
+    assert r["mean_daily_excess"] == pytest.approx(0.1)
+    assert r["emission_t_per_day"] == pytest.approx(0.9)
+    assert _rates([1.2, 1.0], 1.0)["violation_rate"] == pytest.approx(0.1)

@@ -90,11 +90,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     if not totals and not (run_dir / "eval.json").exists():
         print(f"error: {run_dir}: no training metrics and no evaluation", file=sys.stderr)
         return 2
-    print(f"{'episode':>7} {'return $/day':>13} {'emission t/day':>15} {'violation':>10}")
+    print(f"{'episode':>7} {'return $/day':>13} {'emission t/day':>15} {'violation (paper)':>18}")
     for t in totals:
         print(
             f"{t['episode']:7d} {t['return']:13.2f} {t['emission_t']:15.3f} "
-            f"{100 * t['violation']:9.1f}%"
+            f"{100 * t['violation']:17.1f}%"
         )
     for line in fault_report(run_dir):
         print(line)

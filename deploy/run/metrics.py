@@ -67,17 +67,33 @@ def progress_line(metrics_dir: Path, episodes: int, n_agents: int) -> str | None
     return (
         f"episode {t['episode'] + 1}/{episodes} | team return ${t['return']:.1f}/day | "
         f"emission {t['emission_t']:.3f} t/day (allowance {t['allowance_t']:.2f}) | "
-        f"violation {100 * t['violation']:.1f}%"
+        f"violation (paper) {100 * t['violation']:.1f}%"
     )
 
 
-def summarize_eval(agent_eval_dir: Path, dso_results: Path) -> dict:
-    """eval.json: per agent and in total, profit ($/day), emission (t/day), violation rate.
+SHED_MW = 1e-6
+"""Shed load below this (MW, per day and hour) is the solver's zero, not a shed hour."""
 
-    Violation rate as the paper defines it: the excess over the allowance divided by the
-    allowance (0 when under), averaged over the evaluated days. The total's violation is that
-    of the team's summed emission against the summed allowance.
-    """
+
+def _rates(daily_t: list[float], allowance_t: float) -> dict[str, float]:
+    """Both ways to count going over an allowance, each named by its definition: the paper's
+    violation rate (the excess of the mean emission over the allowance, relative to it) and
+    the mean over days of each day's relative excess (a day under cannot offset a day over)."""
+    mean = float(np.mean(daily_t))
+    return {
+        "emission_t_per_day": mean,
+        "violation_rate": max(0.0, mean - allowance_t) / allowance_t,
+        "mean_daily_excess": float(
+            np.mean([max(0.0, e - allowance_t) / allowance_t for e in daily_t])
+        ),
+        "days_over": float(np.mean([e > allowance_t for e in daily_t])),
+    }
+
+
+def summarize_eval(agent_eval_dir: Path, dso_results: Path) -> dict:
+    """eval.json: per agent and in total, profit ($/day), emission (t/day), the paper's
+    violation rate and the mean daily excess (``_rates``), the share of days over; the
+    network's voltage range and the load the OPF shed, with the hours it shed in."""
     agents: dict[str, AgentEval] = {}
     for path in sorted(Path(agent_eval_dir).glob("*.json")):
         agents.update(read_eval(path))
@@ -89,45 +105,68 @@ def summarize_eval(agent_eval_dir: Path, dso_results: Path) -> dict:
         per_day = [entry.days[d] for d in days]
         out_agents[agent_id] = {
             "profit_usd_per_day": float(np.mean([x.profit_usd for x in per_day])),
-            "emission_t_per_day": float(np.mean([x.emission_t for x in per_day])),
             "allowance_t": entry.allowance_t,
-            "violation_rate": float(np.mean([x.violation for x in per_day])),
+            **_rates([x.emission_t for x in per_day], entry.allowance_t),
         }
     allowance = sum(a.allowance_t for a in agents.values())
     team_em = [sum(a.days[d].emission_t for a in agents.values()) for d in days]
     v_min, v_max, shed = np.inf, -np.inf, 0.0
+    shed_by_hour: dict[int, float] = defaultdict(float)
     for hour in read_results(Path(dso_results)):
         v_min = min(v_min, *hour.v_pu_min)
         v_max = max(v_max, *hour.v_pu_max)
         shed += sum(hour.shed_mw)
+        for mw in hour.shed_mw:
+            if mw > SHED_MW:
+                shed_by_hour[hour.t] += mw
     return {
         "days": [int(d) for d in days],
         "agents": out_agents,
         "total": {
             "profit_usd_per_day": sum(a["profit_usd_per_day"] for a in out_agents.values()),
-            "emission_t_per_day": float(np.mean(team_em)),
             "allowance_t": allowance,
-            "violation_rate": float(
-                np.mean([max(0.0, e - allowance) / allowance for e in team_em])
-            ),
+            **_rates(team_em, allowance),
         },
-        "network": {"v_pu_min": float(v_min), "v_pu_max": float(v_max), "shed_mwh": float(shed)},
+        "network": {
+            "v_pu_min": float(v_min),
+            "v_pu_max": float(v_max),
+            "shed_mwh": float(shed),
+            "shed_mwh_by_hour": {str(t): mwh for t, mwh in sorted(shed_by_hour.items())},
+        },
     }
 
 
 def eval_table(summary: dict) -> str:
-    """The evaluation as a fixed-width text table."""
-    header = ("agent", "profit $/day", "emission t/day", "allowance t", "violation")
-    lines = [" ".join(f"{h:>{w}}" for h, w in zip(header, (8, 13, 15, 12, 10), strict=True))]
+    """The evaluation as a fixed-width text table, each violation column named by its
+    definition, and the load shed with its hours."""
+    header = (
+        "agent", "profit $/day", "emission t/day", "allowance t",
+        "violation (paper)", "mean daily excess", "days over",
+    )  # fmt: skip
+    widths = (8, 13, 15, 12, 18, 18, 10)
+    if "mean_daily_excess" not in summary["total"]:
+        raise ValueError(
+            "eval.json: written before its violation columns were named by their definition "
+            "(its violation_rate was the mean daily excess): run `lcdm eval --run-dir DIR` again"
+        )
+    lines = [" ".join(f"{h:>{w}}" for h, w in zip(header, widths, strict=True))]
     rows = [*summary["agents"].items(), ("total", summary["total"])]
     for name, r in rows:
         lines.append(
             f"{name:>8} {r['profit_usd_per_day']:13.2f} {r['emission_t_per_day']:15.3f} "
-            f"{r['allowance_t']:12.2f} {100 * r['violation_rate']:9.1f}%"
+            f"{r['allowance_t']:12.2f} {100 * r['violation_rate']:17.1f}% "
+            f"{100 * r['mean_daily_excess']:17.1f}% {100 * r['days_over']:9.0f}%"
         )
-    net = summary["network"]
     lines.append(
-        f"voltage {net['v_pu_min']:.4f}..{net['v_pu_max']:.4f} pu, shed {net['shed_mwh']:.3f} MWh, "
-        f"{len(summary['days'])} test days"
+        "violation (paper): the mean daily emission's excess over the allowance, relative to "
+        "it; mean daily excess: each day's relative excess, averaged over the days"
+    )
+    net = summary["network"]
+    by_hour = net.get("shed_mwh_by_hour", {})
+    where = ", ".join(f"{t} h {mwh:.3f}" for t, mwh in by_hour.items()) or "no hour"
+    lines.append(
+        f"voltage {net['v_pu_min']:.4f}..{net['v_pu_max']:.4f} pu, "
+        f"{len(summary['days'])} test days; the OPF shed {net['shed_mwh']:.3f} MWh "
+        f"(MWh by hour of day: {where})"
     )
     return "\n".join(lines)
