@@ -291,6 +291,19 @@ return r === null ? null : {
 """
 
 
+def _choose(browser: Any, mode: str) -> None:
+    """Pick ``mode`` in the colour selector as a user would (its change event fires)."""
+    browser.execute_script(
+        'const s = document.getElementById("colour"); s.value = arguments[0];'
+        's.dispatchEvent(new Event("change"));',
+        mode,
+    )
+
+
+def _diagram_text(browser: Any) -> str:
+    return str(browser.execute_script('return document.getElementById("diagram").textContent'))
+
+
 def _published_dlmp(recording: Path, episode: int, attempt: int, hour: int, agent: str) -> float:
     """The DLMP at ``agent``'s bus of the first day that the DSO published for ``hour``."""
     for s in RecordingReader(recording):
@@ -302,11 +315,16 @@ def _published_dlmp(recording: Path, episode: int, attempt: int, hour: int, agen
     raise AssertionError(f"no Signal of episode {episode} attempt {attempt} hour {hour + 1}")
 
 
+def _shown(shown: dict[str, Any]) -> dict[str, Any] | None:
+    """``shown`` if the page shows an hour (not the moment a new attempt began), else None."""
+    return shown if shown["hour"][2] != "" and shown["row"][2] != "" else None
+
+
 def _after_restart(shown: dict[str, Any]) -> bool:
     """An hour of episode 2 or later: after the router's restart in episode 1 and after every
     process had reconnected (episode 1 had to end with every agent's Ready), so the recorder
     holds the Signal the page shows."""
-    return int(shown["hour"][0]) >= 2
+    return shown["hour"][0] != "" and int(shown["hour"][0]) >= 2
 
 
 @pytest.fixture
@@ -329,36 +347,43 @@ def test_the_page_follows_a_deployment_in_a_browser(tmp_path: Path, browser: Any
     up = children.spawn(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     view = View("--run-dir", str(tmp_path / "run"))
     try:
-        print(f"\nlcdm view answered {view.serving_s:.2f} s after its start, beside lcdm up's")
-        browser.get(view.url)
-        first = _wait(
-            "three hours cleared on the page",
-            lambda: (s := browser.execute_script(_SHOWN)) and s["cleared"] >= 3 and s,
-            150.0,
-        )
-        later = _wait(
-            "an hour shown after the router's restart in episode 1 (episode 2 or later)",
-            lambda: (s := browser.execute_script(_SHOWN)) and _after_restart(s) and s,
-            120.0,
-        )
+        try:
+            print(f"\nlcdm view answered {view.serving_s:.2f} s after its start, beside lcdm up")
+            browser.get(view.url)
+            first = _wait(
+                "three hours cleared on the page (and one of them shown)",
+                lambda: (s := browser.execute_script(_SHOWN)) and s["cleared"] >= 3 and _shown(s),
+                150.0,
+            )
+            later = _wait(
+                "an hour shown after the router's restart in episode 1 (episode 2 or later)",
+                lambda: (s := browser.execute_script(_SHOWN)) and _after_restart(s) and _shown(s),
+                120.0,
+            )
+        finally:
+            up.send_signal(signal.SIGTERM)
+            up.communicate(timeout=120)
+        result = json.loads((tmp_path / "run" / "train_result.json").read_text())
+        assert result["restarts"]["router"] == 1
+        assert int(first["hour"][0]) <= 1, first  # the page showed hours before the restart too
+        for shown in (first, later):
+            episode, attempt, hour, dlmp, text = shown["row"]
+            published = _published_dlmp(rec, int(episode), int(attempt), int(hour), "12")
+            assert float(dlmp) == published, (shown, published)  # the very number published
+            assert text == f"{published:.2f}"
+        # The deployment has ended: the page is still served and shows what it had.
+        _wait("the DSO gone", lambda: _state(view.url)["state"]["dso_alive"] is False, 30.0)
+        assert view.proc.poll() is None
+        assert browser.execute_script(_SHOWN)["cleared"] >= later["cleared"]
+        _choose(browser, "ci")  # the selector recolours the buses
+        _wait("the intensity scale", lambda: "intensity t/MWh" in _diagram_text(browser), 10.0)
+        _choose(browser, "voltage")
+        assert "not each bus's" in browser.find_element("id", "colour-note").text
+        _choose(browser, "dlmp")
+        _wait("the DLMP scale", lambda: "DLMP $/MWh" in _diagram_text(browser), 10.0)
+        errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+        assert not errors, errors  # no script error, no resource missing
         if os.environ.get("LCDM_VIEW_SCREENSHOT"):
-            time.sleep(2.0)  # a few episodes on the per-episode chart
             browser.save_screenshot(os.environ["LCDM_VIEW_SCREENSHOT"])
     finally:
-        up.send_signal(signal.SIGTERM)
-        _, err = up.communicate(timeout=120)
-    assert (
-        json.loads((tmp_path / "run" / "train_result.json").read_text())["restarts"]["router"] == 1
-    )
-    assert int(first["hour"][0]) <= 1, first  # the page showed hours before the restart too
-    for shown in (first, later):
-        episode, attempt, hour, dlmp, text = shown["row"]
-        published = _published_dlmp(rec, int(episode), int(attempt), int(hour), "12")
-        assert float(dlmp) == published, (shown, published)  # the very number published
-        assert text == f"{published:.2f}"
-    # The deployment has ended: the page is still served and shows what it had.
-    status = _wait("the DSO gone", lambda: _state(view.url)["state"]["dso_alive"] is False, 30.0)
-    assert status
-    assert view.proc.poll() is None
-    assert browser.execute_script(_SHOWN)["cleared"] >= later["cleared"]
-    assert view.stop() == 0
+        assert view.stop() == 0
