@@ -94,6 +94,7 @@ def test_every_process_holds_its_own_certificate_and_no_password(tls_router: Tls
     assert cfg["transport"]["link"]["protocols"] == ["tls"]
     assert cfg["transport"]["link"]["tls"]["enable_mtls"] is True
     assert "auth" not in cfg["transport"] and not (zdir / "credentials.txt").exists()
+    assert cfg["transport"]["shared_memory"] == {"enabled": False}  # every payload over TLS
     subjects = cfg["access_control"]["subjects"]
     names = ["dso", "recorder", "view", *(f"agent-{a}" for a in load_scenario("ieee33").agent_ids)]
     assert sorted(subjects, key=lambda s: s["id"]) == sorted(
@@ -101,7 +102,9 @@ def test_every_process_holds_its_own_certificate_and_no_password(tls_router: Tls
     )
     assert stat.S_IMODE((zdir / "tls").stat().st_mode) == 0o700
     for n in names:
-        link = json.loads((zdir / f"{n}.json5").read_text())["transport"]["link"]["tls"]
+        client = json.loads((zdir / f"{n}.json5").read_text())["transport"]
+        assert client["shared_memory"] == {"enabled": False}
+        link = client["link"]["tls"]
         assert link["enable_mtls"] is True
         identity = tls.Identity(
             Path(link["connect_private_key"]),
@@ -189,7 +192,7 @@ def test_lcdm_router_serves_tls(tmp_path: Path) -> None:
     argv = ["router", "--scenario", "ieee33", "--run-dir", str(tmp_path), "--transport", "tls"]
     p = children.spawn([sys.executable, "-m", "deploy.cli", *argv], stderr=subprocess.PIPE)
     try:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 60  # the CLI imports the learners: slow under load
         while not (tmp_path / "zenoh" / router.SERVING_FILE).exists():
             assert p.poll() is None and time.monotonic() < deadline
             time.sleep(0.05)

@@ -92,21 +92,36 @@ def tls_link(identity: tls.Identity, side: Literal["listen", "connect"]) -> dict
     }
 
 
+SHARED_MEMORY_OFF = {"enabled": False}
+"""Zenoh 1.10 moves a payload over 3 KiB between processes of one machine through /dev/shm
+(on by default, measured: tests/test_netns_tls.py saw every critic after the first vanish from
+the wire, namespaces not isolating /dev/shm). Off over TLS (the payload would bypass the
+encrypted link) and wherever processes stand for separate machines (netns, sites)."""
+
+
 def client_config(
-    user: str, password: str | None, connect: str, identity: tls.Identity | None = None
+    user: str,
+    password: str | None,
+    connect: str,
+    identity: tls.Identity | None = None,
+    shared_memory: bool = True,
 ) -> dict[str, Any]:
     """Config of one client process: authenticated by ``password`` or, over TLS, by
-    ``identity``; with neither, no authentication at all."""
+    ``identity``; with neither, no authentication at all. ``shared_memory=False`` (or TLS):
+    every payload goes over the link."""
     cfg: dict[str, Any] = {
         "mode": "client",
         "connect": {"endpoints": [connect]},
         "listen": {"endpoints": []},
         "scouting": _no_scouting(),
+        "transport": {},
     }
     if password is not None:
-        cfg["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+        cfg["transport"]["auth"] = {"usrpwd": {"user": user, "password": password}}
     if identity is not None:
-        cfg.setdefault("transport", {})["link"] = {"tls": tls_link(identity, "connect")}
+        cfg["transport"]["link"] = {"tls": tls_link(identity, "connect")}
+    if identity is not None or not shared_memory:
+        cfg["transport"]["shared_memory"] = dict(SHARED_MEMORY_OFF)
     return cfg
 
 
@@ -127,6 +142,7 @@ def router_config(
     dictionary_file: Path | None = None,
     password: str | None = None,
     identity: tls.Identity | None = None,
+    shared_memory: bool = True,
 ) -> dict[str, Any]:
     """Config of the router: listens on ``listen`` only, no scouting, user/password auth
     (``dictionary_file``, its own ``password``) or mutual TLS (``identity``: only ``tls``
@@ -148,6 +164,8 @@ def router_config(
     if identity is not None:
         link["protocols"] = ["tls"]
         link["tls"] = tls_link(identity, "listen")
+    if identity is not None or not shared_memory:
+        transport["shared_memory"] = dict(SHARED_MEMORY_OFF)
     return {
         "mode": "router",
         "listen": {"endpoints": [listen]},
@@ -221,6 +239,7 @@ def write_router_files(
     router_path = zdir / "router.json5"
     clients = {p: zdir / f"{p}.json5" for p in processes}
     credentials: Path | None = None
+    shm = host == LOCALHOST and connect is None  # one machine: on (tcp), off over TLS
     if transport == "tls":
         tls.require_cryptography()
         ca = authority or tls.new_authority()
@@ -236,9 +255,11 @@ def write_router_files(
         credentials = zdir / "credentials.txt"
         _write_private(credentials, "".join(f"{p}:{passwords[p]}\n" for p in processes))
         for p in processes:
-            cfg = client_config(p, passwords[p], endpoint)
+            cfg = client_config(p, passwords[p], endpoint, shared_memory=shm)
             _write_private(clients[p], json.dumps(cfg, indent=2))
-        cfg = router_config(listen, policy, credentials.resolve(), passwords[ROUTER])
+        cfg = router_config(
+            listen, policy, credentials.resolve(), passwords[ROUTER], shared_memory=shm
+        )
     _write_private(router_path, json.dumps(cfg, indent=2))
     return RouterFiles(
         endpoint=endpoint,
