@@ -190,7 +190,7 @@ def test_a_name_the_acl_does_not_know_nor_another_process_speaks_for_an_agent(
 
 def test_lcdm_router_serves_tls(tmp_path: Path) -> None:
     argv = ["router", "--scenario", "ieee33", "--run-dir", str(tmp_path), "--transport", "tls"]
-    p = children.spawn([sys.executable, "-m", "deploy.cli", *argv], stderr=subprocess.PIPE)
+    p = children.spawn([sys.executable, "-m", "deploy.cli", *argv], stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 60  # the CLI imports the learners: slow under load
         while not (tmp_path / "zenoh" / router.SERVING_FILE).exists():
