@@ -8,14 +8,12 @@ the router's restart is shown, and checks from the DOM that the shown hour advan
 the DLMP the page shows at bus 12 is, both times, the one the DSO published for that hour
 (read back from the run's recording); then that the page is still served after the run ended.
 It skips, saying why, where chromium or chromedriver is absent
-(``.ci/run`` installs them). ``LCDM_VIEW_SCREENSHOT=FILE`` also saves the page there (how
-docs/view.png was made).
+(``.ci/run`` installs them).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import signal
@@ -383,7 +381,5 @@ def test_the_page_follows_a_deployment_in_a_browser(tmp_path: Path, browser: Any
         _wait("the DLMP scale", lambda: "DLMP $/MWh" in _diagram_text(browser), 10.0)
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
         assert not errors, errors  # no script error, no resource missing
-        if os.environ.get("LCDM_VIEW_SCREENSHOT"):
-            browser.save_screenshot(os.environ["LCDM_VIEW_SCREENSHOT"])
     finally:
         assert view.stop() == 0
