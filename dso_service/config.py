@@ -1,6 +1,7 @@
 """The DSO process's private configuration file (written by ``deploy``, read by the DSO only).
 
-It holds what the DSO may know: the network, the agents' bus names (not their loads), the
+It holds what the DSO may know: the network (a built-in name, or a feeder with its network
+source and its assets inline), the agents' bus names (not their loads), the
 bus timing and where to write its state. Nothing about an agent's utility, allowance or meter
 data is here.
 """
@@ -15,8 +16,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from bus_schema.fault_gates import FaultGates
 from bus_schema.faults import MessageFaults
 from bus_schema.timing import Timing
+from dso_service.feeder import Network
 from dso_service.grid_changes import GridChanges
-from dso_service.network_names import NetworkName
 from dso_service.opf_paths import DEFAULT_THREADS, OPFPath
 
 
@@ -24,7 +25,7 @@ class DSOConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     run: str = Field(description="run id (the key prefix lcdm/<run>)")
-    network: NetworkName
+    network: Network = Field(description="a built-in name or a feeder, paths absolute")
     zenoh_config: Path = Field(description="this process's Zenoh client config (json5)")
     agent_ids: list[str] = Field(min_length=1, description="agent ids = their bus names")
     episodes: int = Field(ge=0, description="episodes to run in this phase")

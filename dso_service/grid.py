@@ -1,6 +1,7 @@
 """The distribution network and its assets as arrays: what the OPF (8)-(18) and the carbon flow
-(19)-(26) need, read from pandapower (network) and an asset TOML per network (Section IV,
-Table I, and the values the paper omits, each documented in the TOML).
+(19)-(26) need, read from pandapower (a built-in network or a scenario's feeder,
+``dso_service.feeder``) and its assets (Section IV, Table I, and the values the paper omits,
+each documented in the asset TOML).
 
 Per unit: ``base_mva`` from the asset file and each bus's ``vn_kv``. Branch impedances,
 charging and transformer taps are taken from pandapower's branch model as its public PYPOWER
@@ -24,8 +25,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bus_schema.files import atomic_write_bytes
-from dso_service.assets import AssetFile, load_assets
-from dso_service.network_names import NetworkName
+from dso_service.assets import AssetFile
+from dso_service.feeder import Feeder, Network, feeder_of
 
 if TYPE_CHECKING:
     import pandapower as pp
@@ -103,87 +104,267 @@ class Grid:
 
     def bus_index(self, name: str) -> int:
         """Position of the bus named ``name`` (``str`` of pandapower index for ieee33)."""
+        if name not in self._index:
+            raise ValueError(f"bus {name!r} is not a bus of network {self.name}")
         return self._index[name]
+
+    def check_buses(self, names: list[str], field: str) -> None:
+        """Raise naming ``field`` and every name in ``names`` that is not a bus here."""
+        if unknown := [n for n in names if n not in self._index]:
+            shown = ", ".join(self.bus_names[:40]) + (" ..." if self.n_bus > 40 else "")
+            raise ValueError(
+                f"{field}: {unknown} are not buses of network {self.name} (its buses: {shown})"
+            )
 
     def to_pandapower(self) -> pp.pandapowerNet:
         """A fresh pandapower net of the network alone: buses in this order (index = position),
-        the external grid at bus 0 at ``v_sub_pu``, lines (``max_i_ka`` = the OPF's limit) and
-        transformers; no loads, generators or shunts."""
+        the external grid at bus 0 at ``v_sub_pu``, lines (``max_i_ka`` = the OPF's limit; a
+        line open at one end ends at a stub bus) and transformers; no loads, generators,
+        shunts or switches."""
         return copy.deepcopy(self._net())
 
 
-def _network(name: NetworkName) -> pp.pandapowerNet:
+def _raw(feeder: Feeder) -> pp.pandapowerNet:
+    """The feeder's pandapower net as its source gives it, with the feeder's switch states and
+    its buses named as the feeder says."""
     import pandapower as pp
     import pandapower.networks as pn
 
-    if name == "ieee33":
-        net = pn.case33bw()  # its five tie lines are out of service; _bare drops them
+    if feeder.function is None:
+        net = pp.from_json(feeder.source)
+    else:
+        make = getattr(pn, feeder.function, None)
+        if not callable(make):
+            raise ValueError(f"{feeder.name}: source: pandapower.networks has no {feeder.function}")
+        try:
+            net = make(**feeder.kwargs)
+        except TypeError as err:
+            raise ValueError(f"{feeder.name}: kwargs {feeder.kwargs}: {err}") from None
+    if feeder.bus_names == "index":
         net.bus["name"] = [str(i) for i in net.bus.index]
-        return net
-    path = resources.files("dso_service") / "networks" / f"{name}.json"
-    return pp.from_json(str(path))
+    for key, state in feeder.switches.items():
+        named = net.switch.index[net.switch.name.astype(str) == key]
+        if len(named) == 0 and key.isdigit() and int(key) in net.switch.index:
+            named = [int(key)]
+        if len(named) != 1:
+            known = sorted(str(n) for n in net.switch.name.dropna())
+            raise ValueError(
+                f"{feeder.name}: switches: {key!r} names {len(named)} switches, not one "
+                f"(named switches: {known}; an unnamed one by its index)"
+            )
+        net.switch.loc[named[0], "closed"] = state == "closed"
+    return net
 
 
-def _bare(net: pp.pandapowerNet, line_max_i_ka: float) -> pp.pandapowerNet:
-    """The network alone, buses re-indexed 0..n-1 with the external grid's bus first."""
+_NOT_MODELLED = {
+    "gen": "the network's own units are not used: place them as [[gen]] / [[res]] in the "
+    "assets and remove them from the network (or set them out of service)",
+    "sgen": "the network's own units are not used: place them as [[gen]] / [[res]] in the "
+    "assets and remove them from the network (or set them out of service)",
+    "storage": "storage is not modelled: remove it or set it out of service",
+    "motor": "motors are not modelled: model them as loads",
+    "asymmetric_load": "unbalanced elements are not modelled (a balanced OPF)",
+    "asymmetric_sgen": "unbalanced elements are not modelled (a balanced OPF)",
+    "ward": "network equivalents are not modelled",
+    "xward": "network equivalents are not modelled",
+    "trafo3w": "three-winding transformers are not modelled: replace each by two-winding ones",
+    "impedance": "impedance elements are not modelled: model them as lines",
+    "dcline": "DC lines are not modelled",
+    "tcsc": "FACTS devices are not modelled",
+    "svc": "FACTS devices are not modelled",
+    "ssc": "FACTS devices are not modelled",
+    "vsc": "converters are not modelled",
+    "controller": "controllers are not modelled: the OPF keeps every transformer at its "
+    "tap_pos; remove the controller (and set tap_pos where it should stay)",
+}
+"""Elements the DistFlow OPF (8)-(18) has no model for, and what to do instead."""
+
+
+def _element(net: pp.pandapowerNet, table: str, i: int) -> str:
+    name = net[table].name.at[i] if "name" in net[table] else None
+    return f"{table} {name!r} (index {i})" if isinstance(name, str) and name else f"{table} {i}"
+
+
+def _refuse_unmodelled(net: pp.pandapowerNet, name: str) -> None:
+    """Raise naming the first in-service element the OPF does not model, and the remedy."""
+    for table, why in _NOT_MODELLED.items():
+        df = net.get(table)
+        if df is None or not len(df):
+            continue
+        live = df.index[df.in_service.astype(bool)] if "in_service" in df else df.index
+        if len(live):
+            raise ValueError(f"{name}: {_element(net, table, live[0])}: {why}")
+    checks = [
+        ("load", lambda d: d[[c for c in d if c.startswith("const_")]].abs().sum(axis=1) > 0,
+         "voltage-dependent load (const_z/const_i percent) is not modelled: constant power only"),
+        ("shunt", lambda d: d.p_mw != 0, "shunt conductance (p_mw) is not modelled"),
+        ("line", lambda d: d.g_us_per_km != 0 if "g_us_per_km" in d else d.index < 0,
+         "line conductance (g_us_per_km) is not modelled: set it to 0"),
+        ("trafo", lambda d: d.pfe_kw != 0,
+         "its iron losses (pfe_kw) are not modelled: set pfe_kw = 0 (its no-load loss is "
+         "then not counted)"),
+        ("trafo", lambda d: d.oltc.fillna(False).astype(bool) if "oltc" in d else d.index < 0,
+         "an on-load tap changer (oltc) is not modelled: the OPF keeps the tap at tap_pos; "
+         "set oltc = False"),
+    ]  # fmt: skip
+    for table, bad, why in checks:
+        df = net[table]
+        hit = df.index[df.in_service.astype(bool) & bad(df)] if len(df) else []
+        if len(hit):
+            raise ValueError(f"{name}: {_element(net, table, hit[0])}: {why}")
+
+
+def _apply_switches(net: pp.pandapowerNet, name: str) -> None:
+    """Switches as pandapower models them, on plain branches: a line open at one end stays
+    energised from the other, so that end moves to a stub bus of its own (no load; its
+    charging stays in the model, as in pandapower's power flow); a line open at both ends and
+    a transformer with an open switch go out of service; a closed bus-bus switch is refused."""
+    import pandapower as pp
+
+    if "switch" not in net or not len(net.switch):
+        return
+    sw = net.switch
+    closed = sw.closed.astype(bool)
+    for i in sw.index[(sw.et == "b") & closed]:
+        raise ValueError(
+            f"{name}: {_element(net, 'switch', i)} closes bus {sw.bus.at[i]} onto bus "
+            f"{sw.element.at[i]}: the OPF has no zero-impedance branch; fuse the two buses "
+            f"(pandapower.toolbox.fuse_buses) and save the network, or open the switch"
+        )
+    for et, table in (("t", "trafo"), ("t3", "trafo3w")):
+        opened = sw.element[(sw.et == et) & ~closed].unique()
+        if len(opened):
+            net[table].loc[opened, "in_service"] = False
+    open_ends: dict[int, set[int]] = {}
+    for i in sw.index[(sw.et == "l") & ~closed]:
+        open_ends.setdefault(int(sw.element.at[i]), set()).add(int(sw.bus.at[i]))
+    for line, ends in open_ends.items():
+        if not net.line.in_service.at[line]:
+            continue
+        if len(ends) == 2:
+            net.line.at[line, "in_service"] = False
+            continue
+        (bus,) = ends
+        stub = pp.create_bus(net, vn_kv=net.bus.vn_kv.at[bus], name=f"open end of line {line}")
+        side = "from_bus" if net.line.from_bus.at[line] == bus else "to_bus"
+        net.line.at[line, side] = stub
+    net.switch = sw.iloc[0:0]
+
+
+def _bare(raw: pp.pandapowerNet, name: str, assets: AssetFile) -> pp.pandapowerNet:
+    """The network alone, switches applied, out-of-service elements dropped, buses re-indexed
+    0..n-1 with the external grid's bus first; raises naming any element the OPF does not
+    model and any loop or cut-off bus."""
     from pandapower.toolbox import reindex_buses
 
-    net = copy.deepcopy(net)
-    for table in ("load", "sgen", "gen", "shunt", "storage", "ward", "xward", "poly_cost"):
+    net = copy.deepcopy(raw)
+    _apply_switches(net, name)
+    _refuse_unmodelled(net, name)
+    for table in ("load", "shunt", "poly_cost", "pwl_cost", "measurement"):
         if table in net:
             net[table] = net[table].iloc[0:0]
-    for table in ("line", "trafo"):
-        net[table] = net[table][net[table].in_service]
+    for table in ("line", "trafo", "ext_grid", "bus"):
+        net[table] = net[table][net[table].in_service.astype(bool)]
     if len(net.ext_grid) != 1:
-        raise ValueError(f"expected one external grid, got {len(net.ext_grid)}")
+        raise ValueError(f"{name}: expected one external grid in service, got {len(net.ext_grid)}")
     sub = net.ext_grid.bus.iloc[0]
     order = [sub, *[b for b in net.bus.index if b != sub]]
-    reindex_buses(net, {old: new for new, old in enumerate(order)})
+    pos = {old: new for new, old in enumerate(order)}
+    ends = [("line", net.line, "from_bus", "to_bus"), ("trafo", net.trafo, "hv_bus", "lv_bus")]
+    for table, df, f, t in ends:
+        for i in df.index[~df[f].isin(pos) | ~df[t].isin(pos)]:
+            raise ValueError(f"{name}: {_element(net, table, i)} ends at an out-of-service bus")
+    branches = [(table, i) for table, df, *_ in ends for i in df.index]
+    tree = _tree(
+        len(order), np.array([[pos[df[f].at[i]], pos[df[t].at[i]]] for _, df, f, t in ends
+                              for i in df.index]).reshape(-1, 2)
+    )  # fmt: skip
+    bus = [str(net.bus.name.at[b]) for b in order]
+    if tree.loop:
+        lines = ", ".join(_element(net, *branches[k]) for k in tree.loop)
+        buses = ", ".join(bus[b] for b in tree.loop_buses)
+        raise ValueError(
+            f"{name}: not radial with its switches as given: {lines} close a loop through "
+            f"buses {buses}; open a switch on one of them (the scenario's network.switches) "
+            f"or take one out of service"
+        )
+    if tree.unreached:
+        cut = ", ".join(bus[b] for b in tree.unreached)
+        raise ValueError(
+            f"{name}: buses {cut} are not connected to the external grid at bus {bus[0]} with "
+            f"the switches as given: close a switch to them or remove them"
+        )
+    reindex_buses(net, pos)
     net.bus = net.bus.sort_index()
-    net.line["max_i_ka"] = line_max_i_ka
+    if assets.line_max_i_ka is not None:
+        net.line["max_i_ka"] = assets.line_max_i_ka
+    elif len(bad := net.line.index[~np.isfinite(net.line.max_i_ka) | (net.line.max_i_ka <= 0)]):
+        raise ValueError(
+            f"{name}: {_element(net, 'line', bad[0])} has no ampacity (max_i_ka): give one, or "
+            f"line_max_i_ka in the assets"
+        )
     net.line["max_loading_percent"] = 100.0
     return net
 
 
-def _orient(n_bus: int, ends: np.ndarray) -> np.ndarray:
-    """Breadth-first from bus 0; returns, per branch, True when its stored (from, to) already
-    points away from the substation. Raises unless the network is a connected tree."""
-    if len(ends) != n_bus - 1:
-        raise ValueError(f"not radial: {len(ends)} branches for {n_bus} buses")
+@dataclass(frozen=True)
+class _Tree:
+    """Breadth-first search from bus 0 over branch ends [L, 2]: per branch, whether its
+    (from, to) points away from bus 0; the branches and buses of the first loop met (none for
+    a tree) and the buses not reached."""
+
+    forward: np.ndarray
+    loop: list[int]
+    loop_buses: list[int]
+    unreached: list[int]
+
+
+def _tree(n_bus: int, ends: np.ndarray) -> _Tree:
     adj: list[list[int]] = [[] for _ in range(n_bus)]
     for k, (f, t) in enumerate(ends):
         adj[f].append(k)
         adj[t].append(k)
     forward = np.zeros(len(ends), dtype=bool)
-    seen = np.zeros(n_bus, dtype=bool)
-    seen[0] = True
+    parent = np.full(n_bus, -1)  # the branch a bus was reached over
+    depth = np.full(n_bus, -1)
+    depth[0] = 0
     queue = [0]
     while queue:
         u = queue.pop(0)
         for k in adj[u]:
+            if k == parent[u]:
+                continue
             f, t = ends[k]
             w = t if f == u else f
-            if not seen[w]:
-                seen[w] = True
-                forward[k] = f == u
+            if depth[w] < 0:
+                depth[w], parent[w], forward[k] = depth[u] + 1, k, f == u
                 queue.append(w)
-    if not seen.all():
-        raise ValueError("network is not connected")
-    return forward
+            elif parent[w] != k:  # a second path to w: walk both ends up to where they meet
+                sides: list[tuple[list[int], list[int]]] = [([u], []), ([w], [])]
+                while sides[0][0][-1] != sides[1][0][-1]:
+                    buses, edges = max(sides, key=lambda side: depth[side[0][-1]])
+                    edges.append(int(parent[buses[-1]]))
+                    buses.append(int(ends[edges[-1]].sum() - buses[-1]))
+                (bus_u, edge_u), (bus_w, edge_w) = sides  # around the loop: meet..u, w..meet
+                loop = [*edge_u[::-1], k, *edge_w]
+                return _Tree(forward, loop, [*bus_u[::-1], *bus_w[:-1]], [])
+    return _Tree(forward, [], [], [int(b) for b in np.flatnonzero(depth < 0)])
 
 
 @cache
-def load_grid(name: NetworkName) -> Grid:
-    """The network ``name`` with its assets (cached; a Grid is immutable).
+def load_grid(network: Network) -> Grid:
+    """The network (a built-in name or a feeder) with its assets (cached; a Grid is immutable).
 
     Built from pandapower once per machine and kept in ``grid_cache_dir()`` under a key of
-    everything it is derived from (pandapower's version, the network and asset files, this
-    module's and the asset schema's source), so a DSO starts without loading pandapower (3-4 s
-    of CPU a start) and any change to those inputs builds it again."""
-    path = grid_cache_dir() / f"{name}-{_inputs_digest(name)}.npz"
+    everything it is derived from (pandapower's version, the feeder: its network file or
+    function and arguments, switches, bus naming and assets, and this module's, the feeder's
+    and the asset schema's source), so a DSO starts without loading pandapower (3-4 s of CPU a
+    start) and any change to those inputs builds it again."""
+    feeder = feeder_of(network)
+    path = grid_cache_dir() / f"{feeder.name}-{_inputs_digest(feeder)}.npz"
     if path.exists():
-        return _read_grid(path, name)
-    grid = build_grid(name, _network(name), load_assets(name))
+        return _read_grid(path, feeder)
+    grid = build_grid(feeder.name, _raw(feeder), feeder.assets)
     atomic_write_bytes(path, _grid_bytes(grid))
     return grid
 
@@ -195,16 +376,16 @@ def grid_cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "lcdm"
 
 
-def _inputs_digest(name: NetworkName) -> str:
+def _inputs_digest(feeder: Feeder) -> str:
     package = resources.files("dso_service")
     inputs = [
-        metadata.version("pandapower").encode(),
-        (package / "assets" / f"{name}.toml").read_bytes(),
+        metadata.version("pandapower").encode(),  # covers a pandapower.networks function
+        feeder.model_dump_json().encode(),
         Path(__file__).read_bytes(),
-        (package / "assets.py").read_bytes(),
+        *((package / m).read_bytes() for m in ("assets.py", "feeder.py")),
     ]
-    if name != "ieee33":  # ieee33 is pandapower's case33bw: its version covers it
-        inputs.append((package / "networks" / f"{name}.json").read_bytes())
+    if feeder.function is None:
+        inputs.append(Path(feeder.source).read_bytes())
     return hashlib.sha256(b"\0".join(inputs)).hexdigest()[:16]
 
 
@@ -217,28 +398,27 @@ def _grid_bytes(grid: Grid) -> bytes:
     return buf.getvalue()
 
 
-def _read_grid(path: Path, name: NetworkName) -> Grid:
+def _read_grid(path: Path, feeder: Feeder) -> Grid:
     """The Grid ``_grid_bytes`` wrote; ``to_pandapower`` builds its net when first asked."""
     kinds = {f.name: f.type for f in fields(Grid)}  # annotations as written (strings)
     read: dict[str, Callable[[np.ndarray], Any]] = {"list[str]": lambda v: [str(x) for x in v]}
     read |= {"float": float, "str": str, "np.ndarray": _readonly}
     with np.load(path, allow_pickle=False) as z:
         values = {k: read[kinds[k]](z[k]) for k in _ARRAYS}
-    line_max_i_ka = load_assets(name).line_max_i_ka
     return Grid(
         **values,
-        _net=cache(lambda: _bare(_network(name), line_max_i_ka)),
+        _net=cache(lambda: _bare(_raw(feeder), feeder.name, feeder.assets)),
         _index={b: i for i, b in enumerate(values["bus_names"])},
     )
 
 
 def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
     """A Grid from a radial pandapower net (buses named in ``bus.name``, one external grid,
-    loads and shunts summed per bus) and its assets."""
+    loads and shunts summed per bus) and its assets; raises naming what it cannot model."""
     from pandapower.converter.pypower import to_ppc
     from pandapower.pypower import idx_brch, idx_bus
 
-    net = _bare(raw, assets.line_max_i_ka)
+    net = _bare(raw, name, assets)
     bus_names = [str(x) for x in net.bus.name]  # names travel with the re-indexed rows
     if len(set(bus_names)) != len(bus_names):
         raise ValueError(f"{name}: bus names are not unique")
@@ -255,14 +435,15 @@ def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
         raise ValueError(f"{name}: pandapower's bus voltage bases differ from bus.vn_kv")
     br = ppc["branch"]
     extra = ("branch_r_asym", "branch_x_asym", "branch_g", "branch_g_asym", "branch_b_asym")
-    nonzero = [k for k in extra if k in ppc] + (["shift"] if np.any(br[:, idx_brch.SHIFT]) else [])
-    if nonzero:
+    # a phase shift (SHIFT) is left out: in a tree it only turns the angles downstream of its
+    # transformer, and DistFlow has no angles (voltage magnitudes and flows are unchanged)
+    if nonzero := [k for k in extra if k in ppc]:
         raise ValueError(f"{name}: branch {', '.join(nonzero)} nonzero; not modelled")
     f = br[:, idx_brch.F_BUS].real.astype(int)
     t = br[:, idx_brch.T_BUS].real.astype(int)
     tap = br[:, idx_brch.TAP].real
     tap = np.where(tap == 0, 1.0, tap)
-    forward = _orient(n_bus, np.stack([f, t], axis=1))
+    forward = _tree(n_bus, np.stack([f, t], axis=1)).forward  # a tree: _bare checked
     tau_f = 1.0 / tap**2  # pypower: ideal transformer on the F_BUS side
     from_bus = np.where(forward, f, t)
     to_bus = np.where(forward, t, f)
@@ -275,7 +456,7 @@ def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
     n_l = len(net.line)
     i_max_pu = np.empty(len(br))
     i_base_line = base / (np.sqrt(3) * vn[net.line.from_bus.to_numpy()])  # kA
-    i_max_pu[:n_l] = assets.line_max_i_ka * net.line.parallel.to_numpy() / i_base_line
+    i_max_pu[:n_l] = net.line.max_i_ka.to_numpy() * net.line.parallel.to_numpy() / i_base_line
     if len(net.trafo):
         i_max_pu[n_l:] = net.trafo.sn_mva.to_numpy() / base * assets.trafo_max_loading_percent / 100
     if len(br) != n_l + len(net.trafo):
@@ -287,20 +468,19 @@ def build_grid(name: str, raw: pp.pandapowerNet, assets: AssetFile) -> Grid:
         """Sum of ``col`` x ``factor`` (load scaling, shunt step) per bus, in-service rows."""
         out = np.zeros(n_bus)
         if table in raw and len(raw[table]):
-            df = raw[table][raw[table].in_service]
+            df = raw[table]
+            df = df[df.in_service.astype(bool) & raw.bus.in_service.loc[df.bus].to_numpy()]
             pos = [index[str(raw.bus.name.at[b])] for b in df.bus]
             np.add.at(out, pos, df[col].to_numpy() * df[factor].to_numpy())
         return out
 
-    if "shunt" in raw and np.any(raw.shunt.p_mw[raw.shunt.in_service] != 0):
-        raise ValueError(f"{name}: shunt conductance (p_mw) is not modelled")
-    unknown = {u.bus for u in (*assets.gen, *assets.res)} - set(index)
-    if unknown:
-        raise ValueError(f"{name}: asset buses {sorted(unknown)} are not in the network")
+    units = [(f"gen[{k}]", u) for k, u in enumerate(assets.gen)]
+    units += [(f"res[{k}]", u) for k, u in enumerate(assets.res)]
+    for where, u in units:
+        if u.bus not in index:
+            raise ValueError(f"{name}: assets {where}: bus {u.bus!r} is not a bus of the network")
     gens = [(index[u.bus], u.kind, assets.gen_kind[u.kind]) for u in assets.gen]
     res = [(index[u.bus], u.kind, assets.res_kind[u.kind], u.capacity_mw) for u in assets.res]
-    if any(c is None for *_, c in res):
-        raise ValueError(f"{name}: every renewable unit needs capacity_mw")
     arr = np.array
     return Grid(
         name=name,

@@ -1,4 +1,5 @@
-"""The names of the feeders the DSO can model (``dso_service.grid.load_grid`` builds them).
+"""The names of the built-in feeders (``dso_service.feeder.feeder_of`` says what each is, and
+a scenario may bring its own instead; ``dso_service.grid.load_grid`` builds them).
 
 Kept apart from ``grid`` so that naming a network (the CLI's choices, the scenario and DSO
 config schemas) does not import pandapower."""

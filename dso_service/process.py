@@ -403,7 +403,7 @@ class DSOService:
             self.logger,
             "dso starting",
             run=cfg.run,
-            network=cfg.network,
+            network=self.grid.name,
             split=cfg.split,
             episodes=cfg.episodes,
             n_envs=cfg.n_envs,

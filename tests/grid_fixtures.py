@@ -1,16 +1,28 @@
 """Deterministic synthetic operating hours for the grid tests (independent of the profile data
 set): a 0.5..1.1 daily load shape with seeded per-bus noise, renewable availability in
-[0, 1] x capacity, wholesale prices in 20..200 $/MWh and grid intensities in 0.3..0.7 t/MWh."""
+[0, 1] x capacity, wholesale prices in 20..200 $/MWh and grid intensities in 0.3..0.7 t/MWh;
+and ``CIGRE_MV``, the feeder of examples/cigre_mv (not in the repository: pandapower builds
+it), beside the built-in networks."""
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 
-from dso_service.grid import Grid, NetworkName, load_grid
+from dso_service.feeder import Feeder, Network
+from dso_service.grid import Grid, load_grid
 from dso_service.opf import OPF
+
+CIGRE_MV_SCENARIO = Path(__file__).parents[1] / "examples" / "cigre_mv" / "scenario.toml"
+CIGRE_MV = Feeder.model_validate(
+    tomllib.loads(CIGRE_MV_SCENARIO.read_text())["network"],
+    context={"base_dir": str(CIGRE_MV_SCENARIO.parent)},
+)
+"""pandapower's CIGRE MV network with its switches open to the radial benchmark topology."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +83,6 @@ def stack(hours: list[Hours]) -> Hours:
 
 
 @cache
-def opf_for(name: NetworkName) -> OPF:
+def opf_for(name: Network) -> OPF:
     """One OPF per network for the whole test session (its problems are cached per E)."""
     return OPF(load_grid(name))

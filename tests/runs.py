@@ -2,9 +2,10 @@
 
 ``up`` runs ``lcdm up`` to the end; ``up_until`` stops it (SIGTERM to ``lcdm up``, the orderly
 stop) as soon as the run shows what a test waits for, instead of running a fixed number of
-episodes long enough for the slowest machine. ``fast_scenario`` is ieee33 with short
-deadlines (``FAST``). The readers return what the processes wrote: their JSON-lines logs and
-metrics. The session-scoped runs that several modules read are fixtures in ``conftest.py``.
+episodes long enough for the slowest machine. ``fast_scenario`` is ieee33 (or another
+scenario file) with short deadlines (``FAST``). The readers return what the processes wrote:
+their JSON-lines logs and metrics. The session-scoped runs that several modules read are
+fixtures in ``conftest.py``.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import csv
 import json
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -57,14 +59,23 @@ def lcdm(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
     )
 
 
-def fast_scenario(tmp: Path, timing: dict[str, float] | None = None) -> Path:
-    """ieee33 with the FAST deadlines (and ``timing`` over them), written under ``tmp``."""
-    text = resources.files("deploy.scenario.builtin").joinpath("ieee33.toml").read_text()
+def fast_scenario(
+    tmp: Path, timing: dict[str, float] | None = None, template: Path | None = None
+) -> Path:
+    """ieee33 (or the scenario file ``template``, with the files beside it) with the FAST
+    deadlines (and ``timing`` over them), written under ``tmp``."""
+    if template is None:
+        text = resources.files("deploy.scenario.builtin").joinpath("ieee33.toml").read_text()
+        path = tmp / "ieee33.toml"
+    else:
+        text, path = template.read_text(), tmp / template.name
+        for beside in template.parent.iterdir():  # its assets, relative to it
+            if beside.is_file() and beside != template:
+                shutil.copy(beside, tmp / beside.name)
     fields = {**FAST, **(timing or {})}
     table = "[timing]\n" + "".join(f"{k} = {v}\n" for k, v in fields.items())
     text, n = re.subn(r"\[timing\]\n(?:[a-z_]+ = [^\n]+\n)+", table, text)
     assert n == 1
-    path = tmp / "ieee33.toml"
     path.write_text(text)
     return path
 

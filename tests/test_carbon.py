@@ -6,12 +6,17 @@ import numpy as np
 import pytest
 
 from dso_service.carbon import line_loss_emission, nodal_intensity, source_injections
-from dso_service.grid import Grid, NetworkName
+from dso_service.feeder import Network
+from dso_service.grid import Grid
 from dso_service.opf import OPFResult
-from tests.grid_fixtures import opf_for, sample_day
+from tests.grid_fixtures import CIGRE_MV, opf_for, sample_day
 
 # the ieee123 cases take most of this module's time: integration lane (pyproject markers)
-NETWORKS = ["ieee33", pytest.param("ieee123", marks=pytest.mark.integration)]
+NETWORKS = [
+    "ieee33",
+    pytest.param("ieee123", marks=pytest.mark.integration),
+    pytest.param(CIGRE_MV, id="cigre-mv"),
+]
 
 
 def _loss_emission(g: Grid, r: OPFResult, psi: np.ndarray, k: int) -> float:
@@ -26,7 +31,7 @@ def _loss_emission(g: Grid, r: OPFResult, psi: np.ndarray, k: int) -> float:
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_emission_is_conserved_and_intensities_are_bounded(name: NetworkName) -> None:
+def test_emission_is_conserved_and_intensities_are_bounded(name: Network) -> None:
     opf = opf_for(name)
     g = opf.grid
     reversed_lines = 0

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import tomllib
+from collections.abc import Callable
 from dataclasses import fields
 from importlib.resources import files
 from pathlib import Path
@@ -17,17 +18,21 @@ import pandas as pd
 import pytest
 
 from dso_service.assets import AssetFile
+from dso_service.feeder import Feeder, Network, feeder_of
 from dso_service.grid import Grid, build_grid, load_grid
 from dso_service.opf import OPF
+from tests.grid_fixtures import CIGRE_MV, CIGRE_MV_SCENARIO
 
 AGENTS = {
     "ieee33": ["12", "17", "19", "22", "25"],
     "ieee123": ["11", "24", "33", "39", "51", "66", "75", "83", "96", "113"],
+    "cigre-mv": ["4", "10", "14"],
 }
+NETWORKS = ["ieee33", "ieee123", pytest.param(CIGRE_MV, id="cigre-mv")]
 
 
-@pytest.mark.parametrize("name", ["ieee33", "ieee123"])
-def test_radial_and_oriented_away_from_the_substation(name: str) -> None:
+@pytest.mark.parametrize("name", NETWORKS)
+def test_radial_and_oriented_away_from_the_substation(name: Network) -> None:
     g = load_grid(name)
     assert g.n_line == g.n_bus - 1
     incoming = np.bincount(g.to_bus, minlength=g.n_bus)
@@ -39,8 +44,8 @@ def test_radial_and_oriented_away_from_the_substation(name: str) -> None:
             if depth[f] >= 0 and depth[t] < 0:
                 depth[t] = depth[f] + 1
     assert (depth >= 0).all()
-    assert g.bus_names[0] == ("0" if name == "ieee33" else "150")
-    for b in AGENTS[name]:
+    assert g.bus_names[0] == {"ieee33": "0", "ieee123": "150", "cigre-mv": "0"}[g.name]
+    for b in AGENTS[g.name]:
         assert g.bus_names[g.bus_index(b)] == b
 
 
@@ -152,19 +157,25 @@ def test_fixed_tap_transformer_matches_ac_power_flow() -> None:
     assert net.res_ext_grid.p_mw.iloc[0] == pytest.approx(r.p_grid_mw, abs=1e-5)
 
 
-@pytest.mark.parametrize("name", ["ieee33", "ieee123"])
+@pytest.mark.parametrize("name", NETWORKS)
 def test_the_cached_grid_is_the_one_pandapower_builds_and_loads_without_it(
-    name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    name: Network, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("LCDM_CACHE_DIR", str(tmp_path))
     load_grid.cache_clear()
     try:
         built = load_grid(name)  # a miss: built from pandapower, then written
-        assert [p.name.split("-")[0] for p in tmp_path.iterdir()] == [name]
+        assert [p.name.rsplit("-", 1)[0] for p in tmp_path.iterdir()] == [built.name]
         load_grid.cache_clear()
+        arg = (
+            repr(name)
+            if isinstance(name, str)
+            else f"Feeder.model_validate_json({name.model_dump_json()!r})"
+        )
         code = (
             "import sys; from dso_service.grid import load_grid; "
-            f"g = load_grid({name!r}); print(g.n_bus, 'pandapower' in sys.modules)"
+            "from dso_service.feeder import Feeder; "
+            f"g = load_grid({arg}); print(g.n_bus, 'pandapower' in sys.modules)"
         )
         env = {**os.environ, "LCDM_CACHE_DIR": str(tmp_path)}
         out = subprocess.run(
@@ -187,15 +198,176 @@ def test_the_cached_grid_is_the_one_pandapower_builds_and_loads_without_it(
         load_grid.cache_clear()
 
 
-def test_an_edited_asset_file_misses_the_cache(tmp_path: Path) -> None:
+def test_the_digest_covers_every_input_of_a_feeder(tmp_path: Path) -> None:
+    """An edited asset value, other function arguments, another switch state, another bus
+    naming or an edited network file each miss the cache; the same inputs hit it."""
+    import pandapower as pp
+
     from dso_service.grid import _inputs_digest
 
-    before = _inputs_digest("ieee33")
-    asset = files("dso_service") / "assets" / "ieee33.toml"
-    text = asset.read_text()
-    Path(str(asset)).write_text(text + "\n# edited\n")
-    try:
-        assert _inputs_digest("ieee33") != before
-    finally:
-        Path(str(asset)).write_text(text)
-    assert _inputs_digest("ieee33") == before
+    base = _inputs_digest(feeder_of("ieee33"))
+    assert _inputs_digest(feeder_of("ieee33")) == base
+    ieee33 = feeder_of("ieee33")
+    voll = ieee33.assets.model_copy(update={"voll_usd_per_mwh": 999.0})
+    assert _inputs_digest(ieee33.model_copy(update={"assets": voll})) != base
+    digests = {_inputs_digest(CIGRE_MV)}
+    for update in (
+        {"kwargs": {"with_der": False, "dummy": 1}},
+        {"switches": {"S1": "open", "S2": "open"}},
+        {"bus_names": "name"},
+    ):
+        digests.add(_inputs_digest(CIGRE_MV.model_copy(update=update)))
+    assert len(digests) == 4
+    net = pn.create_cigre_network_mv(with_der=False)
+    path = tmp_path / "cigre.json"
+    pp.to_json(net, str(path))
+    from_file = CIGRE_MV.model_copy(update={"source": str(path), "kwargs": {}})
+    before = _inputs_digest(from_file)
+    net.line.loc[0, "length_km"] *= 1.01
+    pp.to_json(net, str(path))
+    assert _inputs_digest(from_file) != before
+
+
+def test_a_feeder_from_a_json_file_is_the_one_from_its_function(tmp_path: Path) -> None:
+    """A scenario naming the CIGRE MV network saved as pandapower JSON (beside it, by a relative
+    path) builds the same grid as the one naming pandapower's function (JSON keeps floats to
+    their last bit or so)."""
+    pp.to_json(pn.create_cigre_network_mv(with_der=False), str(tmp_path / "cigre.json"))
+    table = {**tomllib.loads(CIGRE_MV_SCENARIO.read_text())["network"], "source": "cigre.json"}
+    table.pop("kwargs")
+    table["assets"] = str(CIGRE_MV_SCENARIO.parent / "assets.toml")
+    feeder = Feeder.model_validate(table, context={"base_dir": str(tmp_path)})
+    assert feeder.source == str(tmp_path / "cigre.json") and feeder.function is None
+    a, b = load_grid(feeder), load_grid(CIGRE_MV)
+    for f in fields(Grid):
+        if not f.name.startswith("_"):
+            x, y = getattr(a, f.name), getattr(b, f.name)
+            if isinstance(x, np.ndarray):
+                np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-15, err_msg=f.name)
+            else:
+                assert x == y, f.name
+
+
+def test_cigre_mv_keeps_its_transformers_ratings_and_energised_open_lines() -> None:
+    g = load_grid(CIGRE_MV)
+    assert g.name == "cigre-mv" and g.bus_names[0] == "0"
+    # 15 buses and a stub at the open end of each of the three lines S1-S3 leave energised
+    assert g.n_bus == 18 and g.bus_names[15:] == [f"open end of line {k}" for k in (12, 13, 14)]
+    assert g.n_line == g.n_bus - 1
+    trafos = np.flatnonzero(g.from_bus == 0)
+    assert [g.bus_names[b] for b in g.to_bus[trafos]] == ["1", "12"]
+    # 25 MVA on the 50 MVA base at 120 %; lines at their own 0.145 / 0.195 kA at 20 kV
+    np.testing.assert_allclose(g.i_max_pu[trafos], 25 / 50 * 1.2)
+    i_base = 50 / (np.sqrt(3) * 20.0)
+    assert set(np.round(np.delete(g.i_max_pu, trafos) * i_base, 6)) == {0.145, 0.195}
+    assert g.p_load_mw.sum() == pytest.approx(44.74215)
+
+
+def _cigre(**update: object) -> Feeder:
+    return CIGRE_MV.model_copy(update=update)
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        pytest.param(
+            lambda: _cigre(switches={"S1": "closed"}),
+            r"not radial with its switches as given: trafo 'Trafo 0-12' \(index 1\), line "
+            r"'Line 12-13' \(index 10\), line 'Line 13-14' \(index 11\), line 'Line 14-8' "
+            r"\(index 14\), line 'Line 3-8' \(index 9\), line 'Line 2-3' \(index 1\), line "
+            r"'Line 1-2' \(index 0\), trafo 'Trafo 0-1' \(index 0\) close a loop through buses "
+            r"0, 12, 13, 14, 8, 3, 2, 1; open a switch on one of them \(the scenario's "
+            r"network.switches\)",
+            id="loop-through-both-transformers",
+        ),
+        pytest.param(
+            lambda: _cigre(switches={"S9": "open"}),
+            r"switches: 'S9' names 0 switches, not one \(named switches: \['S1', 'S2', 'S3'\]",
+            id="unknown-switch",
+        ),
+        pytest.param(
+            lambda: _cigre(kwargs={"with_der": "pv_wind"}),
+            r"sgen 'PV 3' \(index 0\): the network's own units are not used: place them as "
+            r"\[\[gen\]\] / \[\[res\]\] in the assets",
+            id="own-units",
+        ),
+        pytest.param(
+            lambda: _cigre(kwargs={"wrong": 1}),
+            r"kwargs \{'wrong': 1\}: .*unexpected keyword",
+            id="bad-kwargs",
+        ),
+        pytest.param(
+            lambda: _cigre(source="pandapower.networks:nope"),
+            r"pandapower.networks has no nope",
+            id="no-function",
+        ),
+    ],
+)
+def test_a_feeder_the_opf_cannot_model_is_refused_naming_the_element(
+    make: Callable[[], Feeder], message: str
+) -> None:
+    with pytest.raises(ValueError, match=message):
+        load_grid(make())
+
+
+def _tap_controller(net: pp.pandapowerNet) -> None:
+    from pandapower.control import ContinuousTapControl
+
+    net.trafo[["tap_side", "tap_neutral", "tap_min", "tap_max", "tap_pos"]] = ["hv", 0, -9, 9, 0]
+    net.trafo[["tap_step_percent", "tap_changer_type"]] = [1.5, "Ratio"]
+    ContinuousTapControl(net, 0, vm_set_pu=1.0)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        pytest.param(
+            lambda n: n.trafo.__setitem__("pfe_kw", 10.0),
+            r"trafo 'Trafo 0-1' \(index 0\): its iron losses \(pfe_kw\) are not modelled: set "
+            r"pfe_kw = 0",
+            id="iron-losses",
+        ),
+        pytest.param(
+            lambda n: n.trafo.__setitem__("oltc", True),
+            r"trafo 'Trafo 0-1' \(index 0\): an on-load tap changer \(oltc\) is not modelled: "
+            r"the OPF keeps the tap at tap_pos",
+            id="oltc",
+        ),
+        pytest.param(
+            _tap_controller,
+            r"controller 0: controllers are not modelled: the OPF keeps every transformer at "
+            r"its tap_pos",
+            id="regulator",
+        ),
+        pytest.param(
+            lambda n: pp.create_transformer3w(n, 0, 1, 12, "63/25/38 MVA 110/20/10 kV"),
+            r"trafo3w 0: three-winding transformers are not modelled",
+            id="three-winding",
+        ),
+        pytest.param(
+            lambda n: n.switch.loc.__setitem__((1, "closed"), True),  # S2: line 6-7
+            r"line 'Line 3-8' \(index 9\), line 'Line 7-8' \(index 5\), line 'Line 6-7' \(index "
+            r"12\), line 'Line 5-6' \(index 4\), line 'Line 4-5' \(index 3\), line 'Line 3-4' "
+            r"\(index 2\) close a loop through buses 3, 8, 7, 6, 5, 4;",
+            id="loop-in-feeder-1",
+        ),
+        pytest.param(
+            lambda n: n.switch.__setitem__("closed", False),
+            r"buses 1, .* are not connected to the external grid at bus 0",
+            id="cut-off",
+        ),
+        pytest.param(
+            lambda n: n.load.__setitem__("const_z_p_percent", 50.0),
+            r"load 'Load R1' \(index 0\): voltage-dependent load",
+            id="zip-load",
+        ),
+    ],
+)
+def test_an_element_the_opf_does_not_model_is_refused_naming_it(
+    edit: Callable[[pp.pandapowerNet], object], message: str
+) -> None:
+    net = pn.create_cigre_network_mv(with_der=False)
+    edit(net)
+    net.bus["name"] = [str(i) for i in net.bus.index]
+    with pytest.raises(ValueError, match=message):
+        build_grid("cigre-mv", net, CIGRE_MV.assets)

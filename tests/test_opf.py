@@ -3,24 +3,32 @@
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterable
 
 import numpy as np
 import pandapower as pp
 import pytest
 
-from dso_service.grid import Grid, NetworkName, load_grid
+from dso_service.feeder import Network
+from dso_service.grid import Grid, load_grid
 from dso_service.opf import OPFResult
-from tests.grid_fixtures import Hours, opf_for, sample_day, stack
+from tests.grid_fixtures import CIGRE_MV, Hours, opf_for, sample_day, stack
 
-# the ieee123 cases take most of this module's time: integration lane (pyproject markers)
-NETWORKS = ["ieee33", pytest.param("ieee123", marks=pytest.mark.integration)]
+# the ieee123 cases take most of this module's time: integration lane (pyproject markers);
+# cigre-mv is a feeder brought by a scenario (examples/cigre_mv), not one in the repository
+NETWORKS = [
+    "ieee33",
+    pytest.param("ieee123", marks=pytest.mark.integration),
+    pytest.param(CIGRE_MV, id="cigre-mv"),
+]
 AGENTS = {
     "ieee33": ["12", "17", "19", "22", "25"],
     "ieee123": ["11", "24", "33", "39", "51", "66", "75", "83", "96", "113"],
+    "cigre-mv": ["4", "10", "14"],
 }
 # Stress hours in which the voltage floor binds without shedding (found by scanning load scale).
 # (load scale, price $/MWh, renewable availability as a share of capacity)
-HEAVY = {"ieee33": (1.3, 60.0, 0.5), "ieee123": (3.9, 60.0, 0.0)}
+HEAVY = {"ieee33": (1.3, 60.0, 0.5), "ieee123": (3.9, 60.0, 0.0), "cigre-mv": (1.05, 60.0, 0.0)}
 
 
 def uniform_hour(g: Grid, scale: float, price: float, res_level: float) -> Hours:
@@ -34,7 +42,7 @@ def uniform_hour(g: Grid, scale: float, price: float, res_level: float) -> Hours
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_relaxation_is_exact_on_20_days(name: NetworkName) -> None:
+def test_relaxation_is_exact_on_20_days(name: Network) -> None:
     opf = opf_for(name)
     results = [r for d in range(20) for r in opf.solve_batch(*sample_day(opf.grid, d).args())]
     assert len(results) == 480
@@ -43,30 +51,61 @@ def test_relaxation_is_exact_on_20_days(name: NetworkName) -> None:
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_ac_power_flow_reproduces_opf_voltages(name: NetworkName) -> None:
+def test_ac_power_flow_reproduces_opf_voltages(name: Network) -> None:
     opf = opf_for(name)
     g = opf.grid
     for k in range(10):
         hour = sample_day(g, 100 + k)
         r = opf.solve(*hour.hour((5 + 7 * k) % 24))
         assert r.status == "optimal"
-        net = g.to_pandapower()
-        for b in range(g.n_bus):
-            if r.p_inj_mw[b] or r.q_inj_mvar[b]:
-                pp.create_sgen(net, b, p_mw=r.p_inj_mw[b], q_mvar=r.q_inj_mvar[b])
-        pp.runpp(net, numba=False, tolerance_mva=1e-10)
+        net = _ac_power_flow(g.to_pandapower(), r, range(g.n_bus))
         # required 1e-3 pu; an exact relaxation of DistFlow is the AC solution (measured ~1e-9)
         np.testing.assert_allclose(net.res_bus.vm_pu.to_numpy(), r.v_pu, rtol=0, atol=1e-6)
         assert net.res_ext_grid.p_mw.iloc[0] == pytest.approx(r.p_grid_mw, abs=1e-5)
         assert net.res_ext_grid.q_mvar.iloc[0] == pytest.approx(r.q_grid_mvar, abs=1e-5)
-        assert net.res_line.pl_mw.sum() == pytest.approx(r.loss_mw.sum(), abs=1e-4)
+        loss = net.res_line.pl_mw.sum() + net.res_trafo.pl_mw.sum()
+        assert loss == pytest.approx(r.loss_mw.sum(), abs=1e-4)
 
 
-def _finite_difference(name: NetworkName, hour: Hours, base: OPFResult, dp: float = 1e-3) -> None:
+def _ac_power_flow(net: pp.pandapowerNet, r: OPFResult, buses: Iterable[int]) -> pp.pandapowerNet:
+    """pandapower's AC power flow of ``net`` with the OPF's net injections of the hour as
+    sgens (grid bus k at ``net`` bus ``buses[k]``), solved to 1e-10 MVA."""
+    for k, b in enumerate(buses):
+        if r.p_inj_mw[k] or r.q_inj_mvar[k]:
+            pp.create_sgen(net, b, p_mw=r.p_inj_mw[k], q_mvar=r.q_inj_mvar[k])
+    pp.runpp(net, numba=False, tolerance_mva=1e-10)
+    return net
+
+
+def test_cigre_mv_as_pandapower_builds_it_reproduces_opf_voltages() -> None:
+    """The feeder brought by a scenario against pandapower's AC power flow of the network as
+    pandapower.networks builds it (its own bus indices, open switches, 30 deg transformers),
+    not the DSO's converted copy (which gives each line left energised from one end by an open
+    switch a stub bus, and names buses by index)."""
+    import pandapower.networks as pn
+
+    opf = opf_for(CIGRE_MV)
+    g = opf.grid
+    for k in range(4):
+        r = opf.solve(*sample_day(g, 200 + k).hour(6 + 4 * k))
+        assert r.status == "optimal"
+        net = pn.create_cigre_network_mv(with_der=False)
+        net.load = net.load.iloc[0:0]
+        ours = [k for k, b in enumerate(g.bus_names) if b.isdigit()]  # not the stubs
+        assert len(ours) == len(net.bus) and g.n_bus == len(ours) + 3
+        assert not r.p_inj_mw[g.n_bus - 3 :].any() and not r.q_inj_mvar[g.n_bus - 3 :].any()
+        _ac_power_flow(net, r, [int(b) if b.isdigit() else 0 for b in g.bus_names])
+        v = net.res_bus.vm_pu.loc[[int(g.bus_names[k]) for k in ours]].to_numpy()
+        np.testing.assert_allclose(v, r.v_pu[ours], rtol=0, atol=1e-6)
+        assert net.res_ext_grid.p_mw.iloc[0] == pytest.approx(r.p_grid_mw, abs=1e-5)
+        assert net.res_ext_grid.q_mvar.iloc[0] == pytest.approx(r.q_grid_mvar, abs=1e-5)
+
+
+def _finite_difference(name: Network, hour: Hours, base: OPFResult, dp: float = 1e-3) -> None:
     """Central difference of the optimal cost in each agent bus's load vs its DLMP."""
     opf = opf_for(name)
     g = opf.grid
-    buses = [g.bus_index(b) for b in AGENTS[name]]
+    buses = [g.bus_index(b) for b in AGENTS[g.name]]
     p = np.repeat(hour.p_load_mw, 2 * len(buses), axis=0)
     for j, b in enumerate(buses):
         p[2 * j, b] += dp
@@ -89,7 +128,7 @@ def _finite_difference(name: NetworkName, hour: Hours, base: OPFResult, dp: floa
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_dlmp_is_the_marginal_cost_of_load(name: NetworkName) -> None:
+def test_dlmp_is_the_marginal_cost_of_load(name: Network) -> None:
     opf = opf_for(name)
     g = opf.grid
     day = sample_day(g, 7)
@@ -97,7 +136,7 @@ def test_dlmp_is_the_marginal_cost_of_load(name: NetworkName) -> None:
         hour = Hours(*(a[e : e + 1] for a in day.args()))
         base = opf.solve_batch(*hour.args())[0]
         _finite_difference(name, hour, base)
-    heavy = uniform_hour(g, *HEAVY[name])
+    heavy = uniform_hour(g, *HEAVY[g.name])
     base = opf.solve_batch(*heavy.args())[0]
     assert base.v_pu.min() == pytest.approx(g.v_min_pu, abs=1e-6)  # the voltage floor binds
     assert base.shed_mw.sum() < 1e-6
@@ -176,10 +215,12 @@ def test_dlmp_matches_pandapower_ac_opf(scale: float, binding: bool) -> None:
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_batch_equals_single_solves(name: NetworkName) -> None:
+def test_batch_equals_single_solves(name: Network) -> None:
     """E = 16 hours in one block problem give the single-hour answers. Clarabel stops at a
-    1e-7 duality gap, so primal values and duals agree to ~1e-5 and the cost to 1e-6."""
+    1e-7 duality gap, so primal values and duals agree to ~1e-5 (powers to ~1e-5 pu: 1e-4 MW
+    on 10 MVA) and the cost to 1e-6."""
     opf = opf_for(name)
+    mw = 1e-5 * opf.grid.base_mva
     hours = stack([sample_day(opf.grid, 40), sample_day(opf.grid, 41)])
     hours = Hours(*(a[4:20] for a in hours.args()))
     batch = opf.solve_batch(*hours.args())
@@ -190,8 +231,8 @@ def test_batch_equals_single_solves(name: NetworkName) -> None:
         assert rb.cost_usd_per_h == pytest.approx(rs.cost_usd_per_h, rel=1e-6)
         np.testing.assert_allclose(rb.v_pu, rs.v_pu, atol=5e-5)
         np.testing.assert_allclose(rb.dlmp_usd_per_mwh, rs.dlmp_usd_per_mwh, rtol=5e-5)
-        np.testing.assert_allclose(rb.gen_p_mw, rs.gen_p_mw, atol=1e-4)
-        np.testing.assert_allclose(rb.p_from_mw, rs.p_from_mw, atol=1e-4)
+        np.testing.assert_allclose(rb.gen_p_mw, rs.gen_p_mw, atol=mw)
+        np.testing.assert_allclose(rb.p_from_mw, rs.p_from_mw, atol=mw)
 
 
 def test_shedding_keeps_an_overloaded_hour_feasible_at_voll() -> None:

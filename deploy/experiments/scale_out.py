@@ -163,7 +163,10 @@ def with_case1_allowances(scn: Scenario, template: Scenario, days: np.ndarray) -
 
 
 def to_toml(scn: Scenario, header: str) -> str:
-    """The scenario as a TOML file in the layout of the hand-written ones."""
+    """The scenario as a TOML file in the layout of the hand-written ones (a built-in network:
+    a feeder's [network] table, with its paths, is the template's to copy by hand)."""
+    if not isinstance(scn.network, str):
+        raise ValueError(f"{scn.name}: scale_out writes scenarios on a built-in network only")
     lines = [f"# {line}".rstrip() for line in header.splitlines()]
     lines += [
         f'name = "{scn.name}"',

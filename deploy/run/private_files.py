@@ -17,8 +17,8 @@ from deploy.run.layout import Phase
 from deploy.run.spec import RunSpec
 from deploy.scenario.model import Scenario
 from deploy.scenario.processes import learner_config, neighbours, speakers
-from dso_service.assets import load_assets
 from dso_service.config import DSOConfig
+from dso_service.feeder import feeder_of
 from dso_service.grid_changes import GridChanges
 from dso_service.opf_paths import OPFPath
 from load_agent.algos import ALGOS
@@ -131,7 +131,7 @@ def private_configs(
             fault_gates=_fault_gates(plan, phase),
         )
     }
-    n_res = len(load_assets(scn.network).res)
+    n_res = len(feeder_of(scn.network).assets.res)
     by_id = {a.agent_id: a for a in scn.agents}
     graph = neighbours(scn.agent_ids, scn.edges)
     shares = ALGOS[spec.algo].shares_critic  # networked learners only: one load per process

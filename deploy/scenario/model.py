@@ -1,6 +1,7 @@
 """Scenarios: one TOML file per deployment, validated, then split into private process files.
 
-A scenario names the network, every agent's private load parameters (with the column of
+A scenario names the network (a built-in one or a feeder of one's own, ``dso_service.feeder``;
+its paths relative to the scenario file), every agent's private load parameters (with the column of
 deploy's meter data its uncontrollable load comes from), the communication graph and the bus timing.
 ``deploy`` is the only reader of a whole scenario; each process receives only its own part.
 """
@@ -16,7 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bus_schema.timing import Timing
 from deploy.scenario.meters import N_AGENT_SERIES, load_meters
-from dso_service.network_names import NetworkName
+from dso_service.feeder import Network
+from dso_service.grid import load_grid
 from load_agent.loads import LoadParams
 
 CONNECTION_MARGIN = 1.5
@@ -52,7 +54,9 @@ class Scenario(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: str
-    network: NetworkName
+    network: Network = Field(
+        description="a built-in network name, or a [network] table: a feeder of one's own"
+    )
     horizon: int = Field(24, ge=1, le=24)
     allowance_total_t: float = Field(gt=0, description="sum of the agents' daily allowances")
     agent_power_factor: float = Field(0.95, gt=0, le=1)
@@ -103,8 +107,10 @@ def builtin_scenarios() -> list[str]:
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
-    """A built-in scenario by name (``ieee33``) or a TOML file by path; errors name the field."""
+    """A built-in scenario by name (``ieee33``) or a TOML file by path, its agents checked to be
+    at buses of its network (which builds the network on first use); errors name the field."""
     path = Path(name_or_path)
+    base = resources.files("deploy.scenario.builtin") if path.suffix != ".toml" else path.parent
     if path.suffix != ".toml":
         if str(name_or_path) not in builtin_scenarios():
             raise ValueError(
@@ -116,6 +122,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     else:
         text = path.read_text()
     try:
-        return Scenario.model_validate(tomllib.loads(text))
+        scn = Scenario.model_validate(tomllib.loads(text), context={"base_dir": str(base)})
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"scenario {name_or_path}: invalid TOML: {err}") from None
+    load_grid(scn.network).check_buses(scn.agent_ids, f"scenario {name_or_path}: agents")
+    return scn
