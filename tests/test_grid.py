@@ -310,6 +310,14 @@ def test_a_feeder_the_opf_cannot_model_is_refused_naming_the_element(
         load_grid(make())
 
 
+def _set(table: str, column: str, value: object) -> Callable[[pp.pandapowerNet], None]:
+    def edit(net: pp.pandapowerNet) -> None:
+        df = net[table]
+        df[column] = value
+
+    return edit
+
+
 def _tap_controller(net: pp.pandapowerNet) -> None:
     from pandapower.control import ContinuousTapControl
 
@@ -322,13 +330,13 @@ def _tap_controller(net: pp.pandapowerNet) -> None:
     ("edit", "message"),
     [
         pytest.param(
-            lambda n: n.trafo.__setitem__("pfe_kw", 10.0),
+            _set("trafo", "pfe_kw", 10.0),
             r"trafo 'Trafo 0-1' \(index 0\): its iron losses \(pfe_kw\) are not modelled: set "
             r"pfe_kw = 0",
             id="iron-losses",
         ),
         pytest.param(
-            lambda n: n.trafo.__setitem__("oltc", True),
+            _set("trafo", "oltc", True),
             r"trafo 'Trafo 0-1' \(index 0\): an on-load tap changer \(oltc\) is not modelled: "
             r"the OPF keeps the tap at tap_pos",
             id="oltc",
@@ -352,12 +360,12 @@ def _tap_controller(net: pp.pandapowerNet) -> None:
             id="loop-in-feeder-1",
         ),
         pytest.param(
-            lambda n: n.switch.__setitem__("closed", False),
+            _set("switch", "closed", False),
             r"buses 1, .* are not connected to the external grid at bus 0",
             id="cut-off",
         ),
         pytest.param(
-            lambda n: n.load.__setitem__("const_z_p_percent", 50.0),
+            _set("load", "const_z_p_percent", 50.0),
             r"load 'Load R1' \(index 0\): voltage-dependent load",
             id="zip-load",
         ),

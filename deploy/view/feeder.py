@@ -33,7 +33,7 @@ def feeder_of(scenario: Scenario) -> Feeder:
     f, t = grid.from_bus.tolist(), grid.to_bus.tolist()
     pos = one_line_layout(grid.n_bus, f, t)
     return Feeder(
-        network=scenario.network,
+        network=grid.name,
         bus_names=list(grid.bus_names),
         x=pos[:, 0].tolist(),
         y=pos[:, 1].tolist(),
