@@ -13,12 +13,19 @@ import pytest
 
 from deploy.scenario.model import load_scenario
 from dso_service.carbon import nodal_intensity
-from dso_service.grid import Grid, NetworkName, load_grid
+from dso_service.feeder import Network
+from dso_service.grid import Grid, load_grid
 from dso_service.opf import OPF, OPFResult, OPFSolver
 from dso_service.opf_choice import make_opf
 from dso_service.opf_fast import FastOPF
+from tests.grid_fixtures import CIGRE_MV, CIGRE_MV_SCENARIO
 
-NETWORKS = ["ieee33", pytest.param("ieee123", marks=pytest.mark.integration)]
+NETWORKS = [
+    "ieee33",
+    pytest.param("ieee123", marks=pytest.mark.integration),
+    pytest.param(CIGRE_MV, id="cigre-mv"),  # a feeder brought by a scenario
+]
+SCENARIOS = {"ieee33": "ieee33", "ieee123": "ieee123", "cigre-mv": CIGRE_MV_SCENARIO}
 # Largest relative difference (max |fast - ref| / max |ref| over the buses, as lcdm verify
 # measures it) allowed per published field, about 5x the largest measured over these hours
 # (ieee33 / ieee123: DLMP 1.8e-5 / 2.0e-5, V 3.8e-6 / 6.9e-6, dispatch 2.7e-5 / 3.0e-5, cost
@@ -26,8 +33,9 @@ NETWORKS = ["ieee33", pytest.param("ieee123", marks=pytest.mark.integration)]
 # block of 8 hours differs from its hour-by-hour answers as much (docs/experiments.md#fast-opf).
 TOL = {"dlmp": 1e-4, "v": 5e-5, "dispatch": 2e-4, "cost": 1e-6, "ci": 5e-4}
 # (load scale at which the voltage floor binds, load scale at which the hour is infeasible
-# even with shedding)
-STRESS = {"ieee33": (1.3, 6.0), "ieee123": (3.9, 12.0)}
+# even with shedding, share of the random renewable availability kept in the floor's hours:
+# on cigre-mv the wind at bus 7 lifts feeder 1 off the floor, so there are none)
+STRESS = {"ieee33": (1.3, 6.0, 1.0), "ieee123": (3.9, 12.0, 1.0), "cigre-mv": (1.05, 4.0, 0.0)}
 
 
 @dataclass(frozen=True)
@@ -50,13 +58,14 @@ def _hours(
     return g.p_load_mw * s, g.q_load_mvar * s, avail, price_usd, ci
 
 
-def cases(name: NetworkName, n_random: int = 200) -> list[Case]:
+def cases(name: Network, n_random: int = 200) -> list[Case]:
     """Blocks of 8 hours of each kind (the reference clears each block in one call)."""
     g = load_grid(name)
-    heavy, infeasible = STRESS[name]
+    heavy, infeasible, res = STRESS[g.name]
     rng = np.random.default_rng(18)
     out = [Case("random", g, _hours(g, rng, 8)) for _ in range(n_random // 8)]
-    out.append(Case("voltage floor", g, _hours(g, rng, 8, (heavy * 0.98, heavy * 1.02), (55, 65))))
+    p, q, avail, price, ci = _hours(g, rng, 8, (heavy * 0.98, heavy * 1.02), (55, 65))
+    out.append(Case("voltage floor", g, (p, q, avail * res, price, ci)))
     i_max = g.i_max_pu.copy()
     i_max[g.from_bus == 0] *= 0.2  # the substation's lines at a fifth, the import cheap
     lines = replace(g, i_max_pu=i_max)
@@ -101,9 +110,10 @@ def rel(got: np.ndarray, ref: np.ndarray) -> float:
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_the_fast_path_publishes_the_references_values(name: NetworkName) -> None:
+def test_the_fast_path_publishes_the_references_values(name: Network) -> None:
     worst: dict[str, float] = {}
-    agent_bus = np.array([load_grid(name).bus_index(a) for a in load_scenario(name).agent_ids])
+    g = load_grid(name)
+    agent_bus = np.array([g.bus_index(a) for a in load_scenario(SCENARIOS[g.name]).agent_ids])
     statuses: dict[str, set[str]] = {}
     binding = {"voltage floor": 0, "line limits": 0}  # hours where that limit binds
     for case in cases(name):
@@ -127,7 +137,7 @@ def test_the_fast_path_publishes_the_references_values(name: NetworkName) -> Non
     assert statuses["random"] == {"optimal"}
     assert statuses["infeasible"] == {"solver_error: infeasible"}
     assert statuses["not cleared"] == {"solver_error: non-finite input price"}
-    print(name, {k: f"{v:.1e}" for k, v in worst.items()})
+    print(g.name, {k: f"{v:.1e}" for k, v in worst.items()})
 
 
 def test_a_solver_without_an_answer_reports_the_references_status() -> None:
