@@ -17,7 +17,7 @@ from dso_service.feeder import Feeder, Network
 from dso_service.grid import Grid, load_grid
 from dso_service.opf import OPF
 
-CIGRE_MV_SCENARIO = Path(__file__).parents[1] / "examples" / "cigre_mv" / "scenario.toml"
+CIGRE_MV_SCENARIO = Path(__file__).parents[1] / "examples" / "cigre_mv" / "cigre-mv.toml"
 CIGRE_MV = Feeder.model_validate(
     tomllib.loads(CIGRE_MV_SCENARIO.read_text())["network"],
     context={"base_dir": str(CIGRE_MV_SCENARIO.parent)},

@@ -22,14 +22,14 @@ from tests.grid_fixtures import CIGRE_MV, CIGRE_MV_SCENARIO
 from tests.runs import fast_scenario, lcdm, metrics
 
 
-def _variant(tmp_path: Path, old: str, new: str, file: str = "scenario.toml") -> Path:
+def _variant(tmp_path: Path, old: str, new: str, file: str = "cigre-mv.toml") -> Path:
     """The example's folder copied to ``tmp_path`` with ``old`` replaced by ``new`` in ``file``."""
     folder = tmp_path / "cigre"
     shutil.copytree(CIGRE_MV_SCENARIO.parent, folder)
     text = (folder / file).read_text()
     assert old in text
     (folder / file).write_text(text.replace(old, new))
-    return folder / "scenario.toml"
+    return folder / "cigre-mv.toml"
 
 
 def test_the_example_scenario_brings_a_feeder_not_in_the_repository() -> None:
@@ -48,14 +48,14 @@ def test_the_example_scenario_brings_a_feeder_not_in_the_repository() -> None:
         pytest.param(
             '"10"',
             '"99"',
-            "scenario.toml",
+            "cigre-mv.toml",
             r"agents: \['99'\] are not buses of network cigre-mv \(its buses: 0, 1, 2, ",
             id="agent-at-no-bus",
         ),
         pytest.param(
             "[network]\nsource",
             'network = "cigre"\n[nowhere]\nsource',
-            "scenario.toml",
+            "cigre-mv.toml",
             r"network\n.*'cigre' is not a built-in network \('ieee33', 'ieee123'\); bring a "
             r"feeder as a \[network\] table",
             id="not-built-in",
@@ -63,14 +63,14 @@ def test_the_example_scenario_brings_a_feeder_not_in_the_repository() -> None:
         pytest.param(
             'assets = "assets.toml"',
             'assets = "none.toml"',
-            "scenario.toml",
+            "cigre-mv.toml",
             r"network\.feeder\n.*assets: no asset file .*none\.toml",
             id="no-asset-file",
         ),
         pytest.param(
             'source = "pandapower.networks:create_cigre_network_mv"',
             'source = "cigre.json"',
-            "scenario.toml",
+            "cigre-mv.toml",
             r"source: no pandapower JSON file .*cigre\.json",
             id="no-network-file",
         ),
