@@ -7,7 +7,9 @@ Each repeat draws E fresh hours (nominal loads scaled 0.5..1.1 per bus, renewabl
 0..1 of capacity, price 20..200 $/MWh; seeded) and clears them on every path in turn: the
 reference (``OPF``: the cvxpy block of E hours) and the fast path (``FastOPF``: one problem per
 day) with each of ``threads`` worker threads. "whole" is the wall time of ``solve_batch``
-(parameters, Clarabel, results) divided by E; "clarabel" is the solver's own reported time
+(parameters, Clarabel, results) divided by E; "cpu" the process's CPU time for the call (all
+threads; on a loaded machine it shows the work where wall time shows the wait) divided by E;
+"clarabel" is the solver's own reported time
 for the same call divided by E; "speed-up" is the median over repeats of the reference's whole
 time over this path's on the same hours (paired, robust to load drift). The first call per
 path builds its problem and is reported as "build". "max rel" is the largest difference of
@@ -36,6 +38,7 @@ class BenchRow:
     path: str  # "reference" or "fast xT" (T worker threads)
     build_s: float
     whole_ms: float
+    cpu_ms: float  # CPU time of the process (all threads) per instance, median over repeats
     clarabel_ms: float
     speedup: float  # median over repeats of reference whole / this path's whole (NaN alone)
     max_rel: float  # largest DLMP difference from the reference, relative (NaN without it)
@@ -84,15 +87,17 @@ def bench(
             build[name] = time.perf_counter() - t0
     whole: dict[str, list[float]] = {k: [] for k in solvers}
     own: dict[str, list[float]] = {k: [] for k in solvers}
+    cpu: dict[str, list[float]] = {k: [] for k in solvers}
     rel: dict[str, float] = dict.fromkeys(solvers, 0.0)
     n_opt = dict.fromkeys(solvers, 0)
     for _ in range(repeats):
         args = _hours(grid, n_envs, rng)
         out = {}
         for name, opf in solvers.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out[name] = opf.solve_batch(*args)
             whole[name].append((time.perf_counter() - t0) / n_envs)
+            cpu[name].append((time.process_time() - c0) / n_envs)
             # each result holds its share of the call's Clarabel time
             own[name].append(sum(r.solve_time_s for r in out[name]) / n_envs)
             n_opt[name] += sum(r.status == "optimal" for r in out[name])
@@ -110,6 +115,7 @@ def bench(
                 name,
                 build[name],
                 1e3 * float(np.median(whole[name])),
+                1e3 * float(np.median(cpu[name])),
                 1e3 * float(np.median(own[name])),
                 float(speedup),
                 rel[name] if ref else float("nan"),
@@ -129,12 +135,13 @@ def bench_table(rows: list[BenchRow]) -> str:
     """The rows as the fixed-width table ``lcdm bench opf`` prints."""
     lines = [
         f"{'network':<8} {'E':>3} {'path':<10} {'build s':>8} {'whole ms/inst':>14} "
-        f"{'clarabel ms/inst':>17} {'speed-up':>9} {'max rel':>8} {'optimal':>9}"
+        f"{'cpu ms/inst':>12} {'clarabel ms/inst':>17} {'speed-up':>9} {'max rel':>8} "
+        f"{'optimal':>9}"
     ]
     for r in rows:
         lines.append(
             f"{r.network:<8} {r.n_envs:>3} {r.path:<10} {r.build_s:>8.3f} {r.whole_ms:>14.3f} "
-            f"{r.clarabel_ms:>17.3f} {r.speedup:>9.2f} {r.max_rel:>8.1e} "
+            f"{r.cpu_ms:>12.3f} {r.clarabel_ms:>17.3f} {r.speedup:>9.2f} {r.max_rel:>8.1e} "
             f"{r.n_optimal:>4}/{r.n_solved:<4}"
         )
     return "\n".join(lines)
