@@ -18,7 +18,8 @@ thread, days spread over ``threads`` threads. Every solver is set up on the same
 so its equilibration, and therefore every hour's result, does not depend on which thread or
 after which hours it was solved. An hour that ends ``optimal_inaccurate`` (Clarabel met only
 its reduced tolerances: about 1 in 200 random hours) is solved again by a solver set up on that
-hour, as the reference re-solves such a block hour by hour. The answer is the reference's to
+hour with shorter steps (``RETRY_SETTINGS``), as the reference re-solves such a block hour by
+hour. The answer is the reference's to
 the solver's tolerance (docs/experiments.md#fast-opf); statuses are the reference's strings.
 Unlike the reference's block, an hour that cannot be cleared fails alone, not with the E - 1
 others of its call.
@@ -54,6 +55,11 @@ FAST_SETTINGS: dict[str, bool] = {"iterative_refinement_enable": False}
 """On top of the reference's: no iterative refinement of the KKT solves. It takes 45% of the
 solve time here and moves the answer by ~3e-9 relative, far below the solver's tolerance
 (docs/experiments.md#fast-opf); an hour short of full accuracy is solved again with it."""
+RETRY_SETTINGS: dict[str, float] = {"max_step_fraction": 0.95}
+"""For an hour that ended ``optimal_inaccurate``: a solver set up on that hour, with iterative
+refinement and steps of at most 95% of the way to the cone's boundary (Clarabel's default
+99%). Every such hour measured then finished at full accuracy, 1-2 iterations more; the
+reference's own hour-by-hour retry left 2 of the 3 in the ieee123 evaluation unfinished."""
 _PARAMS = ("p_load", "q_load", "shed_max", "res_avail", "price")
 _VARS = ("v", "P", "Q", "i_sq", "pg", "qg", "res_frac", "shed_frac", "p_grid", "q_grid")
 
@@ -160,10 +166,11 @@ class HourProgram:
 
     def new_solver(self, theta: np.ndarray | None = None) -> clarabel.DefaultSolver:
         """A Clarabel solver open to data updates: set up on the nominal hour with
-        ``FAST_SETTINGS``, or on the hour ``theta`` with the reference's settings alone."""
+        ``FAST_SETTINGS``, or on the hour ``theta`` with ``RETRY_SETTINGS``."""
         settings = clarabel.DefaultSettings()
         settings.verbose = False
-        for key, value in {**self.opts, **(FAST_SETTINGS if theta is None else {})}.items():
+        extra = FAST_SETTINGS if theta is None else RETRY_SETTINGS
+        for key, value in {**self.opts, **extra}.items():
             setattr(settings, key, value)
         settings.presolve_enable = False
         settings.input_sparse_dropzeros = False
@@ -206,7 +213,8 @@ class FastOPF(OPFSolver):
 
     def _one(self, theta: np.ndarray) -> tuple[str, np.ndarray, np.ndarray, float]:
         """Solve one hour in this thread's solver; an hour that ends just short of full
-        accuracy is solved again by a solver set up (equilibrated) on that hour itself."""
+        accuracy is solved again by a solver set up (equilibrated) on that hour itself, with
+        ``RETRY_SETTINGS``."""
         prog = self.program
         try:
             solver = self._solver()

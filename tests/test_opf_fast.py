@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from deploy.scenario.model import load_scenario
 from dso_service.carbon import nodal_intensity
 from dso_service.feeder import Network
 from dso_service.grid import Grid, load_grid
-from dso_service.opf import OPF, OPFResult, OPFSolver
+from dso_service.opf import OPF, OPFResult, OPFSolver, model_bounds
 from dso_service.opf_choice import make_opf
 from dso_service.opf_fast import FastOPF
 from tests.grid_fixtures import CIGRE_MV, CIGRE_MV_SCENARIO
@@ -190,3 +191,23 @@ def test_make_opf_builds_each_path_and_names_a_bad_one() -> None:
         make_opf(g, "cvxpy")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="threads: 0"):
         FastOPF(g, threads=0)
+
+
+def test_hours_the_first_solve_leaves_inaccurate_are_cleared_by_the_retry() -> None:
+    """Three hours of an ieee123 evaluation (an untrained team's bids on the test days) on
+    which the persistent solver, and a fresh one with the reference's settings, stop at
+    ``optimal_inaccurate`` (the reference leaves two of them not cleared): the retry with
+    shorter steps (``RETRY_SETTINGS``) clears all three."""
+    g = load_grid("ieee123")
+    hard = np.load(Path(__file__).parent / "data" / "opf_hard_hours_ieee123.npz")
+    args = tuple(hard[k] for k in ("p_load_mw", "q_load_mvar", "res_avail_mw"))
+    args += (hard["price_usd_per_mwh"], hard["grid_ci_t_per_mwh"])
+    fast = FastOPF(g)
+    prog = fast.program
+    for e in range(3):
+        bounds = model_bounds(g, *(a[e : e + 1] for a in args[:3]))
+        theta = prog.theta({**{k: a[0] for k, a in bounds.items()}, "price": args[3][e : e + 1]})
+        first = prog.new_solver()
+        first.update(q=prog.q(theta), A=prog.a_values(theta), b=prog.b(theta))
+        assert str(first.solve().status) == "AlmostSolved"
+    assert [r.status for r in fast.solve_batch(*args)] == ["optimal"] * 3
