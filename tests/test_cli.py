@@ -27,7 +27,7 @@ from load_agent.learners import Learner
 from load_agent.loads import LoadParams
 from load_agent.metrics_log import append_metrics, metrics_rows
 
-KNOWN_VERBS = {"up", "eval", "router", "report", "faults", "bench"}
+KNOWN_VERBS = {"up", "eval", "router", "report", "faults", "bench", "sites"}
 PLAN = Path(deploy.faults.__file__).parent / "combined.toml"
 
 

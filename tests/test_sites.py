@@ -21,7 +21,7 @@ from bus_schema.jsonlog import read_log
 from deploy.bus import tls
 from deploy.run.spec import RunSpec
 from deploy.sites.check import check_sites
-from deploy.sites.plan import PLAN_FILE, START, SitePlan, plan_sites
+from deploy.sites.plan import PLAN_FILE, START, SitePlan, plan_sites, renew
 from tests.runs import fast_scenario
 
 
@@ -118,6 +118,18 @@ def test_sites_check_names_the_file_and_the_reason(tmp_path: Path) -> None:
     assert check_sites(tmp_path, offline=True) == [
         f"{tmp_path / PLAN_FILE}: missing (not a bundle of lcdm sites plan)"
     ]
+
+
+def test_renew_issues_a_fresh_identity_the_check_accepts(tmp_path: Path) -> None:
+    _plan(tmp_path, "tls/127.0.0.1:7447")
+    b = tmp_path / "bundle"
+    before = {p: (b / p / "tls" / f"{p}.pem").read_bytes() for p in ("agent-12", "router")}
+    for party in before:
+        renew(b, party)
+        assert (b / party / "tls" / f"{party}.pem").read_bytes() != before[party]
+    assert check_sites(b, offline=True) == []
+    with pytest.raises(ValueError, match="not in"):
+        renew(b, "mallory")
 
 
 def _free_port() -> int:

@@ -222,6 +222,14 @@ def add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     bt.add_argument(
         "--repeats", type=int, default=3, help="trainings per --groups value (default 3)"
     )
+    bt.add_argument(
+        "--transports",
+        nargs="+",
+        choices=["tcp", "tls"],
+        default=["tcp"],
+        help="one training per transport each repeat; with both, the TLS/tcp rate ratio "
+        "(default tcp)",
+    )
     bt.set_defaults(func=cmd_bench_train)
     bs = what.add_parser(
         "scale",
@@ -261,7 +269,14 @@ def cmd_bench_opf(args: argparse.Namespace) -> int:
 def cmd_bench_train(args: argparse.Namespace) -> int:
     from deploy.experiments.bench_train import bench_train
 
-    return bench_train(args.n_envs, args.episodes, args.scenario, tuple(args.groups), args.repeats)
+    return bench_train(
+        args.n_envs,
+        args.episodes,
+        args.scenario,
+        tuple(args.groups),
+        args.repeats,
+        tuple(args.transports),
+    )
 
 
 def cmd_bench_scale(args: argparse.Namespace) -> int:

@@ -60,6 +60,17 @@ def add_sites(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: l
         help="where each party's folder goes on its machine (the units' working directory)",
     )
     pl.set_defaults(func=cmd_plan)
+    rn = verbs.add_parser(
+        "renew",
+        help="a fresh key and certificate for one party (TLS bundles)",
+        description="Issue a fresh key and certificate for PARTY into DIR/PARTY/tls/ (same "
+        "common name: the ACL is unchanged) from the bundle's CA (DIR/ca, or --ca). Copy that "
+        "folder's tls/ to its machine and restart the party.",
+    )
+    rn.add_argument("dir", type=Path, help="the bundle's directory")
+    rn.add_argument("party", help="the party's name, e.g. agent-12 or router")
+    rn.add_argument("--ca", type=Path, default=None, help="the CA directory (default DIR/ca)")
+    rn.set_defaults(func=cmd_renew)
     ck = verbs.add_parser(
         "check",
         help="validate a bundle: certificates, endpoints, ACL",
@@ -101,3 +112,12 @@ def cmd_check(args: argparse.Namespace) -> int:
     if not errors:
         print(f"{args.dir}: ok")
     return 1 if errors else 0
+
+
+def cmd_renew(args: argparse.Namespace) -> int:
+    from deploy.sites.plan import renew
+
+    identity = renew(args.dir, args.party, args.ca)
+    print(f"{args.party}: new key {args.dir / args.party / identity.key}, certificate "
+          f"{args.dir / args.party / identity.certificate}")  # fmt: skip
+    return 0

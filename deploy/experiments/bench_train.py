@@ -8,7 +8,9 @@ one batch, measured right before and after each repeat's trainings (their mean, 
 change during the repeat is split); the ratio (median over repeats of each
 training's ratio to its own baseline) says what the distribution costs. Each repeat trains
 once per ``--groups`` value (the DSO clearing the days in that many groups, overlapping the
-agents' bids: docs/design.md#overlapped-clearing), back to back, so they see the same load.
+agents' bids: docs/design.md#overlapped-clearing) and per ``--transports`` value (tcp, or
+mutual TLS on every link), back to back, so they see the same load; the cost of TLS is the
+median over repeats of each TLS training's rate over its repeat's tcp one.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from bus_schema.jsonlog import read_log
+from deploy.bus.router import Transport
 from deploy.run.layout import Phase
 from deploy.run.phase import PhaseResult, run_phase
 from deploy.run.spec import RunSpec
@@ -60,7 +63,7 @@ def bare_clearing_steps_per_s(
 
 
 def train_steps_per_s(
-    scenario: str, n_envs: int, episodes: int, n_groups: int
+    scenario: str, n_envs: int, episodes: int, n_groups: int, transport: Transport = "tcp"
 ) -> tuple[float, PhaseResult]:
     """Median env-steps/s over the episodes of one short cmacpo training over the bus."""
     with tempfile.TemporaryDirectory(prefix="lcdm-bench-") as tmp:
@@ -69,7 +72,7 @@ def train_steps_per_s(
             scenario=scenario, algo="cmacpo", episodes=episodes, n_envs=n_envs, seed=0,
             run="bench", clear_groups=n_groups,
         )  # fmt: skip
-        result = run_phase(spec, Phase(run_dir, "train"), episodes, n_envs)
+        result = run_phase(spec, Phase(run_dir, "train"), episodes, n_envs, transport=transport)
         if not result.ok:
             raise RuntimeError(f"bench: training failed: {result.exit_codes}")
         walls = [
@@ -86,34 +89,44 @@ def bench_train(
     scenario: str = "ieee33",
     groups: tuple[int, ...] = (1,),
     repeats: int = 1,
+    transports: tuple[Transport, ...] = ("tcp",),
 ) -> int:
     load = os.getloadavg()
-    bus: dict[int, list[float]] = {g: [] for g in groups}
+    bus: dict[tuple[int, str], list[float]] = {(g, t): [] for g in groups for t in transports}
     bare: list[float] = []
     result: PhaseResult | None = None
     for r in range(repeats):
         before = bare_clearing_steps_per_s(scenario, n_envs)
         for g in groups:
-            try:
-                rate, result = train_steps_per_s(scenario, n_envs, episodes, g)
-            except RuntimeError as exc:
-                print(exc, file=sys.stderr)
-                return 1
-            bus[g].append(rate)
-            print(
-                f"repeat {r + 1}/{repeats}, {g} group(s): {rate:.1f} env-steps/s", file=sys.stderr
-            )  # noqa: E501
+            for t in transports:
+                try:
+                    rate, result = train_steps_per_s(scenario, n_envs, episodes, g, t)
+                except RuntimeError as exc:
+                    print(exc, file=sys.stderr)
+                    return 1
+                bus[g, t].append(rate)
+                print(
+                    f"repeat {r + 1}/{repeats}, {g} group(s), {t}: {rate:.1f} env-steps/s",
+                    file=sys.stderr,
+                )
         bare.append((before + bare_clearing_steps_per_s(scenario, n_envs)) / 2)
     load_after = os.getloadavg()
     print(f"scenario {scenario}, cmacpo, E = {n_envs}, {episodes} episodes, {repeats} repeat(s)")
     print(f"bare batched OPF (one batch of E): {statistics.median(bare):8.1f} env-steps/s")
     for g in groups:
-        ratios = [b / a for b, a in zip(bus[g], bare, strict=True)]
-        print(
-            f"over the bus, {g} group(s): {statistics.median(bus[g]):8.1f} env-steps/s, "
-            f"ratio bus/bare {statistics.median(ratios):.3f} "
-            f"(repeats {' '.join(f'{x:.3f}' for x in ratios)})"
-        )
+        for t in transports:
+            ratios = [b / a for b, a in zip(bus[g, t], bare, strict=True)]
+            print(
+                f"over the bus ({t}), {g} group(s): {statistics.median(bus[g, t]):8.1f} "
+                f"env-steps/s, ratio bus/bare {statistics.median(ratios):.3f} "
+                f"(repeats {' '.join(f'{x:.3f}' for x in ratios)})"
+            )
+        if "tcp" in transports and "tls" in transports:
+            tls = [s / c for s, c in zip(bus[g, "tls"], bus[g, "tcp"], strict=True)]
+            print(
+                f"TLS/tcp, {g} group(s): {statistics.median(tls):.3f} "
+                f"(repeats {' '.join(f'{x:.3f}' for x in tls)})"
+            )
     for g in groups:
         if g > 1:
             grouped = bare_clearing_steps_per_s(scenario, n_envs, n_groups=g)

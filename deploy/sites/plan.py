@@ -254,3 +254,18 @@ def plan_sites(
         _write(folder / f"lcdm-{party.name}.service", systemd_unit(party, plan), mode=0o644)
     _write(out / PLAN_FILE, plan.model_dump_json(indent=1), mode=0o644)
     return plan
+
+
+def renew(bundle: Path, party: str, ca_dir: Path | None = None) -> tls.Identity:
+    """A fresh key and certificate for ``party`` of the bundle (same common name, so the ACL
+    is unchanged; the router's naming the same hosts), issued by the CA in ``ca_dir``
+    (default ``bundle/ca``): copy its folder's ``tls/`` to its machine and restart it."""
+    plan = SitePlan.model_validate_json((Path(bundle) / PLAN_FILE).read_text())
+    if plan.transport != "tls":
+        raise ValueError(f"{bundle / PLAN_FILE}: a tcp bundle has no certificates")
+    if party not in {p.name for p in plan.parties}:
+        raise ValueError(f"party {party!r}: not in {bundle / PLAN_FILE}")
+    ca = tls.load_authority(ca_dir or Path(bundle) / CA_DIR)
+    folder = Path(bundle) / party
+    hosts = router_hosts(plan.router, plan.listen) if party == ROUTER else []
+    return _identity(ca, folder, party, hosts)
