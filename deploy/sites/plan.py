@@ -111,11 +111,11 @@ def systemd_unit(party: Party, plan: SitePlan) -> str:
     restarted on failure (a process resumes from its checkpoint), SIGTERM to stop (every
     process closes its session and exits 0 on it), writing only its own folder."""
     folder = f"{plan.install_dir}/{party.name}"
-    after = "" if party.role == "router" else "lcdm-router.service "
+    after = "network-online.target" + ("" if party.role == "router" else " lcdm-router.service")
     return f"""[Unit]
 Description=lcdm {party.name} ({party.role}) of run {plan.run}
 Wants=network-online.target
-After=network-online.target {after}
+After={after}
 
 [Service]
 Type=exec
