@@ -4,7 +4,8 @@ Per attempt of an episode: publish EpisodeStart, then for t = 0..T and each grou
 publish Signal(t) (cleared results of hour t-1, forecast for hour t), collect the expected
 agents' bids for the group's hour t, re-publishing the Signal to those still missing (a lost
 bid or signal costs a short retry, not the deadline), impute what the deadline leaves missing,
-and clear the group's days in one batched OPF. After hour T-1 decide whether the attempt
+and clear the group's days in one OPF call (``DSOConfig.opf``: by default the fast path, one
+problem per day on ``opf_threads`` threads). After hour T-1 decide whether the attempt
 counts (``Timing.void_imputed_share``), say so in the last Signal, and wait for the Ready of the
 agents still in it. All the physics is in ``market``, who is waited for in ``attendance``; this
 file only moves bytes and keeps time.
