@@ -4,8 +4,8 @@ An agent process spends about 2 s of CPU importing torch before it does anything
 about 1 s importing cvxpy; a phase starts six of them, and every restart after a crash pays it
 again. The fork server imports those modules once (``PRELOAD``) and then forks one child per
 request, each running ``python -m MODULE ARGS`` as its own OS process with its own pid, session,
-stderr file and private config, exactly as if exec'd: the child returns from :func:`serve` and
-runs the module as ``__main__``, then leaves through the interpreter's normal exit.
+stderr file and private config, as if exec'd: the child returns from :func:`serve`, runs the
+module as ``__main__`` and exits with its status (:func:`main`).
 
 Zenoh forbids a fork once a session is open; the server opens none (its children open their
 own). The server is single-threaded (a fork copies only the forking thread, so a lock held by
@@ -21,6 +21,8 @@ The client side, :class:`ForkServer`, hands out :class:`Forked` handles with the
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import importlib
 import os
 import runpy
@@ -29,6 +31,7 @@ import signal
 import subprocess
 import sys
 import threading
+import traceback
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict
@@ -218,9 +221,34 @@ class ForkServer:
         self._reader.join()
 
 
+def _exit_code(e: SystemExit) -> int:
+    """The status ``sys.exit(e.code)`` gives (a message is printed, status 1)."""
+    if e.code is None or isinstance(e.code, int):
+        return e.code or 0
+    print(e.code, file=sys.stderr)
+    return 1
+
+
 def main() -> None:
+    """Serve; in a child, run its module as ``__main__`` and leave with its exit status after
+    the atexit handlers (logging's flush among them) and a flush of the standard streams, but
+    without the interpreter's finalization: with torch and cvxpy loaded it took 1-4 s, which a
+    phase's stop waited for (every process closes its session and files in with-blocks)."""
     req = serve(tuple(sys.argv[1:]) or PRELOAD)
-    runpy.run_module(req.module, run_name="__main__", alter_sys=True)
+    code = 0
+    try:
+        runpy.run_module(req.module, run_name="__main__", alter_sys=True)
+    except SystemExit as e:
+        code = _exit_code(e)
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    finally:
+        atexit._run_exitfuncs()
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(ValueError, OSError):  # closed by the module, or gone
+                stream.flush()
+        os._exit(code)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """How fast ``lcdm view`` starts: seconds from its spawn to the page answering, and to the
 first document that carries the feeder (scenario, grid and layout loaded), as medians.
 
-Usage: ``python scripts/measure_view_start.py RECORDING.mcap RUN_DIR [--runs N]`` (a recording
+Usage: ``python -m tests.measure_view_start RECORDING.mcap RUN_DIR [--runs N]`` (a recording
 and a run directory of the same run, e.g. ``lcdm up --record R.mcap --run-dir R``).
 """
 
