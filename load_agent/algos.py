@@ -1,7 +1,8 @@
 """The algorithms as data: what each one shares, constrains and steps with.
 
 ``ALGOS`` is the one table; the learner branches on an algorithm's ``AlgoSpec`` fields, never on
-its name, and the launcher and the CLI take their choices from it.
+its name. ``load_agent.learner_kind`` turns each name into a ``LearnerKind`` (what the launcher
+and the CLI need), as it turns a plug-in ``module:Class`` into one.
 
 | algo         | loads | actor reward r_t             | critic input | cost constraint     | step |
 |--------------|-------|------------------------------|--------------|---------------------|------|

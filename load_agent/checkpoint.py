@@ -17,7 +17,7 @@ import torch
 
 from bus_schema.files import atomic_write_bytes
 from load_agent.config import AgentConfig
-from load_agent.learners import Learner
+from load_agent.learner_kind import make_learner
 
 CHECKPOINT_FILE = "checkpoint.pt"
 
@@ -79,6 +79,7 @@ def check_checkpoint(cfg: AgentConfig) -> None:
     if (ckpt := load_checkpoint(cfg.checkpoint_dir)) is None:
         return
     try:
-        Learner(cfg.learner, cfg.loads, len(cfg.agent_ids), cfg.n_res).load_state_dict(ckpt.learner)
+        learner = make_learner(cfg.learner, cfg.loads, len(cfg.agent_ids), cfg.n_res)
+        learner.load_state_dict(ckpt.learner)
     except ValueError as err:
         raise ValueError(f"{cfg.checkpoint_dir / CHECKPOINT_FILE}: learner.{err}") from None

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bus_schema.faults import MessageFaults
 from bus_schema.timing import Timing
-from load_agent.learner_config import LearnerConfig
+from load_agent.learner_kind import LearnerSpec
 from load_agent.loads import LoadParams
 
 
@@ -30,7 +30,7 @@ class AgentConfig(BaseModel):
         description="own meter data: [n_loads][365 days][24 h] uncontrollable load, MW"
     )
     n_res: int = Field(ge=0, description="renewable units in the public forecast")
-    learner: LearnerConfig
+    learner: LearnerSpec = Field(description="which learner, its seed and its settings")
     neighbours: list[str] = Field(default_factory=list, description="graph neighbours' ids")
     weights: dict[str, float] = Field(
         default_factory=dict, description="consensus weights (53): own id and each neighbour"

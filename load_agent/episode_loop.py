@@ -17,7 +17,7 @@ from typing import Protocol
 import numpy as np
 
 from load_agent.consensus import consensus_distance, mix, weights_row
-from load_agent.learners import Learner
+from load_agent.learner_interface import AgentLearner, checked_demand
 from load_agent.observation import ObservedClearing, PublicInputs
 
 
@@ -70,7 +70,7 @@ class EpisodeLog:
 
 
 def consensus_round(
-    groups: Sequence[tuple[Learner, Sequence[int]]],
+    groups: Sequence[tuple[AgentLearner, Sequence[int]]],
     agent_ids: Sequence[str],
     edges: Sequence[tuple[str, str]],
 ) -> float:
@@ -89,7 +89,7 @@ def consensus_round(
 
 
 def run_days(
-    groups: Sequence[tuple[Learner, Sequence[int]]],
+    groups: Sequence[tuple[AgentLearner, Sequence[int]]],
     market: Market,
     episodes: Iterable[Days],
     edges: Sequence[tuple[str, str]],
@@ -112,7 +112,10 @@ def run_days(
             inp = market.inputs(days, t, last)
             demand = np.zeros((n_envs, n_agents))
             for learner, cols in groups:
-                demand[:, list(cols)] = learner.act(inp, deterministic)
+                own = learner.act(inp, deterministic)
+                demand[:, list(cols)] = checked_demand(
+                    type(learner).__name__, own, n_envs, len(cols)
+                )
             last = market.clear(days, t, demand)
             for learner, cols in groups:
                 c = list(cols)

@@ -1,12 +1,11 @@
-"""A learner's hyper-parameters: what crosses the file boundary into an agent's private config
-(and what ``lcdm up --set`` may change). Kept apart from ``learners`` so that reading or writing
-a config (the launcher, ``lcdm up``'s checks) does not load torch."""
+"""The built-in learners' hyper-parameters: their settings model, what ``lcdm up --set`` may
+change for them (``load_agent.learner_kind``). Kept apart from ``learners`` so that reading or
+writing a config (the launcher, ``lcdm up``'s checks) does not load torch."""
 
 from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from load_agent.algos import Algo
 from load_agent.observation import ObsScales
 
 CG_ITERS = 10
@@ -23,11 +22,11 @@ instances); a residual of 1e-5 left errors up to 3.4e-5, 1e-6 up to 2.2e-6."""
 
 
 class LearnerConfig(BaseModel):
-    """Hyper-parameters of a learner (defaults from Table II where it gives them)."""
+    """Hyper-parameters of the built-in learners (defaults from Table II where it gives them);
+    the algorithm and the seed are the learner's ``LearnerSetup``."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    algo: Algo
     gamma: float = Field(0.95, gt=0, le=1, description="reward discount (Table II)")
     gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda (Table II)")
     cost_gamma: float = Field(1.0, gt=0, le=1, description="cost discount (1: undiscounted c)")
@@ -66,4 +65,3 @@ class LearnerConfig(BaseModel):
         "advantages, and estimate its share of J_C over every past training day",
     )
     obs_scales: ObsScales = ObsScales()
-    seed: int = 0

@@ -44,7 +44,8 @@ from load_agent.batch import ActorBatch, weighted_mean
 from load_agent.critics import ValueNet, from_vector, to_vector
 from load_agent.gae import gae
 from load_agent.learner_config import LearnerConfig
-from load_agent.loads import LoadParams, LoadState, load_mw, settle
+from load_agent.learner_interface import LearnerSetup
+from load_agent.loads import LoadState, load_mw, settle
 from load_agent.observation import PRIVATE_DIM, PublicInputs, observe, public_dim
 from load_agent.policy import HybridAction, HybridDist, HybridPolicy
 
@@ -99,34 +100,29 @@ def _flat(tensors: Sequence[Tensor]) -> Tensor:
 
 
 class Learner:
-    """One learner over ``loads``; what ``cfg.algo`` changes is its ``AlgoSpec``
-    (``load_agent.algos.ALGOS``)."""
+    """One built-in learner over ``setup.loads``; what ``setup.algo`` changes is its ``AlgoSpec``
+    (``load_agent.algos.ALGOS``). It implements ``load_agent.learner_interface.SharingLearner``
+    and is built, like a plug-in, by ``load_agent.learner_kind.make_learner``."""
 
-    def __init__(
-        self,
-        cfg: LearnerConfig,
-        loads: Sequence[LoadParams],
-        n_agents_public: int,
-        n_res: int,
-        horizon: int = 24,
-    ) -> None:
+    def __init__(self, cfg: LearnerConfig, setup: LearnerSetup) -> None:
         self.cfg = cfg
-        self.loads = list(loads)
-        self.horizon = horizon
-        self.spec = ALGOS[cfg.algo]
+        self.algo = setup.algo
+        self.loads = list(setup.loads)
+        self.horizon = setup.horizon
+        self.spec = ALGOS[setup.algo]  # type: ignore[index]
         self.centralised = self.spec.centralised
         if not self.centralised and len(self.loads) != 1:
-            raise ValueError(f"{cfg.algo} is a networked algorithm: one load per learner")
+            raise ValueError(f"{self.algo} is a networked algorithm: one load per learner")
         self.shares_critic = self.spec.shares_critic
         self.learns = self.spec.learns
         self.allowance_t = float(sum(p.allowance_t for p in self.loads))
         self.n_loads = len(self.loads)
-        self.d_pub = public_dim(n_agents_public, n_res)
+        self.d_pub = public_dim(setup.n_agents, setup.n_res)
         d_obs = self.d_pub + self.n_loads * PRIVATE_DIM
 
         ids = ",".join(p.agent_id for p in self.loads)
         torch_seed, np_seed = np.random.SeedSequence(
-            [cfg.seed, zlib.crc32(ids.encode())]
+            [setup.seed, zlib.crc32(ids.encode())]
         ).generate_state(2)
         gen = torch.Generator().manual_seed(int(torch_seed))
         self._sampling_seed = int(np_seed)
@@ -304,7 +300,7 @@ class Learner:
         """Everything needed to resume exactly at an episode boundary (all randomness is
         ``self.rng``; torch's global generator is never used after construction)."""
         state = {
-            "algo": self.cfg.algo,
+            "algo": self.algo,
             "episode": self.episode,
             "multiplier": self.multiplier,
             "exo_cost": (self._exo_cost_sum, self._exo_days),
@@ -319,10 +315,8 @@ class Learner:
     def load_state_dict(self, d: dict[str, Any]) -> None:
         """Resume from ``state_dict()``'s output; ValueError ``"<field>: <why>"`` when it is not
         this learner's (another algorithm, network size or version of the code)."""
-        if d.get("algo") != self.cfg.algo:
-            raise ValueError(
-                f"algo: state of a {d.get('algo')} learner, this one is {self.cfg.algo}"
-            )
+        if d.get("algo") != self.algo:
+            raise ValueError(f"algo: state of a {d.get('algo')} learner, this one is {self.algo}")
         d = copy.deepcopy(d)
         with _field("episode"):
             self.episode = int(d["episode"])
@@ -350,7 +344,7 @@ class Learner:
 
     def _shared(self) -> list[nn.Module]:
         if not self.shares_critic:
-            raise RuntimeError(f"{self.cfg.algo} does not share its critic")
+            raise RuntimeError(f"{self.algo} does not share its critic")
         return [self.value]
 
     def _group(self, group: int) -> _Group:

@@ -1,9 +1,9 @@
 """The agent's training metrics: one row per load and training episode.
 
-The rows go to a CSV file (columns ``METRIC_FIELDS``; ``deploy.metrics`` reads it for the
-progress line and ``lcdm report``) and, with ``--tensorboard``, as the same values to
-TensorBoard (``metric_scalars``). Values the algorithm does not compute are NaN (empty
-``cpo_case``).
+The rows go to a CSV file (columns ``METRIC_FIELDS``, then the learner's own ``metric_names``;
+``deploy.metrics`` reads it for the progress line and ``lcdm report``) and, with
+``--tensorboard``, as the same values to TensorBoard (``metric_scalars``). Values the algorithm
+does not compute are NaN (empty ``cpo_case``).
 """
 
 from __future__ import annotations
@@ -35,7 +35,8 @@ METRIC_FIELDS = [
     "neighbours_heard",
     "imputed_hours",
 ]
-_DIAGNOSTICS = ("kl", "lam", "nu", "accepted_fraction", "loss_v", "loss_c")
+DIAGNOSTICS = ("kl", "cpo_case", "lam", "nu", "accepted_fraction", "loss_v", "loss_c")
+"""The common columns a learner's ``update()`` diagnostics fill (NaN where it gives none)."""
 
 
 SCALAR_FIELDS = [f for f in METRIC_FIELDS if f not in ("episode", "agent")]
@@ -53,9 +54,11 @@ def metrics_rows(
     consensus_distance: float,
     neighbours_heard: int,
     imputed_hours: int,
+    metric_names: Sequence[str] = (),
 ) -> list[MetricsRow]:
     """One row per load: its E-day mean return ($) and emission (t) from ``ret`` and ``cost``
-    [E, n_loads], the learner's update diagnostics and the consensus round's."""
+    [E, n_loads], the learner's update diagnostics (the common ones, then its own
+    ``metric_names``) and the consensus round's."""
     return [
         {
             "episode": episode,
@@ -63,21 +66,23 @@ def metrics_rows(
             "return": float(ret[:, i].mean()),
             "cost": float(cost[:, i].mean()),
             "allowance": load.allowance_t,
-            **{k: diag.get(k, math.nan) for k in _DIAGNOSTICS},
+            **{k: diag.get(k, math.nan) for k in DIAGNOSTICS},
             "cpo_case": diag.get("cpo_case", ""),
             "consensus_distance": consensus_distance,
             "neighbours_heard": neighbours_heard,
             "imputed_hours": imputed_hours,
+            **{k: float(diag.get(k, math.nan)) for k in metric_names},
         }
         for i, load in enumerate(loads)
     ]
 
 
 def append_metrics(path: Path, rows: Sequence[MetricsRow]) -> None:
-    """Append ``rows`` to the CSV file at ``path`` (its header first if it is new)."""
+    """Append ``rows`` to the CSV file at ``path`` (its header, the rows' keys, first if it is
+    new)."""
     new = not path.exists()
     with path.open("a", newline="", encoding="utf-8") as f:
-        writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         if new:
             writer.writeheader()
         writer.writerows(rows)
@@ -87,7 +92,8 @@ def metric_scalars(rows: Sequence[MetricsRow]) -> dict[str, float]:
     """The rows' values as TensorBoard tags ``<field>/<agent>`` (an empty ``cpo_case`` as
     NaN: every tag has one value per episode)."""
     return {
-        f"{field}/{row['agent']}": math.nan if row[field] == "" else float(row[field])
+        f"{field}/{row['agent']}": math.nan if value == "" else float(value)
         for row in rows
-        for field in SCALAR_FIELDS
+        for field, value in row.items()
+        if field not in ("episode", "agent")
     }

@@ -50,7 +50,8 @@ from load_agent.checkpoint import Checkpoint, load_checkpoint, save_checkpoint, 
 from load_agent.config import AgentConfig
 from load_agent.consensus import consensus_distance, mix
 from load_agent.eval_log import append_eval
-from load_agent.learners import Learner
+from load_agent.learner_interface import checked_demand
+from load_agent.learner_kind import learner_kind, make_learner
 from load_agent.metrics_log import append_metrics, metric_scalars, metrics_rows
 from load_agent.observation import ObservedClearing, public_inputs
 
@@ -140,7 +141,8 @@ class AgentProcess:
         self.own = cfg.own_ids
         self.cols = np.array([cfg.agent_ids.index(a) for a in self.own])
         self.uc_mw = np.asarray(cfg.uc_mw, dtype=float)  # [n_loads, 365, 24]
-        self.learner = Learner(cfg.learner, cfg.loads, len(cfg.agent_ids), cfg.n_res)
+        self.kind = learner_kind(cfg.learner.algo)  # built-in or plug-in: one code path
+        self.learner = make_learner(cfg.learner, cfg.loads, len(cfg.agent_ids), cfg.n_res)
         self.scalars = Scalars(cfg.tensorboard_dir, self.logger)
         self.episodes_done = 0
         if (ckpt := load_checkpoint(cfg.checkpoint_dir)) is not None:
@@ -252,8 +254,13 @@ class AgentProcess:
             last,
             len(signal.agent_ids),
         )
-        demand = self.learner.act(
-            inputs, deterministic=run.start.split == "eval", group=self._group(run, signal)
+        demand = checked_demand(
+            self.cfg.learner.algo,
+            self.learner.act(
+                inputs, deterministic=run.start.split == "eval", group=self._group(run, signal)
+            ),
+            signal.n_envs,
+            len(self.own),
         )
         payloads = [
             encode(
@@ -318,8 +325,9 @@ class AgentProcess:
                 digest=state_digest(state),
             )
             rows = metrics_rows(
-                start.episode, self.cfg.loads, ret, cost, diag, distance, heard, run.imputed_hours
-            )
+                start.episode, self.cfg.loads, ret, cost, diag, distance, heard,
+                run.imputed_hours, self.kind.metric_names,
+            )  # fmt: skip
             append_metrics(self.cfg.metrics_file, rows)
             self.scalars.write(start.episode, metric_scalars(rows))
         else:

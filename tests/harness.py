@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from load_agent.episode_loop import EpisodeLog, run_days
-from load_agent.learners import Learner
+from load_agent.learner_interface import AgentLearner
 from load_agent.loads import LoadParams
 from load_agent.observation import ObservedClearing, PublicInputs, public_inputs
 
@@ -131,7 +131,7 @@ class SyntheticGrid:
 
 
 def run(
-    groups: Sequence[tuple[Learner, Sequence[int]]],
+    groups: Sequence[tuple[AgentLearner, Sequence[int]]],
     grid: SyntheticGrid,
     episodes: int,
     n_envs: int,

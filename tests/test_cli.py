@@ -23,7 +23,7 @@ from deploy.run.spec import RunSpec
 from deploy.scenario.model import load_scenario
 from load_agent.checkpoint import Checkpoint, save_checkpoint
 from load_agent.config import AgentConfig
-from load_agent.learners import Learner
+from load_agent.learner_kind import make_learner
 from load_agent.loads import LoadParams
 from load_agent.metrics_log import append_metrics, metrics_rows
 
@@ -116,8 +116,8 @@ def test_a_checkpoint_of_another_learner_exits_two_naming_the_file_and_the_field
     phase = Phase(run_dir, "train")
     files = write_private_files(spec, load_scenario("ieee33"), phase, 1, 1, spec.run)
     cfg = AgentConfig.model_validate_json(files["agent-12"].read_text())
-    other = cfg.learner.model_copy(update={"hidden": (16,)})  # written with other layers
-    learner = Learner(other, cfg.loads, len(cfg.agent_ids), cfg.n_res)
+    other = cfg.learner.model_copy(update={"settings": {"hidden": [16]}})  # other layers
+    learner = make_learner(other, cfg.loads, len(cfg.agent_ids), cfg.n_res)
     save_checkpoint(cfg.checkpoint_dir, Checkpoint(learner.state_dict(), 1))
     for verb in (["up", "--episodes", "2"], ["eval"]):
         assert main([*verb, "--run-dir", str(run_dir)]) == 2

@@ -12,7 +12,7 @@ import torch
 
 from load_agent.algos import ALGOS, Algo
 from load_agent.consensus import consensus_distance, mix, weights_row
-from load_agent.learner_config import LearnerConfig
+from load_agent.learner_kind import LearnerSpec, make_learner
 from load_agent.learners import Learner
 from tests.harness import AGENT_IDS, N_RES, RING, EpisodeLog, SyntheticGrid, harness_loads, run
 
@@ -24,10 +24,16 @@ ALLOWANCE = np.array([p.allowance_t for p in harness_loads()])
 
 def _groups(algo: str, seed: int = 0, **kw: object) -> list[tuple[Learner, list[int]]]:
     loads = harness_loads()
-    cfg = LearnerConfig(algo=algo, seed=seed, **kw)
+    spec = LearnerSpec(algo=algo, seed=seed, settings=kw)
+
+    def learner(held: list) -> Learner:
+        built = make_learner(spec, held, len(loads), N_RES)
+        assert isinstance(built, Learner)  # a built-in name: the package's learner
+        return built
+
     if ALGOS[algo].centralised:
-        return [(Learner(cfg, loads, len(loads), N_RES), list(range(len(loads))))]
-    return [(Learner(cfg, [p], len(loads), N_RES), [k]) for k, p in enumerate(loads)]
+        return [(learner(loads), list(range(len(loads))))]
+    return [(learner([p]), [k]) for k, p in enumerate(loads)]
 
 
 def _team_return(logs: list[EpisodeLog]) -> float:

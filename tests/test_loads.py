@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from load_agent.learner_config import LearnerConfig
-from load_agent.learners import Learner
+from load_agent.learner_kind import LearnerSpec, make_learner
 from load_agent.loads import LoadParams, LoadState, settle, utility
 from load_agent.observation import ObsScales, PublicInputs, private_obs, public_dim, public_obs
 from tests.harness import harness_loads
@@ -48,7 +47,7 @@ def test_policy_rollouts_through_the_learner_respect_the_mask() -> None:
     n_envs = 1000
     rng = np.random.default_rng(1)
     for k, params in enumerate(loads):
-        learner = Learner(LearnerConfig(algo="cmacpo", seed=k), [params], 5, 2)
+        learner = make_learner(LearnerSpec(algo="cmacpo", seed=k), [params], 5, 2)
         learner.begin_episode(rng.uniform(0.1, 0.3, (n_envs, T, 1)), train=False)
         for t in range(T):
             inp = PublicInputs(

@@ -15,8 +15,7 @@ import pytest
 
 from bus_schema import Bid, EpisodeStart, SchemaError, decode, encode, keys
 from dso_service.market import BidBook, groups_of
-from load_agent.learner_config import LearnerConfig
-from load_agent.learners import Learner
+from load_agent.learner_kind import LearnerSpec, make_learner
 from load_agent.observation import PublicInputs
 from tests.harness import N_RES, SyntheticGrid, harness_loads
 
@@ -83,8 +82,8 @@ def test_a_learner_stepping_two_groups_apart_acts_and_learns_as_on_all_days() ->
     loads = harness_loads()[:1]
     grid = SyntheticGrid(harness_loads())
     days = grid.sample_days(np.random.default_rng(1), 4)
-    cfg = LearnerConfig(algo="cmacpo", seed=3)
-    whole, split = (Learner(cfg, loads, 5, N_RES) for _ in range(2))
+    spec = LearnerSpec(algo="cmacpo", seed=3)
+    whole, split = (make_learner(spec, loads, 5, N_RES) for _ in range(2))
     groups = [slice(0, 1), slice(1, 4)]
     uc = days.uc_mw[:, :, :1]
     whole.begin_episode(uc, train=True, seed=7)

@@ -20,8 +20,8 @@ from dso_service.results import hour_result, read_results, write_result
 from dso_service.state import DSOState, load_state, save_state
 from load_agent.checkpoint import Checkpoint, load_checkpoint, save_checkpoint, state_digest
 from load_agent.eval_log import append_eval, read_eval
-from load_agent.learner_config import LearnerConfig
-from load_agent.learners import Learner
+from load_agent.learner_interface import AgentLearner
+from load_agent.learner_kind import LearnerSpec, make_learner
 from load_agent.loads import LoadParams
 from load_agent.metrics_log import METRIC_FIELDS, append_metrics, metrics_rows
 
@@ -42,13 +42,13 @@ LOADS = [
 
 
 def test_a_checkpoint_loads_back_to_the_same_digest_and_episode(tmp_path: Path) -> None:
-    learner = Learner(LearnerConfig(algo="cpo", seed=1), LOADS, 2, 2)
+    learner = make_learner(LearnerSpec(algo="cpo", seed=1), LOADS, 2, 2)
     state = learner.state_dict()
     assert load_checkpoint(tmp_path) is None
     save_checkpoint(tmp_path, Checkpoint(state, 7))
     ckpt = load_checkpoint(tmp_path)
     assert ckpt is not None and ckpt.episodes_done == 7
-    fresh = Learner(LearnerConfig(algo="cpo", seed=2), LOADS, 2, 2)
+    fresh = make_learner(LearnerSpec(algo="cpo", seed=2), LOADS, 2, 2)
     assert state_digest(fresh.state_dict()) != state_digest(state)
     fresh.load_state_dict(ckpt.learner)
     assert state_digest(fresh.state_dict()) == state_digest(state)
@@ -67,15 +67,15 @@ def test_a_checkpoint_loads_back_to_the_same_digest_and_episode(tmp_path: Path) 
 def test_a_state_that_does_not_fit_the_learner_names_the_field(
     tamper: Callable[[dict], object], message: str
 ) -> None:
-    learner = Learner(LearnerConfig(algo="cpo"), LOADS, 2, 2)
+    learner = make_learner(LearnerSpec(algo="cpo"), LOADS, 2, 2)
     state = learner.state_dict()
     tamper(state)
     with pytest.raises(ValueError, match=message):
-        Learner(LearnerConfig(algo="cpo"), LOADS, 2, 2).load_state_dict(state)
+        make_learner(LearnerSpec(algo="cpo"), LOADS, 2, 2).load_state_dict(state)
 
 
-def _other_hidden() -> Learner:
-    return Learner(LearnerConfig(algo="cpo", hidden=(16,)), LOADS, 2, 2)
+def _other_hidden() -> AgentLearner:
+    return make_learner(LearnerSpec(algo="cpo", settings={"hidden": [16]}), LOADS, 2, 2)
 
 
 def test_state_digest_sees_every_element_and_key() -> None:

@@ -16,8 +16,8 @@ from bus_schema import Signal, SignalCleared, children
 from bus_schema.timing import Deadline
 from dso_service.attendance import Attendance, Status
 from load_agent.checkpoint import state_digest
-from load_agent.learner_config import LearnerConfig
-from load_agent.learners import Learner
+from load_agent.learner_interface import AgentLearner
+from load_agent.learner_kind import LearnerSpec, make_learner
 from load_agent.observation import public_inputs
 from tests.harness import HORIZON, N_RES, harness_loads
 
@@ -159,11 +159,11 @@ def test_a_wait_announced_is_no_stall() -> None:
     assert d.last_stall_s == 0.0
 
 
-def _learner() -> Learner:
-    return Learner(LearnerConfig(algo="cmacpo", seed=3), harness_loads()[:1], 5, N_RES)
+def _learner() -> AgentLearner:
+    return make_learner(LearnerSpec(algo="cmacpo", seed=3), harness_loads()[:1], 5, N_RES)
 
 
-def _play(learner: Learner, hours: int, seed: int) -> np.ndarray:
+def _play(learner: AgentLearner, hours: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     learner.begin_episode(rng.uniform(0.1, 0.3, (2, HORIZON, 1)), train=True, seed=seed)
     demands = []

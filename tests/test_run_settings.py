@@ -11,8 +11,9 @@ import pytest
 
 from deploy.cli.main import main
 from deploy.run.spec import RunSpec, check_learner_overrides, parse_settings
-from deploy.scenario.processes import learner_config
+from deploy.scenario.processes import learner_spec
 from load_agent.learner_config import LearnerConfig
+from load_agent.learner_kind import LearnerSpec
 
 
 def test_values_parse_as_json_or_stay_strings() -> None:
@@ -46,9 +47,9 @@ def test_settings_round_trip_through_run_json_into_every_learner() -> None:
         learner={"kl_delta": 0.05},
     )  # fmt: skip
     again = RunSpec.model_validate_json(spec.model_dump_json())
-    cfg = learner_config(again.algo, again.seed, 2, again.learner)
-    assert cfg == LearnerConfig(algo="cmacpo", seed=4002, kl_delta=0.05)
-    assert LearnerConfig(algo="cmacpo").kl_delta == LearnerConfig.model_fields["kl_delta"].default
+    spec = learner_spec(again.algo, again.seed, 2, again.learner)
+    assert spec == LearnerSpec(algo="cmacpo", seed=4002, settings={"kl_delta": 0.05})
+    assert LearnerConfig().kl_delta == LearnerConfig.model_fields["kl_delta"].default
 
 
 @pytest.mark.integration  # a training episode and an evaluation on the real OPF

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from deploy.cli.algo import add_algo
+
 
 def add_transport(p: argparse.ArgumentParser) -> None:
     """``--transport tcp|tls``: how every process reaches the router."""
@@ -29,7 +31,7 @@ def check_transport(args: argparse.Namespace) -> None:
             raise ValueError(str(err)) from err
 
 
-def add_router(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list[str]) -> None:
+def add_router(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     rt = sub.add_parser(
         "router",
         help="start the embedded router and write every process's client config",
@@ -40,7 +42,7 @@ def add_router(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: 
     rt.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
     rt.add_argument("--port", type=int, default=None, help="TCP port (default: a free one)")
     rt.add_argument("--run-dir", required=True, type=Path, help="where zenoh/ is written")
-    rt.add_argument("--algo", default="cmacpo", choices=algos, help="decides the process set")
+    add_algo(rt, "decides the process set")
     rt.add_argument(
         "--replay-run",
         default=None,

@@ -13,17 +13,17 @@ from deploy.cli.run import add_training_args, check_tensorboard
 
 
 def add_simulate(
-    sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list[str]
+    sub: argparse._SubParsersAction[argparse.ArgumentParser],
 ) -> None:
     sm = sub.add_parser(
         "simulate",
         help="train and evaluate in one process, without the bus (quick experiments)",
         description="Train the learners of --algo against the DSO's real OPF in one process "
         "(no bus, no router), with the same days, meter data and learner seeds as lcdm up, "
-        "then evaluate deterministically on every held-out test day. Prints one line per "
-        "episode on stderr and the result as JSON on stdout.",
+        "then evaluate deterministically on every held-out test day (unless --no-eval). "
+        "Prints one line per episode on stderr and the result as JSON on stdout.",
     )
-    add_training_args(sm, algos, seed_help="seed of the day draws and the learners")
+    add_training_args(sm, seed_help="seed of the day draws and the learners")
     sm.add_argument("--out", type=Path, default=None, help="write result and history as JSON")
     sm.set_defaults(func=cmd_simulate)
 
@@ -57,6 +57,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         progress,
         args.tensorboard,
         args.opf,
+        evaluate=not args.no_eval,
     )
     print(json.dumps(out["result"]))
     if args.out is not None:
@@ -287,8 +288,8 @@ def cmd_bench_scale(args: argparse.Namespace) -> int:
     return bench_scale(args.scenario, counts, args.episodes, args.n_envs, out)
 
 
-def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list[str]) -> None:
-    add_simulate(sub, algos)
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    add_simulate(sub)
     add_report(sub)
     add_reproduce(sub)
     add_bench(sub)

@@ -7,6 +7,8 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from deploy.cli.algo import add_algo
+
 if TYPE_CHECKING:
     from deploy.faults.plan import FaultPlan
 
@@ -20,7 +22,7 @@ def checked_plan(path: Path, scenario: str, algo: str) -> FaultPlan:
     return plan
 
 
-def add_faults(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list[str]) -> None:
+def add_faults(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     fl = sub.add_parser(
         "faults",
         help="fault plans: check one against a scenario; measure the message-fault matrix",
@@ -32,7 +34,7 @@ def add_faults(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: 
     fc = fsub.add_parser("check", help="validate a plan and print what each fault will do")
     fc.add_argument("plan", type=Path, help="the TOML fault plan")
     fc.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
-    fc.add_argument("--algo", default="cmacpo", choices=algos, help="decides the process set")
+    add_algo(fc, "decides the process set")
     fc.set_defaults(func=cmd_faults)
     fm = fsub.add_parser(
         "matrix",

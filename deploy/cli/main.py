@@ -15,22 +15,19 @@ from deploy.cli import bus, experiments, faults, recording, run, sites, view
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from load_agent.algos import ALGOS
-
-    algos = list(ALGOS)
     parser = argparse.ArgumentParser(
         prog="lcdm",
         description="Low-carbon demand management: a DSO and flexible-load agents that learn "
         "CMACPO, each its own process on a Zenoh bus.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    run.add_parsers(sub, algos)
-    experiments.add_parsers(sub, algos)
-    bus.add_router(sub, algos)
-    faults.add_faults(sub, algos)
+    run.add_parsers(sub)
+    experiments.add_parsers(sub)
+    bus.add_router(sub)
+    faults.add_faults(sub)
     recording.add_parsers(sub)
     view.add_view(sub)
-    sites.add_sites(sub, algos)
+    sites.add_sites(sub)
     return parser
 
 

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from deploy.cli.algo import add_algo
 from deploy.cli.bus import add_transport, check_transport
 from deploy.cli.faults import checked_plan
 from dso_service.opf_paths import OPF_PATHS
@@ -18,10 +19,10 @@ if TYPE_CHECKING:
     from deploy.bus.router import Transport
 
 
-def add_training_args(p: argparse.ArgumentParser, algos: list[str], seed_help: str) -> None:
+def add_training_args(p: argparse.ArgumentParser, seed_help: str) -> None:
     """The arguments ``lcdm up`` and ``lcdm simulate`` share: what to train, and how to eval."""
     p.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
-    p.add_argument("--algo", default="cmacpo", choices=algos, help="learner (default cmacpo)")
+    add_algo(p, "the learner of every agent process")
     p.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
     p.add_argument(
         "--envs", dest="n_envs", type=int, default=8, help="parallel days per episode E (default 8)"
@@ -32,9 +33,11 @@ def add_training_args(p: argparse.ArgumentParser, algos: list[str], seed_help: s
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a learner setting (a LearnerConfig field, e.g. kl_delta=0.05); "
+        help="override a learner setting (a field of the learner's settings model: "
+        "LearnerConfig for the built-in ones, e.g. kl_delta=0.05, or a plug-in's Settings); "
         "repeatable; VALUE is JSON or a plain string",
     )
+    p.add_argument("--no-eval", action="store_true", help="skip the evaluation after training")
     p.add_argument(
         "--eval-envs",
         dest="eval_n_envs",
@@ -70,14 +73,14 @@ def check_tensorboard(args: argparse.Namespace) -> None:
             raise ValueError(str(err)) from err
 
 
-def add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list[str]) -> None:
+def add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     up = sub.add_parser(
         "up",
         help="start router, DSO and agents; train; then evaluate on the test days",
         description="Start the router, the DSO and the agent processes (and the recorder), "
         "supervise them, train for --episodes, then evaluate (unless --no-eval).",
     )
-    add_training_args(up, algos, seed_help="seed of the DSO and the learners")
+    add_training_args(up, seed_help="seed of the DSO and the learners")
     up.add_argument(
         "--clear-groups",
         type=int,
@@ -89,7 +92,6 @@ def add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list
         "--run-dir", type=Path, default=None, help="default runs/<scenario>-<algo>-<time>"
     )
     up.add_argument("--record", type=Path, default=None, help="record all bus traffic to FILE")
-    up.add_argument("--no-eval", action="store_true", help="skip the evaluation after training")
     up.add_argument(
         "--faults",
         type=Path,
@@ -111,7 +113,8 @@ def add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list
 def _run_dir(args: argparse.Namespace) -> Path:
     if args.run_dir is not None:
         return Path(args.run_dir)
-    return Path("runs") / f"{Path(args.scenario).stem}-{args.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
+    algo = args.algo.rpartition(":")[2]  # a plug-in by its class name
+    return Path("runs") / f"{Path(args.scenario).stem}-{algo}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 def cmd_up(args: argparse.Namespace) -> int:
@@ -245,6 +248,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return _evaluate(Path(args.run_dir), args.n_envs, args.transport)
 
 
-def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list[str]) -> None:
-    add_up(sub, algos)
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    add_up(sub)
     add_eval(sub)

@@ -8,8 +8,10 @@ import secrets
 import sys
 from pathlib import Path
 
+from deploy.cli.algo import add_algo
 
-def add_sites(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: list[str]) -> None:
+
+def add_sites(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     sites = sub.add_parser(
         "sites",
         help="per-party bundles for a deployment across machines, and their check",
@@ -27,7 +29,7 @@ def add_sites(sub: argparse._SubParsersAction[argparse.ArgumentParser], algos: l
         "certificate per party from a CA made into DIR/ca/ (or --ca).",
     )
     pl.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
-    pl.add_argument("--algo", default="cmacpo", choices=algos, help="learner (default cmacpo)")
+    add_algo(pl, "the learner of every agent process")
     pl.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
     pl.add_argument(
         "--envs", dest="n_envs", type=int, default=8, help="parallel days per episode E (default 8)"

@@ -9,8 +9,10 @@ consensus (53) over the scenario's graph after every training episode). What ``l
 over processes comes from the same functions here: the days and episode seeds
 (dso_service.days.draw_episode, drawn with the run's seed as the DSO draws them), each agent's
 meter data (AgentSpec.meter_mw) and the learners' settings and seeds
-(``deploy.scenario.processes.learner_config``). Evaluation: every held-out test day,
-deterministic actions. With ``tensorboard``, each training episode's metrics rows (as the
+(``deploy.scenario.processes.learner_spec``), and the learners themselves, built-in or a plug-in
+``module:Class``, by ``load_agent.learner_kind.make_learner`` as each agent process builds its
+own. Evaluation (unless ``evaluate=False``): every held-out test day, deterministic actions.
+With ``tensorboard``, each training episode's metrics rows (as the
 agent processes write them) and the OPF time go to TensorBoard under the launcher's process
 names.
 """
@@ -31,53 +33,87 @@ import torch
 from bus_schema.scalars import Scalars
 from deploy.experiments.market import RealMarket
 from deploy.scenario.model import Scenario, load_scenario
-from deploy.scenario.processes import learner_config, neighbours, speakers
+from deploy.scenario.processes import learner_spec, neighbours, speakers
 from dso_service.days import draw_episode, eval_episodes
 from dso_service.opf_paths import OPFPath
-from load_agent.algos import Algo
 from load_agent.episode_loop import EpisodeLog, run_days
-from load_agent.learners import Learner
+from load_agent.learner_interface import AgentLearner
+from load_agent.learner_kind import learner_kind, make_learner
 from load_agent.metrics_log import MetricsRow, metric_scalars, metrics_rows
 
 LOGGER = logging.getLogger(__name__)
 """Where a failed TensorBoard write is a warning (there is no process log here)."""
 
 
+Groups = list[tuple[AgentLearner, list[int]]]
+"""Each learner with the agent columns it holds."""
+
+
 def make_groups(
-    scn: Scenario, n_res: int, algo: Algo, seed: int, overrides: Mapping[str, Any]
-) -> list[tuple[Learner, list[int]]]:
+    scn: Scenario, n_res: int, algo: str, seed: int, overrides: Mapping[str, Any]
+) -> Groups:
     """The learners of ``algo`` with the agent columns they hold, as the launcher splits them."""
     index = {a: k for k, a in enumerate(scn.agent_ids)}
     by_id = {a.agent_id: a for a in scn.agents}
     groups = []
     for k, ids in enumerate(speakers(scn.agent_ids, algo).values()):
-        cfg = learner_config(algo, seed, k, overrides)
-        learner = Learner(cfg, [by_id[a] for a in ids], len(scn.agents), n_res, scn.horizon)
+        spec = learner_spec(algo, seed, k, overrides)
+        loads = [by_id[a] for a in ids]
+        learner = make_learner(spec, loads, len(scn.agents), n_res, scn.horizon)
         groups.append((learner, [index[a] for a in ids]))
     return groups
 
 
 def episode_metrics(
-    episode: int,
-    groups: list[tuple[Learner, list[int]]],
-    log: EpisodeLog,
-    graph: Mapping[str, set[str]],
+    episode: int, scn: Scenario, algo: str, groups: Groups, log: EpisodeLog
 ) -> list[list[MetricsRow]]:
     """Each learner's metrics rows of a training episode, as its agent process would write
     them: a learner sharing its critic heard every graph neighbour (the consensus distance is
     the team's after the round), one that does not share has none (NaN)."""
+    kind = learner_kind(algo)
+    graph = neighbours(scn.agent_ids, scn.edges)
     out = []
-    for (learner, cols), diag in zip(groups, log.diagnostics, strict=True):
-        heard = len(graph[learner.loads[0].agent_id]) if learner.shares_critic else 0
+    for (_, cols), diag in zip(groups, log.diagnostics, strict=True):
+        loads = [scn.agents[c] for c in cols]
+        heard = len(graph[loads[0].agent_id]) if kind.shares_critic else 0
         distance = log.consensus_distance if heard else math.nan
         ret, cost = log.returns[:, cols], log.costs[:, cols]
-        out.append(metrics_rows(episode, learner.loads, ret, cost, diag, distance, heard, 0))
+        rows = metrics_rows(episode, loads, ret, cost, diag, distance, heard, 0, kind.metric_names)
+        out.append(rows)
     return out
+
+
+NO_EVALUATION = dict.fromkeys(
+    ["eval_return", "eval_emission", "eval_violation", "eval_agent_emission"]
+)
+"""The result's evaluation fields of a run without evaluation (``--no-eval``)."""
+
+
+def evaluation(
+    scn: Scenario, market: RealMarket, groups: Groups, seed: int, n_envs: int | None
+) -> dict[str, Any]:
+    """The learners on every held-out test day (``n_envs`` per episode, default all at once),
+    deterministic, as ``lcdm eval`` runs them: team return, emission, violation and each
+    agent's emission (the ``NO_EVALUATION`` keys)."""
+    n_envs = n_envs or len(market.profiles.test_days)
+    eval_rng = np.random.default_rng(seed)  # an evaluation phase's DSO starts afresh
+    tests = [
+        market.days(draw_episode("eval", n_envs, k, eval_rng)) for k in range(eval_episodes(n_envs))
+    ]
+    evals = run_days(groups, market, tests, scn.edges, train=False, deterministic=True)
+    day_cost = np.concatenate([log.day_cost for log in evals])
+    agent_cost = np.mean([log.agent_cost for log in evals], axis=0)
+    return {
+        "eval_return": float(np.mean([log.team_return for log in evals])),
+        "eval_emission": float(day_cost.mean()),
+        "eval_violation": float(np.clip(day_cost - scn.allowance_total_t, 0, None).mean()),
+        "eval_agent_emission": agent_cost.round(4).tolist(),
+    }
 
 
 def simulate(
     scenario: str,
-    algo: Algo,
+    algo: str,
     episodes: int,
     n_envs: int,
     seed: int,
@@ -86,9 +122,11 @@ def simulate(
     progress: Callable[[dict[str, Any]], None] = lambda row: None,
     tensorboard: Path | None = None,
     opf: OPFPath = "fast",
+    evaluate: bool = True,
 ) -> dict[str, Any]:
-    """Train for ``episodes`` episodes of ``n_envs`` days, then evaluate on every test day
-    (``eval_n_envs`` per episode, default all at once); returns {"result", "history"}.
+    """Train for ``episodes`` episodes of ``n_envs`` days, then (with ``evaluate``) evaluate on
+    every test day (``eval_n_envs`` per episode, default all at once); returns {"result",
+    "history"}, the result's ``eval_*`` None without evaluation.
 
     With ``tensorboard``, TensorBoard scalars of every training episode go to
     ``tensorboard/<process>``: each agent process's metrics rows (``history[k]["metrics"]``),
@@ -99,7 +137,6 @@ def simulate(
     market = RealMarket(scn, opf)
     groups = make_groups(scn, market.n_res, algo, seed, overrides)
     processes = list(speakers(scn.agent_ids, algo))
-    graph = neighbours(scn.agent_ids, scn.edges)
     allowance = scn.allowance_total_t
     rng = np.random.default_rng(seed)
     history = []
@@ -116,7 +153,7 @@ def simulate(
             started, opf_s = time.perf_counter(), market.opf_s
             days = market.days(draw_episode("train", n_envs, episode, rng))
             (log,) = run_days(groups, market, [days], scn.edges)
-            metrics = episode_metrics(episode, groups, log, graph)
+            metrics = episode_metrics(episode, scn, algo, groups, log)
             for writer, rows in zip(agent_scalars, metrics, strict=True):
                 writer.write(episode, metric_scalars(rows))
             dso = {
@@ -130,9 +167,9 @@ def simulate(
                 "team_return": log.team_return,
                 "team_emission": float(log.day_cost.mean()),
                 "violation": float(np.clip(log.day_cost - allowance, 0, None).mean()),
-                "cases": [d["cpo_case"] for d in log.diagnostics],
-                "accepted": [d["accepted_fraction"] for d in log.diagnostics],
-                "c": [d["c"] for d in log.diagnostics],
+                "cases": [d.get("cpo_case", math.nan) for d in log.diagnostics],
+                "accepted": [d.get("accepted_fraction", math.nan) for d in log.diagnostics],
+                "c": [d.get("c", math.nan) for d in log.diagnostics],
                 "agent_emission": log.agent_cost.tolist(),
                 "metrics": [r for rows in metrics for r in rows],
                 "dso": dso,
@@ -140,17 +177,6 @@ def simulate(
             }
             history.append(row)
             progress(row)
-    eval_n_envs = eval_n_envs or len(market.profiles.test_days)
-    eval_rng = np.random.default_rng(seed)  # an evaluation phase's DSO starts afresh
-    tests = [
-        market.days(draw_episode("eval", eval_n_envs, k, eval_rng))
-        for k in range(eval_episodes(eval_n_envs))
-    ]
-    evals: list[EpisodeLog] = run_days(
-        groups, market, tests, scn.edges, train=False, deterministic=True
-    )
-    day_cost = np.concatenate([log.day_cost for log in evals])
-    agent_cost = np.mean([log.agent_cost for log in evals], axis=0)
     last = history[-20:]
     result = {
         "algo": algo,
@@ -160,10 +186,7 @@ def simulate(
         "overrides": dict(overrides),
         "last20_return": float(np.mean([r["team_return"] for r in last])) if last else None,
         "last20_emission": float(np.mean([r["team_emission"] for r in last])) if last else None,
-        "eval_return": float(np.mean([log.team_return for log in evals])),
-        "eval_emission": float(day_cost.mean()),
-        "eval_violation": float(np.clip(day_cost - allowance, 0, None).mean()),
-        "eval_agent_emission": agent_cost.round(4).tolist(),
+        **(evaluation(scn, market, groups, seed, eval_n_envs) if evaluate else NO_EVALUATION),
         "allowance": [a.allowance_t for a in scn.agents],
         "seconds": time.perf_counter() - tic,
     }

@@ -16,14 +16,14 @@ from deploy.faults.plan import FaultPlan, message_faults
 from deploy.run.layout import Phase
 from deploy.run.spec import RunSpec
 from deploy.scenario.model import Scenario
-from deploy.scenario.processes import learner_config, neighbours, speakers
+from deploy.scenario.processes import learner_spec, neighbours, speakers
 from dso_service.config import DSOConfig
 from dso_service.feeder import feeder_of
 from dso_service.grid_changes import GridChanges
 from dso_service.opf_paths import OPFPath
-from load_agent.algos import ALGOS
 from load_agent.config import AgentConfig
 from load_agent.consensus import weights_row
+from load_agent.learner_kind import learner_kind
 
 
 def dso_config(
@@ -134,7 +134,7 @@ def private_configs(
     n_res = len(feeder_of(scn.network).assets.res)
     by_id = {a.agent_id: a for a in scn.agents}
     graph = neighbours(scn.agent_ids, scn.edges)
-    shares = ALGOS[spec.algo].shares_critic  # networked learners only: one load per process
+    shares = learner_kind(spec.algo).shares_critic  # networked only: one load per process
     for k, (process, ids) in enumerate(procs_of.items()):
         specs = [by_id[a] for a in ids]
         own = ids[0]
@@ -146,7 +146,7 @@ def private_configs(
             loads=[s.model_dump(exclude={"profile", "connection_mw"}) for s in specs],
             uc_mw=[s.meter_mw().tolist() for s in specs],
             n_res=n_res,
-            learner=learner_config(spec.algo, spec.seed, k, spec.learner),
+            learner=learner_spec(spec.algo, spec.seed, k, spec.learner),
             neighbours=sorted(graph[own]) if shares else [],
             weights=weights_row(own, scn.agent_ids, scn.edges) if shares else {},
             timing=scn.timing,

@@ -11,12 +11,12 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 
+from bus_schema.field_errors import field_errors
 from deploy.run.layout import Phase
 from dso_service.opf_paths import OPFPath
 from dso_service.state import STATE_FILE, DSOState
-from load_agent.algos import Algo
 from load_agent.config import AgentConfig
-from load_agent.learner_config import LearnerConfig
+from load_agent.learner_kind import learner_kind
 
 
 class RunSpec(BaseModel):
@@ -25,18 +25,24 @@ class RunSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     scenario: str
-    algo: Algo
+    algo: str = Field(description="a built-in learner or a plug-in module:Class (--algo)")
     episodes: int = Field(ge=0)
     n_envs: int = Field(ge=1, le=365)
     seed: int = Field(ge=0)
     run: str
     learner: dict[str, Any] = Field(
-        default_factory=dict, description="LearnerConfig fields set with --set KEY=VALUE"
+        default_factory=dict, description="the learner's settings set with --set KEY=VALUE"
     )
     clear_groups: int = Field(
         1, ge=1, le=365, description="groups of days the DSO clears apart each hour (overlap)"
     )
     opf: OPFPath = Field("fast", description="the DSO's OPF path (DSOConfig.opf)")
+
+    @field_validator("algo")
+    @classmethod
+    def _known_algo(cls, algo: str) -> str:
+        learner_kind(algo)  # ValueError saying why it names no learner
+        return algo
 
     @field_validator("learner")
     @classmethod
@@ -49,23 +55,12 @@ class RunSpec(BaseModel):
 NEW_RUN_DIR = "written by another version of lcdm or with other settings: use a new --run-dir"
 
 
-def _field_errors(err: ValidationError, what: str) -> list[str]:
-    """Each error of ``err`` as ``"<field>: <why>"``, ``what`` naming the model."""
-
-    def line(e: Any) -> str:
-        field = ".".join(str(p) for p in e["loc"]) or "(the file)"
-        why = f"not a {what} field" if e["type"] == "extra_forbidden" else e["msg"]
-        return f"{field}: {why.removeprefix('Value error, ')}"
-
-    return [line(e) for e in err.errors()]
-
-
 def load_run_spec(path: Path) -> RunSpec:
     """``DIR/run.json``; ValueError naming the file, the field and why it does not fit."""
     try:
         return RunSpec.model_validate_json(path.read_text())
     except ValidationError as err:
-        why = "; ".join(_field_errors(err, "run.json"))
+        why = "; ".join(field_errors(err, "run.json"))
         raise ValueError(f"{path}: {why} ({NEW_RUN_DIR})") from None
 
 
@@ -85,7 +80,7 @@ def check_resumable(phase: Phase, agent_configs: Sequence[Path]) -> None:
             try:
                 DSOState.model_validate_json(dso_state.read_text())
             except ValidationError as err:
-                why = "; ".join(_field_errors(err, "DSO state"))
+                why = "; ".join(field_errors(err, "DSO state"))
                 raise ValueError(f"{dso_state}: {why}") from None
     except ValueError as err:
         raise ValueError(f"{err} ({NEW_RUN_DIR})") from None
@@ -106,12 +101,13 @@ def parse_settings(items: Sequence[str]) -> dict[str, Any]:
     return out
 
 
-def check_learner_overrides(algo: Algo, overrides: Mapping[str, Any]) -> None:
-    """Raise ValueError naming the field unless ``overrides`` are valid LearnerConfig fields
-    (``algo`` and ``seed`` come from --algo and --seed, not --set)."""
+def check_learner_overrides(algo: str, overrides: Mapping[str, Any]) -> None:
+    """Raise ValueError naming the field unless ``overrides`` validate against the settings
+    model of ``algo``'s learner (``LearnerConfig`` for the built-in ones, a plug-in's own
+    ``Settings``); ``algo`` and ``seed`` come from --algo and --seed, not --set."""
     if fixed := sorted({"algo", "seed"} & set(overrides)):
         raise ValueError(f"--set {fixed[0]}: set by --{fixed[0]}, not --set")
     try:
-        LearnerConfig(algo=algo, **overrides)
-    except ValidationError as err:
-        raise ValueError(f"--set {_field_errors(err, 'LearnerConfig')[0]}") from None
+        learner_kind(algo).settings_of(overrides)
+    except ValueError as err:
+        raise ValueError(f"--set {err}") from None

@@ -11,8 +11,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from bus_schema import keys
-from load_agent.algos import ALGOS, Algo
-from load_agent.learner_config import LearnerConfig
+from load_agent.learner_kind import LearnerSpec, learner_kind
 
 CENTRAL_PROCESS = "agent-central"
 """The one process of a centralised learner, speaking for every agent id."""
@@ -34,16 +33,19 @@ def neighbours(agent_ids: Sequence[str], edges: Sequence[tuple[str, str]]) -> di
 
 def speakers(agent_ids: Sequence[str], algo: str | None = None) -> dict[str, list[str]]:
     """Process name -> the agent ids it speaks for: ``agent-<id>`` for ``<id>``, or one
-    ``agent-central`` for all of them when ``algo`` is a centralised learner."""
-    if algo is not None and algo not in ALGOS:
-        raise ValueError(f"algo: {algo!r} is not a learner; choose from {sorted(ALGOS)}")
-    if algo is not None and ALGOS[algo].centralised:
-        return {CENTRAL_PROCESS: list(agent_ids)}
+    ``agent-central`` for all of them when ``algo`` (built-in or plug-in) is centralised."""
+    if algo is not None:
+        try:
+            centralised = learner_kind(algo).centralised
+        except ValueError as err:
+            raise ValueError(f"algo: {err}") from None
+        if centralised:
+            return {CENTRAL_PROCESS: list(agent_ids)}
     return {keys.agent_process(a): [a] for a in agent_ids}
 
 
-def learner_config(algo: Algo, seed: int, k: int, overrides: Mapping[str, Any]) -> LearnerConfig:
-    """The learner settings of the k-th process of ``speakers``: LearnerConfig's defaults with
-    ``overrides``, seeded ``seed * 1000 + k`` (the one seed rule of the launcher and the
-    in-process simulator)."""
-    return LearnerConfig(algo=algo, seed=seed * 1000 + k, **overrides)
+def learner_spec(algo: str, seed: int, k: int, settings: Mapping[str, Any]) -> LearnerSpec:
+    """The learner of the k-th process of ``speakers``: ``algo`` with ``settings`` (``--set``),
+    seeded ``seed * 1000 + k`` (the one seed rule of the launcher and the in-process
+    simulator)."""
+    return LearnerSpec(algo=algo, seed=seed * 1000 + k, settings=dict(settings))
