@@ -7,7 +7,8 @@ one-hour problem ``_Block(grid, 1)`` is canonicalised by cvxpy once per grid
 
 * the affine maps from the parameter vector (loads, shedding bounds, renewable availability,
   price) to Clarabel's data: the values of A on a fixed sparsity pattern, b and q (P is
-  constant); checked against cvxpy's own data at construction;
+  constant); checked against cvxpy's own data at construction; an update writes only the
+  entries a parameter reaches (124 of A's 2793 values on ieee123);
 * where each variable sits in Clarabel's x and the DLMP's constraint (12) in z, read off by
   letting cvxpy unpack a probe solution (x = 1..n, z = 1..m).
 
@@ -127,6 +128,13 @@ class HourProgram:
         ):
             raise RuntimeError("the parameter maps do not give cvxpy's data at the nominal hour")
         self.theta0 = theta
+        # the entries of q, A and b some parameter reaches: all a data update has to write
+        params = np.delete(np.arange(self.n_theta), self.const_col)
+        self._touched = {
+            key: (rows, sp.csr_array(m[rows]))
+            for key, m in (("q", self._map_q), ("A", self._map_a), ("b", self._map_b))
+            for rows in [np.flatnonzero(np.diff(sp.csr_array(m[:, params]).indptr))]
+        }
         # where cvxpy reads each variable and the dual of (12): unpack x = 1..n, z = 1..m
         probe = SimpleNamespace(
             x=np.arange(1.0, n + 1),
@@ -160,6 +168,11 @@ class HourProgram:
 
     def q(self, theta: np.ndarray) -> np.ndarray:
         return self._map_q @ theta
+
+    def updates(self, theta: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """``DefaultSolver.update`` arguments for the hour ``theta``: (indices, values) of the
+        entries of q, A's values and b that depend on a parameter (the rest never change)."""
+        return {key: (rows, m @ theta) for key, (rows, m) in self._touched.items()}
 
     def matrix(self, a_values: np.ndarray) -> sp.csc_array:
         return sp.csc_array((a_values, self.a_indices, self.a_indptr), shape=self.shape)
@@ -218,7 +231,7 @@ class FastOPF(OPFSolver):
         prog = self.program
         try:
             solver = self._solver()
-            solver.update(q=prog.q(theta), A=prog.a_values(theta), b=prog.b(theta))
+            solver.update(**prog.updates(theta))
             sol = solver.solve()
             took = sol.solve_time
             if cvxpy_status(str(sol.status)) == cp.OPTIMAL_INACCURATE:
