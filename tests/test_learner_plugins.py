@@ -212,9 +212,10 @@ def test_the_example_plugin_trains_over_the_bus_as_lcdm_simulate_does(
     column and checkpoints a state that loads back into the plug-in; ``lcdm simulate`` with
     the same seed and settings gives the same returns, emissions and metrics."""
     settings = ["--algo", EXAMPLE, "--set", "p_start=0.3"]
-    run_dir = up(tmp_path, "run", 2, None, seed=5, extra=settings)
+    patient = {"bid_deadline_s": 30.0}  # no bid imputed on a loaded machine: bus == simulate
+    run_dir = up(tmp_path, "run", 2, None, seed=5, timing=patient, extra=settings)
     out = tmp_path / "simulate.json"
-    scenario = str(fast_scenario(tmp_path))
+    scenario = str(fast_scenario(tmp_path, patient))
     argv = ["simulate", "--scenario", scenario, "--episodes", "2", "--envs", "1", "--seed", "5"]
     assert main([*argv, *settings, "--no-eval", "--out", str(out)]) == 0
     assert json.loads(capsys.readouterr().out)["eval_return"] is None  # --no-eval
@@ -231,6 +232,7 @@ def test_the_example_plugin_trains_over_the_bus_as_lcdm_simulate_does(
         rows = metrics(run_dir, cfg.process)
         assert list(rows[0]) == [*METRIC_FIELDS, "mean_alpha"] and len(rows) == 2
         for row in rows:
+            assert row["imputed_hours"] == "0", row
             sim = simulated[(row["agent"], int(row["episode"]))]
             assert float(row["return"]) == pytest.approx(sim["return"], rel=1e-12)
             assert float(row["cost"]) == pytest.approx(sim["cost"], rel=1e-12)
