@@ -4,6 +4,7 @@ bundle started party by party from its folders trains over loopback."""
 
 from __future__ import annotations
 
+import csv
 import json
 import shutil
 import signal
@@ -20,15 +21,16 @@ from bus_schema import children
 from bus_schema.jsonlog import read_log
 from deploy.bus import tls
 from deploy.run.spec import RunSpec
+from deploy.scenario.model import load_scenario
 from deploy.sites.check import check_sites
 from deploy.sites.plan import PLAN_FILE, START, SitePlan, plan_sites, renew
 from tests.runs import fast_scenario
 
 
-def _plan(tmp: Path, router: str, episodes: int = 2, scenario: str = "ieee33") -> SitePlan:
-    spec = RunSpec(
-        scenario=scenario, algo="cmacpo", episodes=episodes, n_envs=1, seed=3, run="rsite"
-    )
+def _plan(
+    tmp: Path, router: str, episodes: int = 2, scenario: str = "ieee33", algo: str = "cmacpo"
+) -> SitePlan:
+    spec = RunSpec(scenario=scenario, algo=algo, episodes=episodes, n_envs=1, seed=3, run="rsite")
     return plan_sites(spec, router, tmp / "bundle", python=sys.executable)
 
 
@@ -142,10 +144,11 @@ def _free_port() -> int:
 @pytest.mark.timeout(300)
 def test_a_tls_bundle_started_from_its_folders_trains(tmp_path: Path) -> None:
     """Each party started by its own start.sh in its own folder (as on its own machine):
-    the router is reachable for sites check, the DSO runs its episodes, every agent trains
-    and the recorder records, all over mutual TLS."""
+    the router is reachable for sites check, the DSO runs its episodes, the agent process
+    trains and the recorder records, all over mutual TLS. A centralised learner (cpo: one
+    agent process) keeps the start-up short; the privacy tests above plan cmacpo's five."""
     scenario = str(fast_scenario(tmp_path))
-    plan = _plan(tmp_path, f"tls/127.0.0.1:{_free_port()}", episodes=2, scenario=scenario)
+    plan = _plan(tmp_path, f"tls/127.0.0.1:{_free_port()}", 2, scenario, algo="cpo")
     bundle = tmp_path / "bundle"
     procs: dict[str, subprocess.Popen] = {}
     try:
@@ -169,10 +172,10 @@ def test_a_tls_bundle_started_from_its_folders_trains(tmp_path: Path) -> None:
             assert time.monotonic() < deadline, "the DSO did not finish"
             time.sleep(0.5)
         assert procs["dso"].wait(60) == 0  # done: it exits on its own
-        for name in procs:
-            if name.startswith("agent-"):
-                rows = (bundle / name / "metrics" / f"{name}.csv").read_text().splitlines()
-                assert len(rows) == 3, (name, rows)  # header and two episodes
+        with (bundle / "agent-central" / "metrics" / "agent-central.csv").open() as f:
+            rows = list(csv.DictReader(f))
+        assert {r["episode"] for r in rows} == {"0", "1"}
+        assert len(rows) == 2 * len(load_scenario("ieee33").agent_ids)  # a row per load
     finally:
         for p in reversed(procs.values()):
             if p.poll() is None:
