@@ -88,13 +88,10 @@ def _train_captured(tmp: Path, transport: str) -> Captured:
 
 
 @pytest.fixture(scope="module")
-def over_tls(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Captured]:
-    yield _train_captured(tmp_path_factory.mktemp("netns-tls"), "tls")
-
-
-@pytest.fixture(scope="module")
-def over_tcp(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Captured]:
-    yield _train_captured(tmp_path_factory.mktemp("netns-tcp"), "tcp")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Captured]]:
+    """Both deployments, built once for the module (one fixture: its tests share one xdist
+    group, conftest.py, so neither is built twice)."""
+    yield {t: _train_captured(tmp_path_factory.mktemp(f"netns-{t}"), t) for t in ("tls", "tcp")}
 
 
 def _in_clear(c: Captured, payload: bytes, window: int = 48) -> bool:
@@ -114,7 +111,8 @@ def _seen(c: Captured) -> tuple[int, int, int, int]:
     )
 
 
-def test_over_tls_no_bid_or_critic_crosses_the_bridge_in_clear(over_tls: Captured) -> None:
+def test_over_tls_no_bid_or_critic_crosses_the_bridge_in_clear(runs: dict[str, Captured]) -> None:
+    over_tls = runs["tls"]
     info = json.loads((over_tls.run_dir / "deployment.json").read_text())
     assert info["router"]["endpoint"] == f"tls/{info['router']['address']}:{PORT}"
     recorded = sum(len(s.payload) for s in read_recording(over_tls.recording)[1])
@@ -128,7 +126,8 @@ def test_over_tls_no_bid_or_critic_crosses_the_bridge_in_clear(over_tls: Capture
     )
 
 
-def test_over_tcp_the_same_capture_finds_them_in_clear(over_tcp: Captured) -> None:
+def test_over_tcp_the_same_capture_finds_them_in_clear(runs: dict[str, Captured]) -> None:
+    over_tcp = runs["tcp"]
     bids_clear, n_bids, critics_clear, n_critics = _seen(over_tcp)
     assert bids_clear >= 0.9 * n_bids and critics_clear == n_critics, (
         bids_clear, n_bids, critics_clear, n_critics,
@@ -140,8 +139,9 @@ def test_over_tcp_the_same_capture_finds_them_in_clear(over_tcp: Captured) -> No
 
 
 def test_tls_trains_the_same_and_its_recording_verifies_and_audits(
-    over_tls: Captured, over_tcp: Captured
+    runs: dict[str, Captured],
 ) -> None:
+    over_tls, over_tcp = runs["tls"], runs["tcp"]
     for process in (f"agent-{a}" for a in AGENTS):
         rows = [
             (c.run_dir / "metrics" / f"{process}.csv").read_text().splitlines()
