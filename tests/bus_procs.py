@@ -162,8 +162,9 @@ class Client:
                     return found
                 self._cv.wait(left)
 
-    def opened(self, timeout_s: float = 10.0) -> bool:
-        """Whether the process connected (False if the router refused it)."""
+    def opened(self, timeout_s: float = 30.0) -> bool:
+        """Whether the process connected (False if the router refused it); a client process
+        importing zenoh took over 10 s to get there at load average 12 here."""
         e = self.wait_for(lambda e: e["event"] in ("open", "open_failed"), timeout_s)
         if e is None:
             raise TimeoutError(f"{self.config.name}: neither open nor open_failed")
