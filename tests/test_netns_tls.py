@@ -2,7 +2,8 @@
 mutual TLS to the router's bridge address, and a capture on the bridge that shows no bid or
 critic payload crossing in clear, while the same training over ``--transport tcp`` shows them
 in clear (so the check can fail). One deployment per transport (E = 1, 2 episodes, same
-seed, recorded) serves the module; both train the same to the bit. Needs root and ``ip netns``.
+seed, recorded, 30% of bids and signals duplicated) serves the module; both train the same to
+the bit. Needs root and ``ip netns``.
 """
 
 from __future__ import annotations
@@ -31,6 +32,13 @@ pytestmark = [
 ]
 
 EPISODES = 2
+DUPLICATES = """seed = 2
+[[fault]]
+kind = "duplicate"
+keys = ["agent/*/bid", "dso/signal"]
+probability = 0.3
+"""
+"""A fault plan that cannot change what is learned: fault plans work over TLS as over tcp."""
 AGENTS = ["12", "17", "19", "22", "25"]  # ieee33's
 CAPTURE = Path(capture.__file__)
 
@@ -51,7 +59,7 @@ def _train_captured(tmp: Path, transport: str) -> Captured:
     router's bridge from the moment it exists to the end of the run."""
     recording = tmp / "bus.mcap"
     argv = up_argv(
-        tmp, "run", EPISODES, None,
+        tmp, "run", EPISODES, DUPLICATES,
         extra=["--hosts", "netns", "--transport", transport, "--record", str(recording)],
     )  # fmt: skip
     run_dir = tmp / "run"
@@ -138,10 +146,13 @@ def test_over_tcp_the_same_capture_finds_them_in_clear(runs: dict[str, Captured]
     )
 
 
-def test_tls_trains_the_same_and_its_recording_verifies_and_audits(
+def test_tls_trains_the_same_under_a_fault_plan_and_its_recording_verifies_and_audits(
     runs: dict[str, Captured],
 ) -> None:
     over_tls, over_tcp = runs["tls"], runs["tcp"]
+    for c in (over_tls, over_tcp):
+        injected = json.loads((c.run_dir / "faults.json").read_text())["by_kind"]
+        assert injected.get("duplicate", 0) > 0, injected
     for process in (f"agent-{a}" for a in AGENTS):
         rows = [
             (c.run_dir / "metrics" / f"{process}.csv").read_text().splitlines()
