@@ -110,6 +110,7 @@ class EpisodeRun:
     costs: dict[int, list[np.ndarray]]
     bids: dict[tuple[int, int], list[bytes]] = field(default_factory=dict)  # (t, start) -> puts
     imputed_hours: int = 0
+    absent_slots: int = 0  # (hour, group, own load) whose bid the DSO imputed
     void: bool = False  # a last signal said so
     finished: bool = False  # over: every group's last hour settled, or left
     left: bool = False  # dropped before its end (withdrawn, or replaced by a newer attempt)
@@ -241,6 +242,7 @@ class AgentProcess:
         run.rewards[signal.start].append(np.where(cleared_days, reward, 0.0))
         run.costs[signal.start].append(np.where(cleared_days, cost, 0.0))
         run.imputed_hours += int((~valid).any(axis=0).sum())
+        run.absent_slots += int(cleared.imputed[:, self.cols].any(axis=0).sum())
 
     def _act(self, run: EpisodeRun, signal: Signal) -> None:
         fc = signal.forecast
@@ -299,6 +301,13 @@ class AgentProcess:
                 attempt=start.attempt,
                 digest=state_digest(self.learner.state_dict()),  # as at its last checkpoint
             )
+            return
+        slots = start.horizon * len(start.groups) * len(self.own)
+        if start.split == "train" and run.absent_slots > self.cfg.timing.void_imputed_share * slots:
+            # the DSO's void rule for this process alone: it took no part in most of the
+            # episode (stopped or cut off while the DSO went on, then read the backlog)
+            self._drop(run, f"its bids were imputed in {run.absent_slots} of {slots} hours")
+            self._say_ready(run.key, withdrawn=True)
             return
 
         def total(hourly: dict[int, list[np.ndarray]]) -> np.ndarray:  # [E, own] over hours
