@@ -3,13 +3,14 @@
 Run as ``python tests/capture.py IFACE OUT`` (inside a namespace: ``ip netns exec NS ...``):
 waits up to 30 s for IFACE to exist, then appends every frame seen on it (both directions,
 an ``AF_PACKET`` raw socket, so root) to OUT as a 4-byte big-endian length and the frame,
-until SIGTERM and all it had queued is read; then prints how many frames the kernel dropped
-for want of buffer.
+until SIGTERM and all it had queued is read, or until IFACE goes (the run removed its
+namespaces); then prints how many frames the kernel dropped for want of buffer.
 ``tcp_payloads`` is the reading side: the TCP payload bytes of the frames to or from a port.
 """
 
 from __future__ import annotations
 
+import errno
 import signal
 import socket
 import struct
@@ -47,6 +48,10 @@ def capture(iface: str, out: Path) -> None:
                 if stop:  # and everything queued before it read: a loaded machine lags
                     break
                 continue
+            except OSError as e:  # the interface is gone: the run ended and removed it
+                if e.errno in (errno.ENETDOWN, errno.ENODEV, errno.ENXIO):
+                    break
+                raise
             f.write(struct.pack(">I", len(frame)) + frame)
             f.flush()
     # frames the kernel could not queue for this socket since it was opened
