@@ -230,8 +230,11 @@ def test_an_agent_stopped_past_the_lease_costs_one_bid_deadline(
     assert rejoined == list(range(rejoined[0], rejoined[0] + len(rejoined))), episodes
     print(f"  agent-17 rejoined at episode {rejoined[0]}")
     dropped = [e for e in _log(run, "agent-17") if e["event"].startswith("episode dropped")]
-    # (not the episode the SIGTERM cut short: every agent drops that one)
-    assert [e["episode"] for e in dropped if e["episode"] in walls] == [1]
+    # (not the episode the SIGTERM cut short: every agent drops that one) the one it was
+    # stopped in first, then any it read from its backlog without taking part, all before it
+    # rejoined
+    left = [e["episode"] for e in dropped if e["episode"] in walls]
+    assert left[:1] == [1] and left == sorted(set(left)) and max(left) < rejoined[0], left
 
 
 def test_duplicated_reordered_late_and_corrupted_messages(tmp_path: Path) -> None:
