@@ -71,6 +71,33 @@ class VerifyReport(BaseModel):
         return bool(self.hours) and max(self.worst_dlmp_rel, self.worst_ci_rel) <= self.tolerance
 
 
+Slot = tuple[int, int, int, int]
+"""(episode, attempt, t, start)."""
+
+
+def _recorded_bids(path: Path, limit_mw: dict[str, float]) -> dict[Slot, dict[str, np.ndarray]]:
+    """Each agent's first recorded bid per slot, cut to its connection limit as the DSO cuts
+    it, wherever it lies in the recording."""
+    n_envs: int | None = None
+    groups: dict[int, int] | None = None
+    bids: dict[Slot, dict[str, np.ndarray]] = {}
+    for sample in RecordingReader(path):
+        parsed = parse_key(sample.key)
+        if sample.kind != "put" or parsed is None or parsed.kind not in ("episode", "bid"):
+            continue
+        try:
+            msg = decode(sample.key, sample.payload, n_envs=n_envs, groups=groups)
+        except SchemaError:
+            continue  # the DSO rejects it too
+        if isinstance(msg, EpisodeStart) and n_envs is None:
+            n_envs, groups = msg.n_envs, dict(msg.groups)
+        elif isinstance(msg, Bid) and parsed.agent_id in limit_mw:
+            hour = bids.setdefault((msg.episode, msg.attempt, msg.t, msg.start), {})
+            if parsed.agent_id not in hour:
+                hour[parsed.agent_id] = np.minimum(msg.demand_mw, limit_mw[parsed.agent_id])
+    return bids
+
+
 def verify(
     path: Path,
     scenario: str,
@@ -86,11 +113,11 @@ def verify(
     profiles = load_profiles()
     agent_bus = np.array([grid.bus_index(a) for a in scn.agent_ids])
     limit_mw = {a.agent_id: a.connection_limit_mw for a in scn.agents}
+    all_bids = _recorded_bids(path, limit_mw)
     days: dict[tuple[int, int], np.ndarray] = {}  # (episode, attempt) -> its days
     starts: dict[int, dict] = {}  # episode -> the bid book at its first attempt's start
-    seen: set[tuple[int, int, int, int]] = set()  # signals read: (episode, attempt, t, start)
-    # (episode, attempt, t, start) -> the bids taken for that slot
-    pending: dict[tuple[int, int, int, int], dict[str, np.ndarray]] = {}
+    seen: set[Slot] = set()  # signals read: (episode, attempt, t, start)
+    pending: set[Slot] = set()  # slots signalled, not yet cleared
     book: BidBook | None = None
     n_envs: int | None = None
     groups: dict[int, int] | None = None
@@ -98,11 +125,7 @@ def verify(
     unmatched = 0
     for sample in RecordingReader(path):
         parsed = parse_key(sample.key)
-        if (
-            sample.kind != "put"
-            or parsed is None
-            or parsed.kind not in ("episode", "signal", "bid")
-        ):
+        if sample.kind != "put" or parsed is None or parsed.kind not in ("episode", "signal"):
             continue
         try:
             msg = decode(sample.key, sample.payload, n_envs=n_envs, groups=groups)
@@ -121,7 +144,7 @@ def verify(
                 starts[msg.episode] = book.state()
             days[run] = msg.days
             unmatched += len([k for k in pending if k[0] == msg.episode])
-            pending = {k: v for k, v in pending.items() if k[0] != msg.episode}
+            pending = {k for k in pending if k[0] != msg.episode}
         elif isinstance(msg, Signal) and book is not None and (msg.episode, msg.attempt) in days:
             run = (msg.episode, msg.attempt)
             if (*run, msg.t, msg.start) in seen:
@@ -134,7 +157,13 @@ def verify(
                 )
             slot = (*run, msg.t - 1, msg.start)
             if msg.t > 0 and slot in pending and msg.cleared is not None:
-                bids = pending.pop(slot)
+                pending.discard(slot)
+                # the bids the DSO took, by its own verdict (the recorder may write a bid it
+                # took after the signal that cleared it: they come from different publishers)
+                taken = ~msg.cleared.imputed.any(axis=0)
+                offered = all_bids.get(slot, {})
+                bids = {a: offered[a] for a, ok in zip(scn.agent_ids, taken, strict=True)
+                        if ok and a in offered}  # fmt: skip
                 checks.append(
                     _check(opf, grid, profiles, agent_bus, scn.agent_power_factor, book,
                            days[run], msg, bids)
@@ -147,11 +176,7 @@ def verify(
                         f"{max(c.ci_rel for c in h):.2e} (relative)"
                     )
             if msg.t < msg.horizon:
-                pending[(*run, msg.t, msg.start)] = {}
-        elif isinstance(msg, Bid) and parsed.agent_id is not None:
-            hour = pending.get((msg.episode, msg.attempt, msg.t, msg.start))
-            if hour is not None and parsed.agent_id in limit_mw and parsed.agent_id not in hour:
-                hour[parsed.agent_id] = np.minimum(msg.demand_mw, limit_mw[parsed.agent_id])
+                pending.add((*run, msg.t, msg.start))
     unmatched += len(pending)
     return VerifyReport(
         file=str(path),
