@@ -18,6 +18,9 @@ takes data and liveliness on two subscribers, so a change and a DSO message a fe
 milliseconds apart may be recorded in either order. The player takes a disappearance one cue
 early when the new DSO is still waiting for that agent (``deploy.recording.follow``); an
 appearance played one cue late costs the new DSO a rejoin wait. The clearing is the same.
+A bid the DSO took goes in the cue of its own hour's Signal even when the recorder wrote it
+after the signal that cleared it (``_to_their_hours``: played there, it came too late and was
+imputed: 2 of 96 hours differed in one suite run of five).
 """
 
 from __future__ import annotations
@@ -114,6 +117,35 @@ def _agent_line(sample: Recorded, horizon: int | None) -> Line | None:
     return Line(sample, parsed.agent_id, answers)
 
 
+def _to_their_hours(
+    cues: list[Cue],
+    index: dict[CueKey, int],
+    cleared: dict[CueKey, SignalCleared],
+    agent_ids: list[str],
+) -> None:
+    """Move each bid the DSO took into the cue of its own hour's Signal: the recorder hears the
+    agents and the DSO on different routes, so a taken bid can be written after the signal that
+    cleared it, and played there it would reach the new DSO too late (imputed). A bid the DSO
+    imputed stays where it was recorded (it was late)."""
+    column = {a: j for j, a in enumerate(agent_ids)}
+    for k, cue in enumerate(cues):
+        kept = []
+        for line in cue.lines:
+            slot = line.answers
+            home = index.get(slot) if slot is not None else None
+            taken = (
+                home is not None
+                and slot in cleared  # a bid's slot (a Ready's is no cleared hour)
+                and line.agent in column
+                and not cleared[slot].imputed[:, column[line.agent]].any()
+            )
+            if taken and home is not None and home < k:
+                cues[home].lines.append(line)
+            else:
+                kept.append(line)
+        cue.lines = kept
+
+
 def read_script(path: Path) -> AgentScript:
     """Read ``path`` into cues; ValueError if it holds no episode a fresh DSO could run."""
     reader = RecordingReader(path)
@@ -155,6 +187,7 @@ def read_script(path: Path) -> AgentScript:
             cues[-1].lines.append(line)
     if not starts or agent_ids is None:
         raise ValueError(f"{path}: the recording holds no episode of the DSO")
+    _to_their_hours(cues, index, cleared, agent_ids)
     first = starts[min(starts)]
     if first.episode != 0 or first.attempt != 0:
         raise ValueError(
