@@ -19,13 +19,15 @@ the recorded or re-cleared values that hour (``deploy.recording.compare.differen
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, Field
 
 from bus_schema import Bid, EpisodeStart, SchemaError, Signal, decode, parse_key
+from bus_schema.keys import ParsedKey
 from deploy.recording.compare import difference
 from deploy.recording.format import RecordingReader
 from deploy.scenario.model import load_scenario
@@ -75,15 +77,14 @@ Slot = tuple[int, int, int, int]
 """(episode, attempt, t, start)."""
 
 
-def _recorded_bids(path: Path, limit_mw: dict[str, float]) -> dict[Slot, dict[str, np.ndarray]]:
-    """Each agent's first recorded bid per slot, cut to its connection limit as the DSO cuts
-    it, wherever it lies in the recording."""
+def _decoded(path: Path, kinds: tuple[str, ...]) -> Iterator[tuple[str, ParsedKey, Any]]:
+    """Every put of ``kinds`` (key kinds, "episode" among them) that decodes, with the array
+    shapes of the recording's first EpisodeStart (what the DSO rejects is skipped)."""
     n_envs: int | None = None
     groups: dict[int, int] | None = None
-    bids: dict[Slot, dict[str, np.ndarray]] = {}
     for sample in RecordingReader(path):
         parsed = parse_key(sample.key)
-        if sample.kind != "put" or parsed is None or parsed.kind not in ("episode", "bid"):
+        if sample.kind != "put" or parsed is None or parsed.kind not in kinds:
             continue
         try:
             msg = decode(sample.key, sample.payload, n_envs=n_envs, groups=groups)
@@ -91,7 +92,15 @@ def _recorded_bids(path: Path, limit_mw: dict[str, float]) -> dict[Slot, dict[st
             continue  # the DSO rejects it too
         if isinstance(msg, EpisodeStart) and n_envs is None:
             n_envs, groups = msg.n_envs, dict(msg.groups)
-        elif isinstance(msg, Bid) and parsed.agent_id in limit_mw:
+        yield sample.key, parsed, msg
+
+
+def _recorded_bids(path: Path, limit_mw: dict[str, float]) -> dict[Slot, dict[str, np.ndarray]]:
+    """Each agent's first recorded bid per slot, cut to its connection limit as the DSO cuts
+    it, wherever it lies in the recording."""
+    bids: dict[Slot, dict[str, np.ndarray]] = {}
+    for _, parsed, msg in _decoded(path, ("episode", "bid")):
+        if isinstance(msg, Bid) and parsed.agent_id in limit_mw:
             hour = bids.setdefault((msg.episode, msg.attempt, msg.t, msg.start), {})
             if parsed.agent_id not in hour:
                 hour[parsed.agent_id] = np.minimum(msg.demand_mw, limit_mw[parsed.agent_id])
@@ -119,24 +128,16 @@ def verify(
     seen: set[Slot] = set()  # signals read: (episode, attempt, t, start)
     pending: set[Slot] = set()  # slots signalled, not yet cleared
     book: BidBook | None = None
-    n_envs: int | None = None
     groups: dict[int, int] | None = None
     checks: list[HourCheck] = []
     unmatched = 0
-    for sample in RecordingReader(path):
-        parsed = parse_key(sample.key)
-        if sample.kind != "put" or parsed is None or parsed.kind not in ("episode", "signal"):
-            continue
-        try:
-            msg = decode(sample.key, sample.payload, n_envs=n_envs, groups=groups)
-        except SchemaError:
-            continue  # the DSO rejects it too
+    for key, _, msg in _decoded(path, ("episode", "signal")):
         if isinstance(msg, EpisodeStart):
             run = (msg.episode, msg.attempt)
             if run in days:
                 continue  # a repeat
             if book is None:
-                n_envs, groups = msg.n_envs, dict(msg.groups)
+                groups = dict(msg.groups)
                 book = BidBook(scn.agent_ids, msg.n_envs, msg.horizon)
             if msg.episode in starts:
                 book.load_state(starts[msg.episode])
@@ -152,7 +153,7 @@ def verify(
             seen.add((*run, msg.t, msg.start))
             if msg.agent_ids != scn.agent_ids:
                 raise ValueError(
-                    f"{sample.key}: agent_ids {msg.agent_ids} differ from scenario "
+                    f"{key}: agent_ids {msg.agent_ids} differ from scenario "
                     f"{scenario}'s {scn.agent_ids}"
                 )
             slot = (*run, msg.t - 1, msg.start)
