@@ -11,6 +11,7 @@ It survives what a deployment does: it waits for the run directory and its route
 itself; whenever the serving file changes (a restarted router, a resumed run with new
 credentials) the session is opened again; when the evaluation phase's router serves
 (``DIR/eval``) it follows that run; when the deployment ends the page keeps the last state.
+The DSO counts as alive only while a session sees its token.
 """
 
 from __future__ import annotations
@@ -129,6 +130,10 @@ class Follower:
                 self._follow(session, phase, serving, phases)
             finally:
                 session.close()
+                # Without a session the DSO's token cannot be seen: its deletion may have been
+                # on the way when the router went. The next session's history says it again.
+                if self.state.dso_alive:
+                    self.state.set_dso_alive(False)
         self.publish("stopped")
 
     def _follow(
