@@ -18,6 +18,7 @@ from bus_schema.keys import KeyKind, parse_key
 from bus_schema.messages import (
     SCHEMA_VERSION,
     Bid,
+    BusResults,
     Critic,
     EpisodeStart,
     FieldError,
@@ -33,6 +34,7 @@ MAX_CRITIC_PARAMS float32 parameters (20 MB) and any realistic Signal."""
 _KIND_TYPES: dict[KeyKind, type[Message]] = {
     "episode": EpisodeStart,
     "signal": Signal,
+    "buses": BusResults,
     "bid": Bid,
     "ready": Ready,
     "critic": Critic,
@@ -98,9 +100,9 @@ def decode(
     """Validate ``payload`` received on ``key`` and return its model.
 
     ``n_envs``, when given, is the E every array with a day dimension must have
-    (EpisodeStart.days, Signal, Bid). ``groups``, when given, maps the start of every group of
-    days to its size: a Signal or Bid must begin at one of them and have its size in place of
-    E. Raises SchemaError and nothing else.
+    (EpisodeStart.days, Signal, Bid, BusResults). ``groups``, when given, maps the start of
+    every group of days to its size: a Signal, Bid or BusResults must begin at one of them and
+    have its size in place of E. Raises SchemaError and nothing else.
     """
     run, cls = _match(key)
     if not isinstance(payload, (bytes, bytearray, memoryview)):
@@ -127,8 +129,8 @@ def decode(
         raise _from_validation_error(key, err) from None
     if msg.run != run:
         raise SchemaError(key, "run", f"message run {msg.run!r} differs from key run {run!r}")
-    msg_n_envs = msg.n_envs if isinstance(msg, (EpisodeStart, Signal, Bid)) else None
-    if groups is not None and isinstance(msg, (Signal, Bid)):
+    msg_n_envs = msg.n_envs if isinstance(msg, (EpisodeStart, Signal, Bid, BusResults)) else None
+    if groups is not None and isinstance(msg, (Signal, Bid, BusResults)):
         if msg.start not in groups:
             raise SchemaError(key, "start", f"{msg.start} is not the start of a group {groups}")
         if msg_n_envs != groups[msg.start]:

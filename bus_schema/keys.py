@@ -5,7 +5,7 @@ key expression a process uses comes from a builder here (``ANY_AGENT`` / ``ANY_R
 wildcard expressions), and :func:`parse_key` reads any contract key back, so the layout below
 is written down once::
 
-    lcdm/<run>/dso/episode | dso/signal                 messages of the DSO
+    lcdm/<run>/dso/episode | dso/signal | dso/buses     messages of the DSO
     lcdm/<run>/agent/<id>/bid | ready | critic          messages of agent <id>
     lcdm/<run>/alive/dso | alive/agent/<id>             liveliness tokens
 """
@@ -24,7 +24,9 @@ _AGENT_RE = re.compile(rf"^{_AGENT_CHARS}$")
 ANY_RUN = "*"
 ANY_AGENT = "*"
 
-KeyKind = Literal["episode", "signal", "bid", "ready", "critic", "alive_dso", "alive_agent"]
+KeyKind = Literal[
+    "episode", "signal", "buses", "bid", "ready", "critic", "alive_dso", "alive_agent"
+]
 AGENT_MESSAGE_KINDS: tuple[KeyKind, ...] = ("bid", "ready", "critic")
 
 
@@ -62,6 +64,10 @@ def episode_key(run: str) -> str:
 
 def signal_key(run: str) -> str:
     return f"{run_prefix(run)}/dso/signal"
+
+
+def buses_key(run: str) -> str:
+    return f"{run_prefix(run)}/dso/buses"
 
 
 def agent_messages(run: str, agent_id: str) -> str:
@@ -114,7 +120,7 @@ class ParsedKey:
 
 _KEY_RE = re.compile(
     rf"^{PREFIX}/(?P<run>{_RUN_CHARS})/(?:"
-    r"dso/(?P<dso>episode|signal)"
+    r"dso/(?P<dso>episode|signal|buses)"
     rf"|agent/(?P<agent>{_AGENT_CHARS})/(?P<msg>bid|ready|critic)"
     rf"|alive/(?:(?P<alive_dso>dso)|agent/(?P<alive_agent>{_AGENT_CHARS})))$"
 )

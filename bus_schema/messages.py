@@ -3,7 +3,8 @@
 Every message carries ``schema`` (the contract version, :data:`SCHEMA_VERSION`) and ``run``.
 Arrays are numpy arrays in the models; on the wire they are msgpack maps
 ``{"dtype": str, "shape": [..], "data": bytes}`` (little-endian, C order), see :func:`ndarray`.
-Shapes use E = parallel days of an episode, A = agents, R = renewable units (sgen).
+Shapes use E = parallel days of an episode, A = agents, R = renewable units (sgen), B = the
+network's buses (in its bus order).
 
 The models check everything a receiver relies on (ranges, finiteness, shapes, internal
 consistency), so a model that exists is valid whether it came from the bus or from Python.
@@ -444,4 +445,49 @@ class Critic(Message):
     )
 
 
-AnyMessage = EpisodeStart | Signal | Bid | Ready | Critic
+class BusResults(Message):
+    """``dso/buses``: the public per-bus results of one cleared hour of the group of days that
+    begins at ``start``, at every bus of the network (its bus order; names as pandapower's
+    ``res_bus``), for whoever draws the feeder (``lcdm view``, a recording). Float32: what a
+    map of the feeder needs, 1.7 kB for one day-hour of ieee123 (119 buses). The agents' own
+    results are on the Signal; this adds nothing private of anyone's
+    (docs/design.md#access-control)."""
+
+    episode: Episode
+    attempt: Attempt = 0
+    t: Annotated[int, Field(ge=0, lt=MAX_HORIZON_H, description="the hour cleared (a Bid's t)")]
+    start: int = Field(
+        0, ge=0, lt=DAYS_PER_YEAR, description="first day of the group (as Signal.start)"
+    )
+    vm_pu: ndarray("float32", 2, ge=0.0, min_len=1) = Field(
+        description="[E, B] voltage magnitude at each bus, p.u."
+    )
+    dlmp_usd_per_mwh: ndarray("float32", 2, min_len=1) = Field(
+        description="[E, B] DLMP at each bus, $/MWh (dual of the bus balance (12))"
+    )
+    ci_t_per_mwh: ndarray("float32", 2, min_len=1) = Field(
+        description="[E, B] nodal carbon intensity at each bus, t/MWh ((26))"
+    )
+    not_cleared: ndarray("bool", 1, min_len=1) = Field(
+        description="[E] True where the OPF did not clear that day's hour: its values are 0, "
+        "not values"
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> BusResults:
+        shape = self.vm_pu.shape
+        if shape[1] < 1:
+            raise FieldError("vm_pu", f"shape {list(shape)}: no bus")
+        for name in ("dlmp_usd_per_mwh", "ci_t_per_mwh"):
+            _check_shape(name, getattr(self, name), shape, "(E, B) of vm_pu")
+        _check_shape("not_cleared", self.not_cleared, shape[:1], "(E,)")
+        return self
+
+    @property
+    def n_envs(self) -> int:
+        return int(self.vm_pu.shape[0])
+
+    envs_field: ClassVar[str] = "vm_pu"
+
+
+AnyMessage = EpisodeStart | Signal | Bid | Ready | Critic | BusResults

@@ -47,13 +47,17 @@ def hour_inputs(grid: Grid, profiles: Profiles, days: np.ndarray, hour: int) -> 
 @dataclass(frozen=True)
 class MarketClearing:
     """The DSO's own outcome of clearing one hour: what it publishes at the agent buses (as a
-    ``bus_schema.SignalCleared``) plus the raw OPF results it keeps."""
+    ``bus_schema.SignalCleared``) and at every bus (``bus_schema.BusResults``), plus the raw
+    OPF results it keeps. A day the OPF did not clear has 0 in every array."""
 
     dlmp_usd_per_mwh: np.ndarray  # [E, A]
     ci_t_per_mwh: np.ndarray  # [E, A]
     shed_mw: np.ndarray  # [E, A]
     v_pu_min: np.ndarray  # [E]
     v_pu_max: np.ndarray  # [E]
+    bus_vm_pu: np.ndarray  # [E, n_bus]
+    bus_dlmp_usd_per_mwh: np.ndarray  # [E, n_bus]
+    bus_ci_t_per_mwh: np.ndarray  # [E, n_bus]
     results: list[OPFResult]
 
     @property
@@ -71,7 +75,10 @@ class MarketClearing:
         )
 
 
-_ARRAY_FIELDS = ("dlmp_usd_per_mwh", "ci_t_per_mwh", "shed_mw", "v_pu_min", "v_pu_max")
+_ARRAY_FIELDS = (
+    "dlmp_usd_per_mwh", "ci_t_per_mwh", "shed_mw", "v_pu_min", "v_pu_max",
+    "bus_vm_pu", "bus_dlmp_usd_per_mwh", "bus_ci_t_per_mwh",
+)  # fmt: skip
 
 
 def groups_of(n_envs: int, n_groups: int) -> list[tuple[int, int]]:
@@ -117,20 +124,21 @@ def clear_hour(
         p, q, inputs.res_avail_mw, inputs.price_usd_per_mwh, inputs.grid_ci_t_per_mwh
     )
     n_envs = demand_mw.shape[0]
-    dlmp = np.zeros((n_envs, len(agent_bus)))
-    ci = np.zeros_like(dlmp)
-    shed = np.zeros_like(dlmp)
-    v_min = np.zeros(n_envs)
-    v_max = np.zeros(n_envs)
+    vm, dlmp, ci = (np.zeros((n_envs, grid.n_bus)) for _ in range(3))  # every bus
+    shed = np.zeros((n_envs, len(agent_bus)))
     for e, res in enumerate(results):
         if res.status != "optimal":
             continue
-        dlmp[e] = res.dlmp_usd_per_mwh[agent_bus]
-        ci[e] = nodal_intensity(grid, res)[agent_bus]
+        vm[e] = res.v_pu
+        dlmp[e] = res.dlmp_usd_per_mwh
+        ci[e] = nodal_intensity(grid, res)
         shed[e] = res.shed_mw[agent_bus]
-        v_min[e] = res.v_pu.min()
-        v_max[e] = res.v_pu.max()
-    return MarketClearing(dlmp, ci, shed, v_min, v_max, results)
+    ok = np.array([r.status == "optimal" for r in results])
+    v_min = np.where(ok, vm.min(axis=1), 0.0)
+    v_max = np.where(ok, vm.max(axis=1), 0.0)
+    return MarketClearing(
+        dlmp[:, agent_bus], ci[:, agent_bus], shed, v_min, v_max, vm, dlmp, ci, results
+    )
 
 
 class BidBook:

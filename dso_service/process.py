@@ -27,6 +27,7 @@ from bus_schema import (
     ANY_AGENT,
     MAX_DEMAND_MW,
     Bid,
+    BusResults,
     EpisodeStart,
     Forecast,
     Ready,
@@ -37,6 +38,7 @@ from bus_schema import (
     alive_agent_of,
     alive_dso_key,
     bid_key,
+    buses_key,
     encode,
     episode_key,
     ready_key,
@@ -102,6 +104,7 @@ class Slot:
 class Publishers:
     episode: zenoh.Publisher
     signal: zenoh.Publisher
+    buses: zenoh.Publisher  # for whoever listens (view, recorder): never waited for
 
 
 @dataclass
@@ -425,6 +428,7 @@ class DSOService:
             pubs = Publishers(
                 episode=wiring.enter_context(declare_publisher(session, episode_key(cfg.run))),
                 signal=wiring.enter_context(declare_publisher(session, signal_key(cfg.run))),
+                buses=wiring.enter_context(declare_publisher(session, buses_key(cfg.run))),
             )
             wiring.enter_context(declare_token(session, alive_dso_key(cfg.run)))
             self._wait_for_agents(inbox, cfg.timing.start_deadline_s)
@@ -529,6 +533,7 @@ class DSOService:
                         self._open_hour(run, t + 1)
                     nxt = rows(following, start, size)
                     slots[g] = self._signal(pubs, run, t + 1, start, cleared, nxt)
+                self._publish_buses(pubs, run, t, start, part, cleared)
             if run.aborted:
                 break
             self._write_hour(results, run, t, parts)
@@ -574,6 +579,30 @@ class DSOService:
             v_pu_min=part.v_pu_min,
         )
         return part, cleared
+
+    def _publish_buses(
+        self,
+        pubs: Publishers,
+        run: Attempt,
+        t: int,
+        start: int,
+        part: MarketClearing,
+        cleared: SignalCleared,
+    ) -> None:
+        """The public per-bus results of the slot's hour, after its Signal (off the agents'
+        path: no agent waits for them, and nobody is waited for to hear them)."""
+        msg = BusResults(
+            run=self.cfg.run,
+            episode=run.start.episode,
+            attempt=run.start.attempt,
+            t=t,
+            start=start,
+            vm_pu=part.bus_vm_pu.astype(np.float32),
+            dlmp_usd_per_mwh=part.bus_dlmp_usd_per_mwh.astype(np.float32),
+            ci_t_per_mwh=part.bus_ci_t_per_mwh.astype(np.float32),
+            not_cleared=cleared.not_cleared,
+        )
+        pubs.buses.put(encode(msg))
 
     def _write_hour(
         self, results: TextIO, run: Attempt, t: int, parts: list[tuple[MarketClearing, np.ndarray]]

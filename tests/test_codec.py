@@ -17,6 +17,7 @@ from bus_schema import (
     MAX_DEMAND_MW,
     MAX_PAYLOAD_BYTES,
     Bid,
+    BusResults,
     Critic,
     EpisodeStart,
     Ready,
@@ -31,6 +32,7 @@ SIGNAL_KEY = bs.signal_key(RUN)
 BID_KEY = bs.bid_key(RUN, "12")
 CRITIC_KEY = bs.critic_key(RUN, "17")
 EPISODE_KEY = bs.episode_key(RUN)
+BUSES_KEY = bs.buses_key(RUN)
 
 FAST = settings(max_examples=40, deadline=None)
 
@@ -157,6 +159,54 @@ def test_ready_roundtrip_and_wire_names() -> None:
         "withdrawn": False,
     }
     roundtrip(bs.ready_key(RUN, "12"), msg)
+
+
+def good_buses(n_envs: int = 2, n_bus: int = 128) -> BusResults:
+    rng = np.random.default_rng(1)
+    return BusResults(
+        run=RUN,
+        episode=1,
+        t=4,
+        vm_pu=rng.uniform(0.93, 1.05, (n_envs, n_bus)).astype(np.float32),
+        dlmp_usd_per_mwh=rng.uniform(20, 80, (n_envs, n_bus)).astype(np.float32),
+        ci_t_per_mwh=rng.uniform(0, 1, (n_envs, n_bus)).astype(np.float32),
+        not_cleared=np.zeros(n_envs, bool),
+    )
+
+
+def test_bus_results_roundtrip_compact_and_checked_against_the_groups() -> None:
+    msg = good_buses(n_envs=1)
+    payload = encode(msg)
+    assert len(payload) < 1800  # 128 buses (ieee123: 119): 3 x 128 float32 and ~220 bytes
+    back = roundtrip(BUSES_KEY, msg, n_envs=1)
+    assert isinstance(back, BusResults) and back.vm_pu.dtype == np.float32
+    assert bs.message_type(BUSES_KEY) is BusResults
+    assert bs.parse_key(BUSES_KEY) == bs.ParsedKey(RUN, "buses")
+    with pytest.raises(SchemaError, match="field vm_pu: E = 1 but this run has E = 2"):
+        decode(BUSES_KEY, payload, n_envs=2)
+    with pytest.raises(SchemaError, match="field start: 0 is not the start of a group"):
+        decode(BUSES_KEY, payload, groups={1: 1})
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "field"),
+    [
+        ("dlmp_usd_per_mwh", np.zeros((2, 127), np.float32), "dlmp_usd_per_mwh"),
+        ("ci_t_per_mwh", np.zeros((3, 128), np.float32), "ci_t_per_mwh"),
+        ("not_cleared", np.zeros(3, bool), "not_cleared"),
+        ("vm_pu", np.zeros((2, 0), np.float32), "vm_pu"),
+        ("vm_pu", np.zeros(2, np.float32), "vm_pu"),  # rank 1
+        ("vm_pu", np.zeros((2, 128)), "vm_pu"),  # float64, not the field's float32
+        ("vm_pu", np.full((2, 128), -1.0, np.float32), "vm_pu"),
+        ("dlmp_usd_per_mwh", np.full((2, 128), np.inf, np.float32), "dlmp_usd_per_mwh"),
+    ],
+)
+def test_rejects_bus_results_of_bad_shapes_and_values(
+    name: str, value: np.ndarray, field: str
+) -> None:
+    w = wire(good_buses())
+    w[name] = arr(value)
+    rejects(BUSES_KEY, pack(w), field)
 
 
 def test_largest_critic_roundtrip() -> None:
@@ -444,6 +494,7 @@ def test_every_key_builder_parses_back_to_its_parts() -> None:
     built = {
         bs.episode_key(RUN): bs.ParsedKey(RUN, "episode"),
         bs.signal_key(RUN): bs.ParsedKey(RUN, "signal"),
+        bs.buses_key(RUN): bs.ParsedKey(RUN, "buses"),
         bs.bid_key(RUN, "12"): bs.ParsedKey(RUN, "bid", "12"),
         bs.ready_key(RUN, "17"): bs.ParsedKey(RUN, "ready", "17"),
         bs.critic_key(RUN, "a_1"): bs.ParsedKey(RUN, "critic", "a_1"),

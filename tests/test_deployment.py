@@ -24,12 +24,14 @@ from mcap.reader import make_reader
 
 from bus_schema import (
     Bid,
+    BusResults,
     Critic,
     EpisodeStart,
     SchemaError,
     Signal,
     alive_dso_key,
     bid_key,
+    buses_key,
     children,
     critic_key,
     decode,
@@ -209,14 +211,18 @@ def test_recording_opens_with_mcap_and_holds_every_signal_and_bid(trained: Path)
                 starts.add((msg.episode, msg.attempt))
             if isinstance(msg, Signal) and not msg.waiting_for:
                 firsts.setdefault(channel.topic, set()).add((msg.episode, msg.t))
-            if isinstance(msg, Bid):
+            if isinstance(msg, Bid | BusResults):
                 firsts.setdefault(channel.topic, set()).add((msg.episode, msg.t))
+            if isinstance(msg, Bid):
                 at = (channel.topic, msg.episode, msg.t, msg.start)
                 bids.setdefault(at, set()).add(bytes(message.data))
     run = meta["run"]
-    assert set(seen) == {"EpisodeStart", "Signal", "Bid", "Ready", "Critic"}
+    assert set(seen) == {"EpisodeStart", "Signal", "BusResults", "Bid", "Ready", "Critic"}
     assert starts == {(e, 0) for e in range(EPISODES)}  # one attempt each
     assert firsts[signal_key(run)] == {(e, t) for e in range(EPISODES) for t in range(25)}
+    # every bus's results of every cleared hour, once each
+    assert seen["BusResults"] == EPISODES * 24
+    assert firsts[buses_key(run)] == {(e, t) for e in range(EPISODES) for t in range(24)}
     assert len(bids) == EPISODES * 24 * len(AGENTS)
     assert all(len(payloads) == 1 for payloads in bids.values())
     for a in SCENARIO.agent_ids:

@@ -151,5 +151,10 @@ def test_results_lines_read_back_as_written(tmp_path: Path) -> None:
     # an evaluation row keeps the hourly trace of the figures; a training row does not
     assert row.dlmp_usd_per_mwh == hour.dlmp_usd_per_mwh.tolist()
     assert row.v_pu == [r.v_pu.tolist() for r in hour.results]
+    # every bus's results (what dso/buses publishes) hold the agents' and the extremes
+    assert hour.bus_vm_pu.shape == hour.bus_dlmp_usd_per_mwh.shape == (2, grid.n_bus)
+    assert (hour.bus_dlmp_usd_per_mwh[:, agent_bus] == hour.dlmp_usd_per_mwh).all()
+    assert (hour.bus_ci_t_per_mwh[:, agent_bus] == hour.ci_t_per_mwh).all()
+    assert (hour.bus_vm_pu.min(axis=1) == hour.v_pu_min).all()
     train = hour_result("train", 2, 18, np.array([10, 200]), hour, [])
     assert train.v_pu is None and train.dlmp_usd_per_mwh is None and train.ci_t_per_mwh is None

@@ -22,13 +22,16 @@ from deploy.experiments.replay_dso import ReplayDiff
 from deploy.recording.agent_script import Cue, Line, read_script
 from deploy.recording.compare import compare_clearings
 from deploy.recording.follow import timed
-from deploy.recording.format import Recorded
+from deploy.recording.format import Recorded, RecordingReader
+from deploy.scenario.model import load_scenario
+from deploy.view.playback import Beside, Source, dso_samples
 from dso_service.grid import load_grid
 from dso_service.grid_changes import GridChanges, changed_grid
 from dso_service.results import read_results
 from tests.runs import lcdm
 
 S = 1_000_000_000  # ns
+SCENARIO = load_scenario("ieee33")
 
 
 def _line(at_s: float, key: str = "lcdm/r/agent/12/bid") -> Line:
@@ -133,9 +136,12 @@ def test_a_raised_voltage_limit_moves_the_prices_where_it_binds(
     """--set v_min_pu=0.95 at --rate 10: the bids and the imputation stay as recorded; every
     hour clears with the lowest voltage at 0.95 or above; an hour whose recorded lowest
     voltage was well above 0.95 keeps its prices (within the OPF's accuracy), and the hours
-    where 0.93 bound differ."""
+    where 0.93 bound differ. Recorded (--record), the what-if is what ``lcdm view --compare``
+    shows beside the recording at the same hour: every bus at 0.95 or above."""
     script = read_script(void_run / "bus.mcap")
-    diff = _replay(void_run, tmp_path / "rp", "--set", "v_min_pu=0.95", "--rate", "10")
+    what_if = tmp_path / "what-if.mcap"
+    diff = _replay(void_run, tmp_path / "rp", "--set", "v_min_pu=0.95", "--rate", "10",
+                   "--record", str(what_if))  # fmt: skip
     assert diff.grid_changes.v_min_pu == 0.95 and diff.rate == 10
     assert not diff.zero and not diff.missing_hours and not diff.verdicts_differ
     assert diff.worst["demand"].abs == 0 and all(h.imputed_differs == 0 for h in diff.hours)
@@ -154,6 +160,18 @@ def test_a_raised_voltage_limit_moves_the_prices_where_it_binds(
             assert h.v_min.abs > 0.004, (h, recorded)
     assert binding and unbound, (binding, unbound)
     print(f"v_min 0.95: {binding} hours where the limit binds, {unbound} unbound unchanged")
+    lowest = {k: float(c.v_pu_min.min()) for k, c in script.cleared.items()}
+    h = min(diff.hours, key=lambda h: lowest[(h.episode, h.attempt, h.t, h.start)])
+    shown = []
+    for path in (void_run / "bus.mcap", what_if):
+        run = RecordingReader(path).read_meta().run
+        beside = Beside(Source(dso_samples(path, run), run, path.name), SCENARIO.agent_ids, 33)
+        shown.append(beside.follow((h.episode, h.attempt, h.t + 1, h.start)).state)
+    for state in shown:
+        assert (state.episode, state.attempt, state.hour) == (h.episode, h.attempt, h.t)
+        assert state.buses is not None and state.buses.t == h.t
+    recorded, changed = (min(v for v in s.buses.vm_pu if v is not None) for s in shown)
+    assert recorded < 0.945 and changed >= 0.95 - 1e-4, (recorded, changed)
 
 
 def test_bad_replay_arguments_are_refused_before_anything_starts(
@@ -167,6 +185,7 @@ def test_bad_replay_arguments_are_refused_before_anything_starts(
         w.write(Recorded("lcdm/r1/agent/12/bid", "put", 1, 1, b"x"))
     for argv, message in [
         (["--set", "v_min_pu=0.9"], "--set: only with --into dso"),
+        (["--record", str(tmp_path / "b.mcap")], "--record: only with --into dso"),
         (["--into", "dso", "--keys", "agent/*/bid"], "--keys: not with --into dso"),
         (["--into", "dso", "--rate", "2", "--max"], "--rate and --max: give one"),
         (["--into", "dso", "--set", "vmin=0.9"], "--set vmin: not a grid field"),

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from bus_schema import keys
 from deploy.bus import acl, router
@@ -343,6 +344,11 @@ def test_policy_allows_agent_exactly_its_keys_and_neighbour_critics() -> None:
     assert not any(r["id"].startswith("view/put") for r in policy["rules"])
     assert rules["view/deliver"]["key_exprs"] == [keys.dso_messages(RUN)]
     assert rules["view/alive"]["key_exprs"] == [keys.alive_dso_key(RUN)]
+    # the DSO's per-bus results are public grid data: the view, the recorder and the agents
+    # may hear them (the agents subscribe to dso/episode and dso/signal only, so they do not)
+    for rule in ("view/deliver", "agent-12/deliver", "recorder/deliver"):
+        exprs = [zenoh.KeyExpr(k) for k in rules[rule]["key_exprs"]]
+        assert any(k.includes(zenoh.KeyExpr(keys.buses_key(RUN))) for k in exprs), rule
     for pol in policy["policies"]:
         assert all(rid in rules and rid.startswith(pol["id"] + "/") for rid in pol["rules"])
 

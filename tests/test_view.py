@@ -5,8 +5,10 @@ The browser test starts a short FAST deployment (E = 1, recorded, its router res
 episode 1) and ``lcdm view --run-dir`` beside it, opens the page in Debian's chromium through
 selenium and chromedriver, waits until three hours have been cleared, then until an hour after
 the router's restart is shown, and checks from the DOM that the shown hour advanced and that
-the DLMP the page shows at bus 12 is, both times, the one the DSO published for that hour
-(read back from the run's recording); then that the page is still served after the run ended.
+the DLMP the page shows at bus 12 (an agent's) and the DLMP and voltage it shows at bus 32 (no
+agent's: from the DSO's per-bus results) are, both times, the ones the DSO published for that
+hour (read back from the run's recording); then that the page is still served after the run
+ended. A second recording shown beside the first is a pure test of the player.
 It skips, saying why, where chromium or chromedriver is absent
 (``.ci/run`` installs them).
 """
@@ -29,9 +31,11 @@ import numpy as np
 import pytest
 
 from bus_schema import (
+    BusResults,
     EpisodeStart,
     Signal,
     alive_dso_key,
+    buses_key,
     children,
     decode,
     encode,
@@ -43,14 +47,16 @@ from deploy.cli.main import main
 from deploy.recording.format import Recorded, RecordingMeta, RecordingReader, RecordingWriter
 from deploy.scenario.model import load_scenario
 from deploy.view.live import _phases, _serving_now
-from deploy.view.playback import Player, dso_samples
+from deploy.view.playback import Player, Source, dso_samples
 from deploy.view.server import Hub
+from dso_service.grid import load_grid
 from tests.runs import up_argv
 
 START_S = 2.0  # lcdm view must answer on its URL within this of its start (started alone)
 URL_RE = re.compile(r"lcdm view: (http://127\.0\.0\.1:\d+/)")
 SCN = load_scenario("ieee33")
 RUN = "rview"
+N_BUS = 33
 
 
 def _wait(what: str, cond: Callable[[], Any], timeout_s: float, every_s: float = 0.05) -> Any:
@@ -118,12 +124,13 @@ class View:
 # -- a recording made here: episode 0, hours 0..2 of horizon 3, one Signal per 0.2 s --------
 
 
-def _signal(t: int) -> Signal:
+def _signal(t: int, run: str = RUN, price: float = 0.0) -> Signal:
+    """Signal(t): DLMP 10 t + ``price`` at every agent bus for hour t - 1."""
     a = len(SCN.agent_ids)
     cleared = None
     if t > 0:
         cleared = {
-            "dlmp_usd_per_mwh": np.full((1, a), 10.0 * t),
+            "dlmp_usd_per_mwh": np.full((1, a), 10.0 * t + price),
             "ci_t_per_mwh": np.full((1, a), 0.5),
             "demand_mw": np.full((1, a), 1.0),
             "imputed": np.zeros((1, a), bool),
@@ -140,31 +147,50 @@ def _signal(t: int) -> Signal:
             "res_avail_mw": np.zeros((1, 0)),
         }
     return Signal(
-        run=RUN, episode=0, t=t, horizon=3, agent_ids=SCN.agent_ids, cleared=cleared,
+        run=run, episode=0, t=t, horizon=3, agent_ids=SCN.agent_ids, cleared=cleared,
         forecast=forecast,
     )  # fmt: skip
 
 
+def _buses(t: int, run: str = RUN, price: float = 0.0) -> BusResults:
+    """Hour t at every bus b: voltage 1 - b / 1000, DLMP 10 (t + 1) + price + b / 8."""
+    b = np.arange(N_BUS, dtype=np.float32)[None, :]
+    return BusResults(
+        run=run, episode=0, t=t, vm_pu=1 - b / 1000, dlmp_usd_per_mwh=10 * (t + 1) + price + b / 8,
+        ci_t_per_mwh=np.full((1, N_BUS), 0.5, np.float32), not_cleared=np.zeros(1, bool),
+    )  # fmt: skip
+
+
+def _record(path: Path, run: str, price: float, gap_ns: int) -> Path:
+    """The DSO's side of one episode (and a bid, which the view never reads), a Signal every
+    ``gap_ns`` and each hour's per-bus results just after (same log time) the Signal that
+    clears it."""
+    t0 = 1_000_000_000_000
+    start = EpisodeStart(run=run, episode=0, split="train", days=np.array([3]), seed=1, horizon=3)
+    with RecordingWriter(path, RecordingMeta(run=run, scenario="ieee33", algo="cmacpo")) as w:
+        w.write(Recorded(f"lcdm/{run}/alive/agent/12", "liveliness", t0 - 10**9, t0, alive=True))
+        w.write(Recorded(alive_dso_key(run), "liveliness", t0, t0, alive=True))
+        w.write(Recorded(episode_key(run), "put", t0, t0, encode(start)))
+        for t in range(4):
+            ns = t0 + (t + 1) * gap_ns
+            w.write(Recorded(signal_key(run), "put", ns, ns, encode(_signal(t, run, price))))
+            if t > 0:
+                msg = encode(_buses(t - 1, run, price))
+                w.write(Recorded(buses_key(run), "put", ns, ns, msg))
+        w.write(Recorded(f"lcdm/{run}/agent/12/bid", "put", ns, ns, b"not the view's"))
+    return path
+
+
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("view") / "rec.mcap"
-    t0 = 1_000_000_000_000
-    start = EpisodeStart(run=RUN, episode=0, split="train", days=np.array([3]), seed=1, horizon=3)
-    with RecordingWriter(path, RecordingMeta(run=RUN, scenario="ieee33", algo="cmacpo")) as w:
-        w.write(Recorded(f"lcdm/{RUN}/alive/agent/12", "liveliness", t0 - 10**9, t0, alive=True))
-        w.write(Recorded(alive_dso_key(RUN), "liveliness", t0, t0, alive=True))
-        w.write(Recorded(episode_key(RUN), "put", t0, t0, encode(start)))
-        for t in range(4):
-            ns = t0 + (t + 1) * 200_000_000
-            w.write(Recorded(signal_key(RUN), "put", ns, ns, encode(_signal(t))))
-        w.write(Recorded(f"lcdm/{RUN}/agent/12/bid", "put", ns, ns, b"not the view's"))
-    return path
+    return _record(tmp_path_factory.mktemp("view") / "rec.mcap", RUN, 0.0, 200_000_000)
 
 
 def test_playback_follows_the_clock_and_pause_seek_and_rate_move_it(recording: Path) -> None:
     samples = dso_samples(recording, RUN)
-    assert [s.key.rsplit("/", 1)[1] for s in samples] == ["dso", "episode", *["signal"] * 4]
-    assert [s.offset_s for s in samples] == pytest.approx([0, 0, 0.2, 0.4, 0.6, 0.8])
+    kinds = ["signal", *["signal", "buses"] * 3]
+    assert [s.key.rsplit("/", 1)[1] for s in samples] == ["dso", "episode", *kinds]
+    assert [s.offset_s for s in samples] == pytest.approx([0, 0, 0.2, 0.4, 0.4, 0.6, 0.6, 0.8, 0.8])
     hub = Hub()
     p = Player(samples, RUN, SCN, hub, stop=None, returns=lambda: {0: -7.0})  # type: ignore[arg-type]
     p.control({"action": "pause"})
@@ -173,6 +199,9 @@ def test_playback_follows_the_clock_and_pause_seek_and_rate_move_it(recording: P
     assert doc["playback"] == {"position_s": 0.5, "duration_s": 0.8, "rate": 1.0, "playing": False}
     assert doc["state"]["hour"] == 0 and doc["state"]["dso_alive"] is True
     assert doc["state"]["dlmp_usd_per_mwh"] == [10.0] * 5
+    buses = doc["state"]["buses"]  # every bus, the non-agent ones too
+    assert (buses["t"], buses["dlmp_usd_per_mwh"][5]) == (0, 10.625)
+    assert buses["vm_pu"][32] == float(np.float32(1 - np.float32(32) / 1000))  # float32 exact
     p.control({"action": "seek", "value": 0.8})
     assert json.loads(hub.latest()[1])["state"]["episodes"][0]["return_usd"] == -7.0
     p.control({"action": "seek", "value": 0.1})  # backwards: rebuilt from the start
@@ -192,6 +221,33 @@ def test_playback_follows_the_clock_and_pause_seek_and_rate_move_it(recording: P
     ]:
         with pytest.raises(ValueError, match=match):
             p.control(bad)
+
+
+def test_a_second_recording_is_shown_beside_at_the_same_hour(
+    recording: Path, tmp_path: Path
+) -> None:
+    # the what-if: another run id, prices 100 $/MWh higher, cleared four times as fast
+    what_if = _record(tmp_path / "what-if.mcap", "rwhatif", 100.0, 50_000_000)
+    hub = Hub()
+    beside = Source(dso_samples(what_if, "rwhatif"), "rwhatif", "what-if.mcap")
+    p = Player(dso_samples(recording, RUN), RUN, SCN, hub, stop=None, label="rec.mcap",  # type: ignore[arg-type]
+               beside=beside)  # fmt: skip
+    p.control({"action": "pause"})
+
+    def shown(at_s: float) -> tuple[dict[str, Any], dict[str, Any]]:
+        p.control({"action": "seek", "value": at_s})
+        doc = json.loads(hub.latest()[1])
+        assert (doc["label"], doc["beside"]["label"]) == ("rec.mcap", "what-if.mcap")
+        return doc["state"], doc["beside"]["state"]
+
+    ours, theirs = shown(0.5)  # the recording's hour 0 (Signal 1 at 0.4 s): the what-if's too
+    assert (ours["hour"], theirs["hour"], theirs["run"]) == (0, 0, "rwhatif")
+    assert (ours["dlmp_usd_per_mwh"][0], theirs["dlmp_usd_per_mwh"][0]) == (10.0, 110.0)
+    assert theirs["buses"]["t"] == 0 and theirs["buses"]["dlmp_usd_per_mwh"][5] == 110.625
+    ours, theirs = shown(0.8)
+    assert theirs["hour"] == 2 and [r["emission_t"] for r in theirs["episodes"]] == [7.5]
+    ours, theirs = shown(0.1)  # backwards: both from the start, before any hour
+    assert ours["hour"] is None and theirs["hour"] is None and theirs["buses"] is None
 
 
 def test_the_follower_takes_the_latest_phase_whose_router_serves(tmp_path: Path) -> None:
@@ -214,6 +270,9 @@ def test_the_command_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFix
     assert "none.mcap: no such recording" in capsys.readouterr().err
     assert main(["view", "--run-dir", str(tmp_path), "--port", "70000"]) == 2
     assert "--port: 70000 is not a port number" in capsys.readouterr().err
+    (tmp_path / "b.mcap").write_bytes(b"")
+    assert main(["view", "--run-dir", str(tmp_path), "--compare", str(tmp_path / "b.mcap")]) == 2
+    assert "--compare: needs a recording FILE.mcap" in capsys.readouterr().err
 
 
 @pytest.mark.integration
@@ -280,11 +339,13 @@ def _browser() -> Any:
 
 _SHOWN = """
 const h = document.getElementById("hour"), r = document.getElementById("agent-12");
+const b = document.getElementById("bus-value").dataset;
 return r === null ? null : {
   cleared: Number(document.getElementById("hours-cleared").textContent),
   hour: [h.dataset.episode, h.dataset.attempt, h.dataset.hour, h.textContent],
   row: [r.dataset.episode, r.dataset.attempt, r.dataset.hour, r.dataset.dlmp,
         r.cells[1].textContent],
+  bus: [b.episode, b.attempt, b.hour, b.bus, b.dlmp, b.vm],
 };
 """
 
@@ -313,9 +374,21 @@ def _published_dlmp(recording: Path, episode: int, attempt: int, hour: int, agen
     raise AssertionError(f"no Signal of episode {episode} attempt {attempt} hour {hour + 1}")
 
 
+def _published_bus(recording: Path, episode: int, attempt: int, hour: int) -> BusResults:
+    """The per-bus results the DSO published for ``hour``."""
+    for s in RecordingReader(recording):
+        if s.kind == "put" and s.key.endswith("/dso/buses"):
+            msg = decode(s.key, s.payload)
+            assert isinstance(msg, BusResults)
+            if (msg.episode, msg.attempt, msg.t) == (episode, attempt, hour):
+                return msg
+    raise AssertionError(f"no BusResults of episode {episode} attempt {attempt} hour {hour}")
+
+
 def _shown(shown: dict[str, Any]) -> dict[str, Any] | None:
-    """``shown`` if the page shows an hour (not the moment a new attempt began), else None."""
-    return shown if shown["hour"][2] != "" and shown["row"][2] != "" else None
+    """``shown`` if the page shows an hour and a bus's (not the moment a new attempt began),
+    else None."""
+    return shown if "" not in (shown["hour"][2], shown["row"][2], shown["bus"][2]) else None
 
 
 def _after_restart(shown: dict[str, Any]) -> bool:
@@ -364,19 +437,27 @@ def test_the_page_follows_a_deployment_in_a_browser(tmp_path: Path, browser: Any
         result = json.loads((tmp_path / "run" / "train_result.json").read_text())
         assert result["restarts"]["router"] == 1
         assert int(first["hour"][0]) <= 1, first  # the page showed hours before the restart too
+        bus_names = load_grid("ieee33").bus_names
         for shown in (first, later):
             episode, attempt, hour, dlmp, text = shown["row"]
             published = _published_dlmp(rec, int(episode), int(attempt), int(hour), "12")
             assert float(dlmp) == published, (shown, published)  # the very number published
             assert text == f"{published:.2f}"
+            # the bus shown (the feeder's far end) is no agent's: its values are dso/buses'
+            episode, attempt, hour, bus, dlmp, vm = shown["bus"]
+            assert bus not in SCN.agent_ids, shown
+            msg = _published_bus(rec, int(episode), int(attempt), int(hour))
+            i = bus_names.index(bus)
+            assert (float(dlmp), float(vm)) == (msg.dlmp_usd_per_mwh[0, i], msg.vm_pu[0, i])
         # The deployment has ended: the page is still served and shows what it had.
         _wait("the DSO gone", lambda: _state(view.url)["state"]["dso_alive"] is False, 30.0)
         assert view.proc.poll() is None
         assert browser.execute_script(_SHOWN)["cleared"] >= later["cleared"]
         _choose(browser, "ci")  # the selector recolours the buses
         _wait("the intensity scale", lambda: "intensity t/MWh" in _diagram_text(browser), 10.0)
-        _choose(browser, "voltage")
-        assert "not each bus's" in browser.find_element("id", "colour-note").text
+        _choose(browser, "voltage")  # every bus has a voltage now
+        _wait("the voltage scale", lambda: "voltage p.u." in _diagram_text(browser), 10.0)
+        assert browser.find_element("id", "colour-note").text == ""
         _choose(browser, "dlmp")
         _wait("the DLMP scale", lambda: "DLMP $/MWh" in _diagram_text(browser), 10.0)
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bus_schema import EpisodeStart, Signal, encode, episode_key, signal_key
-from deploy.view.state import ViewState
+from bus_schema import BusResults, EpisodeStart, Signal, buses_key, encode, episode_key, signal_key
+from deploy.view.state import ViewState, position
 
 RUN = "rv"
 AGENTS = ["12", "17"]
@@ -140,3 +140,34 @@ def test_a_new_phase_counts_episodes_again_and_keeps_the_finished_ones() -> None
     s.apply(*_start(0, split="eval"))
     assert s.snapshot().episode == 0 and s.snapshot().run == "rv-eval"
     assert [r.split for r in s.snapshot().episodes] == ["train"]
+
+
+def _buses(episode: int, t: int, attempt: int = 0, n_bus: int = 4, e: int = 1, **over):
+    """Hour t at bus b of day d: voltage 1 - b / 100, DLMP 10 t + b + 100 d."""
+    grid = np.arange(n_bus, dtype=np.float32)[None, :] + 100 * np.arange(e)[:, None]
+    fields = {
+        "vm_pu": np.tile(1 - np.arange(n_bus, dtype=np.float32) / 100, (e, 1)),
+        "dlmp_usd_per_mwh": (10 * t + grid).astype(np.float32),
+        "ci_t_per_mwh": np.full((e, n_bus), 0.4, np.float32),
+        "not_cleared": np.zeros(e, bool),
+        **over,
+    }
+    msg = BusResults(run=RUN, episode=episode, attempt=attempt, t=t, **fields)
+    return buses_key(RUN), encode(msg), msg
+
+
+def test_every_bus_of_the_last_hour_and_only_of_this_network_and_attempt() -> None:
+    s = ViewState(RUN, AGENTS, n_bus=4)
+    s.apply(*_start(0, days=(4, 5)))
+    assert s.snapshot().buses is None
+    key, payload, msg = _buses(0, 1, e=2, not_cleared=np.array([False, True]))
+    s.apply(key, payload)
+    b = s.snapshot().buses
+    assert b is not None and (b.episode, b.attempt, b.t) == (0, 0, 1)
+    assert b.dlmp_usd_per_mwh == [10.0, 11.0, 12.0, 13.0]  # day 1 did not clear: day 0 only
+    assert b.vm_pu[3] == float(np.float32(0.97)) and b.ci_t_per_mwh == [float(np.float32(0.4))] * 4
+    assert position(msg) == (0, 0, 2, 0) == s.at  # it stands with Signal(2), which clears hour 1
+    s.apply(*_buses(0, 2, n_bus=5, e=2)[:2])  # another network's width
+    assert s.snapshot().rejected == 1 and s.snapshot().buses.t == 1
+    s.apply(*_start(0, attempt=1))  # a new attempt starts without them
+    assert s.snapshot().buses is None

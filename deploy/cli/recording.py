@@ -55,7 +55,8 @@ def add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "it may publish only under the run id it replays to. With --into dso it starts a router "
         "and a fresh DSO itself, plays the recorded agents' side (bids, Ready, tokens) into it "
         "in answer to its Signals, and reports per hour how the new clearing differs from the "
-        "recorded one (0 for the recorded scenario; a what-if with --scenario FILE or --set).",
+        "recorded one (0 for the recorded scenario; a what-if with --scenario FILE or --set); "
+        "--record OUT.mcap records the replayed run, for lcdm view FILE --compare OUT.mcap.",
     )
     pl.add_argument("file", type=Path, help="the recording")
     pl.add_argument(
@@ -128,6 +129,15 @@ def add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="--into dso: write the report here (default RUN_DIR/replay_diff.json)",
     )
     pl.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="OUT.mcap",
+        help="--into dso: record the replayed run (the bids played, everything the new DSO "
+        "published) into OUT.mcap, to see it beside the recording: lcdm view FILE --compare "
+        "OUT.mcap",
+    )
+    pl.add_argument(
         "--wait",
         type=float,
         default=5.0,
@@ -152,7 +162,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     if args.into == "dso":
         return _replay_into_dso(args)
-    for flag, given in (("--set", args.set), ("--seed", args.seed), ("--json", args.json)):
+    for flag, given in (("--set", args.set), ("--seed", args.seed), ("--json", args.json),
+                        ("--record", args.record)):  # fmt: skip
         if given:
             raise ValueError(f"{flag}: only with --into dso")
     opts = ReplayOptions(
@@ -238,6 +249,7 @@ def _replay_into_dso(args: argparse.Namespace) -> int:
         changes,
         args.seed,
         lambda m: print(m, file=sys.stderr, flush=True),
+        args.record,
     )
     out = args.json or run_dir / REPORT_FILE
     atomic_write_text(out, diff.model_dump_json(indent=1))
@@ -259,6 +271,9 @@ def _replay_into_dso(args: argparse.Namespace) -> int:
         f"{diff.wall_s:.1f} s ({len(diff.missing_hours)} recorded hours not cleared, "
         f"{len(diff.verdicts_differ)} verdicts differ): {verdict}; report {out}"
     )
+    if args.record is not None:
+        print(f"recorded the replayed run in {args.record}: lcdm view {args.file} --compare "
+              f"{args.record}")  # fmt: skip
     if diff.dso_exit != 0:
         print(f"error: the DSO exited with {diff.dso_exit} (its log: {run_dir}/logs)")
         return 1

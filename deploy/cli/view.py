@@ -20,7 +20,9 @@ def add_view(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "running deployment over its bus as the read-only 'view' role (it hears the DSO's "
         "signals and clearings, never a bid or a critic) and keeps going through restarts and "
         "after the run ends; FILE.mcap plays a recording with its recorded timing, with pause, "
-        "seek and speed on the page. The page needs no network: Plotly is served from the "
+        "seek and speed on the page; --compare B.mcap shows a second recording of the same "
+        "episodes beside it at the same hour (the what-if of lcdm replay FILE --into dso --set "
+        "... --record B.mcap). The page needs no network: Plotly is served from the "
         "installed plotly package (pip install -c constraints.txt '.[view]').",
     )
     vw.add_argument("file", nargs="?", type=Path, default=None, help="a recording (FILE.mcap)")
@@ -36,6 +38,15 @@ def add_view(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=None,
         help="with FILE: the run's scenario (name or .toml; default the recording's)",
     )
+    vw.add_argument(
+        "--compare",
+        type=Path,
+        default=None,
+        metavar="B.mcap",
+        help="with FILE: a second recording of the same scenario shown beside FILE at the same "
+        "episode, attempt and hour (e.g. lcdm replay FILE --into dso --set v_min_pu=0.95 "
+        "--record B.mcap)",
+    )
     vw.add_argument("--host", default="127.0.0.1", help="address to serve on (127.0.0.1)")
     vw.add_argument("--port", type=int, default=8765, help="port (8765; 0: any free port)")
     vw.set_defaults(func=cmd_view)
@@ -46,8 +57,11 @@ def cmd_view(args: argparse.Namespace) -> int:
 
     if args.file is None and args.run_dir is None:
         raise ValueError("view: give a recording FILE.mcap or --run-dir DIR of a deployment")
-    if args.file is not None and not Path(args.file).is_file():
-        raise FileNotFoundError(f"{args.file}: no such recording")
+    for path in (args.file, args.compare):
+        if path is not None and not Path(path).is_file():
+            raise FileNotFoundError(f"{path}: no such recording")
+    if args.compare is not None and args.file is None:
+        raise ValueError("--compare: needs a recording FILE.mcap to compare with")
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port: {args.port} is not a port number")
     hub = Hub()
@@ -78,7 +92,7 @@ def _play(args: argparse.Namespace, hub: object, stop: threading.Event) -> None:
     from deploy.recording.format import RecordingReader
     from deploy.run.metrics import episode_totals
     from deploy.scenario.model import load_scenario
-    from deploy.view.playback import Player, dso_samples
+    from deploy.view.playback import Player, Source, dso_samples
 
     meta = RecordingReader(args.file).read_meta()
     scenario = args.scenario or meta.scenario
@@ -91,9 +105,21 @@ def _play(args: argparse.Namespace, hub: object, stop: threading.Event) -> None:
             return {}
         return {int(t["episode"]): float(t["return"]) for t in episode_totals(metrics)}
 
+    scn = load_scenario(scenario)
     samples = dso_samples(args.file, meta.run)
     print(f"lcdm view: {len(samples)} DSO samples of run {meta.run}", file=sys.stderr, flush=True)
-    Player(samples, meta.run, load_scenario(scenario), hub, stop, returns).run()  # type: ignore[arg-type]
+    beside = None
+    if args.compare is not None:
+        other = RecordingReader(args.compare).read_meta()
+        if other.scenario != meta.scenario and not args.scenario:
+            raise ValueError(
+                f"--compare: {args.compare} is of scenario {other.scenario!r}, {args.file} of "
+                f"{meta.scenario!r}: give the --scenario both are drawn on"
+            )
+        theirs = dso_samples(args.compare, other.run)
+        beside = Source(theirs, other.run, Path(args.compare).name)
+    label = Path(args.file).name if beside is not None else None
+    Player(samples, meta.run, scn, hub, stop, returns, label, beside).run()  # type: ignore[arg-type]
 
 
 def _follow(args: argparse.Namespace, hub: object, stop: threading.Event) -> None:

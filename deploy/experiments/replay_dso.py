@@ -10,6 +10,9 @@ recorded ones (``deploy.recording.compare``). With the recorded scenario and no 
 difference is exactly 0: same bids, same imputation, same deterministic OPF. With a changed
 scenario or grid it is the what-if: the agents' bids are held as recorded (they do not react
 to the new prices), so it shows what the same demand costs and emits on the changed grid.
+With ``record`` a recorder process records the replayed run (the bids played and everything
+the new DSO published, its per-bus results among them), which ``lcdm view RECORDED --compare
+OUT`` shows beside the recording.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from deploy.recording.agent_script import read_script
 from deploy.recording.compare import HourDiff, Worst, compare_clearings
 from deploy.recording.follow import FollowOptions, follow_dso
 from deploy.run.layout import Phase
+from deploy.run.phase import recorder_argv, wait_for_recorder
 from deploy.run.private_files import dso_config, write_private
 from deploy.run.supervised import Supervised
 from deploy.scenario.model import load_scenario
@@ -81,9 +85,11 @@ def replay_into_dso(
     changes: GridChanges | None = None,
     seed: int | None = None,
     report: Callable[[str], None] = lambda _m: None,
+    record: Path | None = None,
 ) -> ReplayDiff:
     """Replay ``path``'s agents' side into a fresh DSO of ``scenario`` (default the
-    recording's) with ``changes`` to its grid; its files go under ``run_dir``."""
+    recording's) with ``changes`` to its grid; its files go under ``run_dir``; ``record``:
+    record the replayed run there."""
     script = read_script(path)
     meta = script.meta
     if seed is None:
@@ -139,6 +145,10 @@ def replay_into_dso(
         phase.logs / "dso.stderr",
         max_restarts=0,
     )
+    recorder = None
+    if record is not None:
+        argv = recorder_argv(phase, run, Path(record), name, meta.algo, seed)
+        recorder = Supervised("recorder", argv, phase.logs / "recorder.stderr", max_restarts=0)
     exit_codes: list[int] = []
 
     def ended() -> bool:
@@ -147,12 +157,17 @@ def replay_into_dso(
         return bool(exit_codes)
 
     try:
+        if recorder is not None:  # hearing everything before the first token is played
+            recorder.start()
+            wait_for_recorder(phase)
         dso.start()
         with Bus(phase.dir / "zenoh" / "replay.json5") as bus:
             followed = follow_dso(script, bus.session, follow, logger, ended, report)
     finally:
         if not exit_codes:  # stopped early (diverged, interrupted): the DSO goes too
             dso.stop()
+        if recorder is not None and recorder.stop() != 0:
+            report(f"recorder: exited with {recorder.exit_codes[-1]} ({phase.logs})")
         router.terminate()
         router.wait(20)
     recorded = {k: c for k, c in script.cleared.items() if k[0] < script.episodes}

@@ -79,28 +79,41 @@ def _process_argv(
     everything from the first message), the agents, then the DSO (the clock)."""
     argv: dict[str, list[str]] = {}
     if record is not None:
-        argv["recorder"] = _python(
-            "-m",
-            "deploy.recording.recorder",
-            "--zenoh-config",
-            str(phase.dir / "zenoh" / "recorder.json5"),
-            "--run",
-            run,
-            "--out",
-            str(record),
-            "--scenario",
-            spec.scenario,
-            "--algo",
-            spec.algo,
-            "--seed",
-            str(spec.seed),
-            "--log",
-            str(phase.logs / "recorder.jsonl"),
-        )
+        argv["recorder"] = recorder_argv(phase, run, record, spec.scenario, spec.algo, spec.seed)
     for process in agents:
         argv[process] = _python("-m", "load_agent", "--config", str(files[process]))
     argv["dso"] = _python("-m", "dso_service", "--config", str(files["dso"]))
     return argv
+
+
+def recorder_argv(
+    phase: Phase, run: str, out: Path, scenario: str, algo: str, seed: int
+) -> list[str]:
+    """The recorder's command line for ``run`` of ``phase`` (its router's files, its log
+    ``logs/recorder.jsonl``), recording into ``out`` (``wait_for_recorder``: until it does)."""
+    return _python(
+        "-m",
+        "deploy.recording.recorder",
+        "--zenoh-config",
+        str(phase.dir / "zenoh" / "recorder.json5"),
+        "--run",
+        run,
+        "--out",
+        str(out),
+        "--scenario",
+        scenario,
+        "--algo",
+        algo,
+        "--seed",
+        str(seed),
+        "--log",
+        str(phase.logs / "recorder.jsonl"),
+    )
+
+
+def wait_for_recorder(phase: Phase, timeout_s: float = 20.0) -> None:
+    """Wait until the recorder of ``phase`` has subscribed and opened its file."""
+    wait_for_event(phase.logs / "recorder.jsonl", "recording", timeout_s)
 
 
 @dataclass
@@ -126,7 +139,7 @@ class _Processes:
         for name, s in self.others.items():
             s.start()
             if name == "recorder":
-                _wait_for_event(phase.logs / "recorder.jsonl", "recording", 20.0)
+                wait_for_recorder(phase)
         return endpoint
 
     def stop(self) -> None:
@@ -297,7 +310,7 @@ def run_phase(
     )
 
 
-def _wait_for_event(log_file: Path, event: str, timeout_s: float) -> None:
+def wait_for_event(log_file: Path, event: str, timeout_s: float) -> None:
     """Wait until a process's JSON-lines log holds ``event``; TimeoutError past ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

@@ -2,9 +2,9 @@
 
 The view connects with the run directory's ``zenoh/view.json5`` (its own Zenoh user, allowed
 to receive ``dso/**`` and to watch the DSO's token, nothing else: ``deploy.bus.acl``),
-subscribes through a ``bus_schema.inbox.Inbox`` and hands every EpisodeStart and Signal to
-the ``ViewState``. The team's return per episode is read from the agents' metrics files
-(``deploy.run.metrics.episode_totals``) once a second.
+subscribes through a ``bus_schema.inbox.Inbox`` and hands every EpisodeStart, Signal and
+BusResults to the ``ViewState``. The team's return per episode is read from the agents'
+metrics files (``deploy.run.metrics.episode_totals``) once a second.
 
 It survives what a deployment does: it waits for the run directory and its router
 (``router.serving.json``); a router restarted by the supervisor is reconnected to by Zenoh
@@ -102,7 +102,7 @@ class Follower:
         spec = json.loads(spec_path.read_text())
         scenario = load_scenario(spec["scenario"])
         self.feeder = feeder_of(scenario)
-        self.state = ViewState(spec["run"], scenario.agent_ids)
+        self.state = ViewState(spec["run"], scenario.agent_ids, len(self.feeder.bus_names))
         phases = _phases(self.run_dir, spec["run"])
         while not self.stop.is_set():
             now = _serving_now(phases)

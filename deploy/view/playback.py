@@ -1,10 +1,15 @@
 """``lcdm view FILE.mcap``: play a recording into the view with its recorded timing.
 
-The DSO's messages (``dso/episode``, ``dso/signal``) and its token (``alive/dso``) are read
-with ``deploy.recording.format.RecordingReader`` and applied to a ``ViewState`` at their
-recorded log times (relative to the first sample), scaled by the rate; pause stops the clock,
-seek moves it (backwards: the state is rebuilt from the start, which is a pure replay of the
-payloads). At the end the clock stops on the last sample.
+The DSO's messages (``dso/episode``, ``dso/signal``, ``dso/buses``) and its token
+(``alive/dso``) are read with ``deploy.recording.format.RecordingReader`` and applied to a
+``ViewState`` at their recorded log times (relative to the first sample), scaled by the rate;
+pause stops the clock, seek moves it (backwards: the state is rebuilt from the start, which is
+a pure replay of the payloads). At the end the clock stops on the last sample.
+
+``--compare B.mcap`` shows a second recording of the same episodes beside the first (``lcdm
+replay A --into dso --set ... --record B.mcap``: the what-if of a fresh DSO): ``Beside`` keeps
+it at the protocol position of the first, the same (episode, attempt, hour), whatever either
+run's timing was.
 """
 
 from __future__ import annotations
@@ -16,13 +21,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from bus_schema import keys
+from bus_schema import BusResults, EpisodeStart, SchemaError, Signal, decode, keys
+from deploy.recording.agent_script import CueKey
 from deploy.recording.format import RecordingReader
 from deploy.scenario.model import Scenario
-from deploy.view.document import Document, Playback
+from deploy.view.document import Document, Playback, Shown
 from deploy.view.feeder import feeder_of
 from deploy.view.server import Hub
-from deploy.view.state import ViewState
+from deploy.view.state import BEFORE, ViewState, position
 
 TICK_S = 0.05
 """Longest sleep of the playback clock (a control is taken at once)."""
@@ -39,7 +45,7 @@ class _Sample:
 def dso_samples(path: Path, run: str) -> list[_Sample]:
     """The DSO's messages and token changes of ``run`` in a recording, in file order, timed
     from the first of them."""
-    wanted = {keys.episode_key(run), keys.signal_key(run)}
+    wanted = {keys.episode_key(run), keys.signal_key(run), keys.buses_key(run)}
     token = keys.alive_dso_key(run)
     out: list[_Sample] = []
     first: int | None = None
@@ -53,8 +59,55 @@ def dso_samples(path: Path, run: str) -> list[_Sample]:
     return out
 
 
+@dataclass(frozen=True)
+class Source:
+    """A recording to show beside the played one: its DSO samples, run id and label."""
+
+    samples: list[_Sample]
+    run: str
+    label: str
+
+
+class Beside:
+    """A second recording's state, kept at the protocol position the first one shows."""
+
+    def __init__(self, source: Source, agent_ids: list[str], n_bus: int) -> None:
+        self.samples, self.run_id, self.label = source.samples, source.run, source.label
+        self.agent_ids, self.n_bus = agent_ids, n_bus
+        self.at: list[CueKey] = []  # each sample's position (a token: its predecessor's)
+        for s in self.samples:
+            self.at.append(self.at[-1] if self.at else BEFORE)
+            if s.payload is not None:
+                try:
+                    msg = decode(s.key, s.payload)
+                except SchemaError:
+                    continue
+                if isinstance(msg, EpisodeStart | Signal | BusResults):
+                    self.at[-1] = position(msg)
+        self._reset()
+
+    def _reset(self) -> None:
+        self.state = ViewState(self.run_id, self.agent_ids, self.n_bus)
+        self.applied = 0
+
+    def follow(self, at: CueKey) -> Shown:
+        """Apply every sample up to position ``at`` (rebuilt from the start for an earlier
+        one) and stop before the first past it; what to show."""
+        if self.applied and self.at[self.applied - 1] > at:
+            self._reset()
+        while self.applied < len(self.samples) and self.at[self.applied] <= at:
+            s = self.samples[self.applied]
+            if s.payload is None:
+                self.state.set_dso_alive(s.alive)
+            else:
+                self.state.apply(s.key, s.payload)
+            self.applied += 1
+        return Shown(label=self.label, state=self.state.snapshot())
+
+
 class Player:
-    """Plays ``samples`` into a fresh ``ViewState`` until ``stop``; controls from the page."""
+    """Plays ``samples`` into a fresh ``ViewState`` until ``stop``; controls from the page.
+    ``beside``: a second recording shown at the same protocol position."""
 
     def __init__(
         self,
@@ -64,11 +117,16 @@ class Player:
         hub: Hub,
         stop: threading.Event,
         returns: Callable[[], dict[int, float]] = dict,
+        label: str | None = None,
+        beside: Source | None = None,
     ) -> None:
         self.samples, self.run_id, self.hub, self.stop = samples, run, hub, stop
         self.agent_ids = scenario.agent_ids
         self.feeder = feeder_of(scenario)
         self.returns = returns
+        self.label = label
+        n_bus = len(self.feeder.bus_names)
+        self.beside = None if beside is None else Beside(beside, self.agent_ids, n_bus)
         self.duration_s = samples[-1].offset_s if samples else 0.0
         self.rate = 1.0
         self.playing = True
@@ -78,7 +136,7 @@ class Player:
         hub.control = self.control
 
     def _reset(self) -> None:
-        self.state = ViewState(self.run_id, self.agent_ids)
+        self.state = ViewState(self.run_id, self.agent_ids, len(self.feeder.bus_names))
         self.state.set_returns(self.returns())
         self.applied = 0  # samples[:applied] are in the state
 
@@ -139,6 +197,8 @@ class Player:
                 status=f"{'playing' if self.playing else 'paused'}: run {self.run_id}",
                 feeder=self.feeder,
                 state=self.state.snapshot(),
+                label=self.label,
+                beside=None if self.beside is None else self.beside.follow(self.state.at),
                 playback=Playback(
                     position_s=pos,
                     duration_s=self.duration_s,
