@@ -171,3 +171,15 @@ def test_every_bus_of_the_last_hour_and_only_of_this_network_and_attempt() -> No
     assert s.snapshot().rejected == 1 and s.snapshot().buses.t == 1
     s.apply(*_start(0, attempt=1))  # a new attempt starts without them
     assert s.snapshot().buses is None
+
+
+def test_per_bus_results_of_groups_of_days_fill_their_own_days() -> None:
+    s = ViewState(RUN, AGENTS, n_bus=4)
+    start = EpisodeStart(run=RUN, episode=0, split="train", days=np.array([4, 5]), seed=1,
+                         horizon=H, group_sizes=[1, 1])  # fmt: skip
+    s.apply(episode_key(RUN), encode(start))
+    key, _, msg = _buses(0, 0)
+    s.apply(key, encode(msg.model_copy(update={"start": 1})))  # the second day's group first
+    assert s.snapshot().buses.dlmp_usd_per_mwh == [0.0, 1.0, 2.0, 3.0]
+    s.apply(*_buses(0, 0, dlmp_usd_per_mwh=np.full((1, 4), 10.0, np.float32))[:2])
+    assert s.snapshot().buses.dlmp_usd_per_mwh == [5.0, 5.5, 6.0, 6.5]  # mean of both days
