@@ -14,7 +14,8 @@ def add_view(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "view",
         help="a web page of the feeder, live from a deployment's bus or from a recording",
         description="Serve a local web page (default http://127.0.0.1:8765/) that shows the "
-        "feeder's one-line diagram with the agents' buses coloured by DLMP or carbon intensity, "
+        "feeder's one-line diagram with every bus coloured by voltage, DLMP or carbon intensity "
+        "(the DSO's per-bus results; the agents' buses marked), "
         "the episode and hour, each agent's cleared load and its emission so far against its "
         "allowance, and the team's emission and return per episode. --run-dir DIR follows a "
         "running deployment over its bus as the read-only 'view' role (it hears the DSO's "
