@@ -210,5 +210,32 @@ class Client:
             return self.proc.wait()
 
 
+class Listener:
+    """A live subscriber in the test's own process: every sample with its arrival time."""
+
+    def __init__(self, config: Path, key: str) -> None:
+        self.session = bus.open_session(config)
+        self.got: list[tuple[str, bytes, float]] = []
+        self.lock = threading.Lock()
+
+        def on(s) -> None:  # noqa: ANN001
+            with self.lock:
+                self.got.append((str(s.key_expr), s.payload.to_bytes(), time.monotonic()))
+
+        self.sub = self.session.declare_subscriber(key, on)
+
+    def wait(self, n: int, timeout_s: float) -> list[tuple[str, bytes, float]]:
+        deadline = time.monotonic() + timeout_s
+        while len(self.got) < n and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)  # nothing more should come
+        with self.lock:
+            return list(self.got)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
 if __name__ == "__main__":
     sys.exit(run(Path(sys.argv[1])))

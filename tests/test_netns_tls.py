@@ -3,7 +3,9 @@ mutual TLS to the router's bridge address, and a capture on the bridge that show
 critic payload crossing in clear, while the same training over ``--transport tcp`` shows them
 in clear (so the check can fail). One deployment per transport (E = 1, 2 episodes, same
 seed, recorded, 30% of bids and signals duplicated) serves the module; both train the same to
-the bit. Needs root and ``ip netns``.
+the bit. The TLS recording is then replayed over TLS: through a TLS router (``lcdm replay
+--connect tls/...``) to a live subscriber, and into a fresh DSO (``--into dso --transport
+tls``). Needs root and ``ip netns``.
 """
 
 from __future__ import annotations
@@ -18,10 +20,15 @@ from pathlib import Path
 
 import pytest
 
-from bus_schema import children
+from bus_schema import ANY_RUN, children, everything
 from deploy.bus.netns import PORT, leftover, unavailable
+from deploy.bus.router import start_router_process
+from deploy.experiments.replay_dso import ReplayDiff
 from deploy.recording.format import Recorded, read_recording
+from deploy.scenario.model import load_scenario
+from deploy.scenario.processes import speakers
 from tests import capture
+from tests.bus_procs import Listener
 from tests.runs import lcdm, up_argv
 
 pytestmark = [
@@ -166,3 +173,58 @@ def test_tls_trains_the_same_under_a_fault_plan_and_its_recording_verifies_and_a
     assert verified.returncode == 0, verified.stdout + verified.stderr
     audited = lcdm("audit", str(over_tls.recording), "--run-dir", str(over_tls.run_dir))
     assert audited.returncode == 0, audited.stdout + audited.stderr
+
+
+def test_a_tls_recording_replays_through_a_tls_router(
+    runs: dict[str, Captured], tmp_path: Path
+) -> None:
+    """``lcdm replay --connect tls/...`` with the replay's certificate: a subscriber holding
+    the recorder's certificate gets every recorded put, in order, under the new run id and
+    otherwise byte for byte (the new id has the old one's length, so the payload's run field
+    is all that changes)."""
+    meta, recorded = read_recording(runs["tls"].recording)
+    new = f"x{meta.run[1:]}"
+    scn = load_scenario("ieee33")
+    router, endpoint = start_router_process(
+        scn.agent_ids, scn.edges, tmp_path, speakers=speakers(scn.agent_ids), run=ANY_RUN,
+        replay_run=new, transport="tls",
+    )  # fmt: skip
+    try:
+        assert endpoint.startswith("tls/127.0.0.1:")
+        listener = Listener(tmp_path / "zenoh" / "recorder.json5", everything(new))
+        try:
+            argv = [str(runs["tls"].recording), "--run", new, "--max", "--connect", endpoint,
+                    "--run-dir", str(tmp_path)]  # fmt: skip
+            wrong = lcdm("replay", *argv[:-4], "--connect", f"tcp/{endpoint[4:]}", *argv[-2:])
+            assert wrong.returncode == 2 and "is a tls client config" in wrong.stderr
+            puts = [m for m in recorded if m.kind == "put"]
+            done = lcdm("replay", *argv, timeout=120)
+            assert done.returncode == 0, done.stderr[-3000:]
+            got = listener.wait(len(puts), 30)
+        finally:
+            listener.close()
+    finally:
+        router.terminate()
+        assert router.wait(15) == 0
+    old = f"lcdm/{meta.run}/"
+    assert [k for k, _, _ in got] == [m.key.replace(old, f"lcdm/{new}/") for m in puts]
+    run_bytes = (meta.run.encode(), new.encode())
+    assert [b for _, b, _ in got] == [m.payload.replace(*run_bytes) for m in puts]
+
+
+def test_a_tls_recording_replays_into_a_fresh_dso_over_tls(
+    runs: dict[str, Captured], tmp_path: Path
+) -> None:
+    """``lcdm replay --into dso --transport tls``: the replay and the fresh DSO each with a
+    certificate of the replay's own CA, the ACL by common names; every recorded hour clears
+    again exactly as recorded."""
+    rp = tmp_path / "rp"
+    out = lcdm("replay", str(runs["tls"].recording), "--into", "dso", "--transport", "tls",
+               "--max", "--run-dir", str(rp), timeout=240)  # fmt: skip
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
+    diff = ReplayDiff.model_validate_json((rp / "replay_diff.json").read_text())
+    assert diff.zero and diff.dso_exit == 0 and len(diff.hours) == EPISODES * 24
+    router = json.loads((rp / "zenoh" / "router.json5").read_text())
+    assert router["transport"]["link"]["protocols"] == ["tls"]
+    assert {"id": "replay", "cert_common_names": ["replay"]} in router["access_control"]["subjects"]
+    print(f"\nreplayed over TLS into a fresh DSO: {len(diff.hours)} hours, {diff.wall_s} s")

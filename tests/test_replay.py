@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from bus_schema import (
 )
 from bus_schema.session import declare_publisher, declare_subscriber, open_session
 from deploy.recording.format import Recorded, RecordingMeta, RecordingWriter
+from tests.bus_procs import Listener
 from tests.runs import REPLAY_RUN, SharedRouter
 
 pytestmark = pytest.mark.integration
@@ -55,33 +55,6 @@ def _recording(path: Path, n: int = 30) -> list[Recorded]:
     return out
 
 
-class _Listener:
-    """A live subscriber: every sample with its arrival time."""
-
-    def __init__(self, config: Path, key: str) -> None:
-        self.session = open_session(config)
-        self.got: list[tuple[str, bytes, float]] = []
-        self.lock = threading.Lock()
-
-        def on(s) -> None:  # noqa: ANN001
-            with self.lock:
-                self.got.append((str(s.key_expr), s.payload.to_bytes(), time.monotonic()))
-
-        self.sub = self.session.declare_subscriber(key, on)
-
-    def wait(self, n: int, timeout_s: float) -> list[tuple[str, bytes, float]]:
-        deadline = time.monotonic() + timeout_s
-        while len(self.got) < n and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.3)  # nothing more should come
-        with self.lock:
-            return list(self.got)
-
-    def close(self) -> None:
-        self.sub.undeclare()
-        self.session.close()
-
-
 def _replay(*args: str) -> subprocess.Popen:
     return children.spawn(
         [sys.executable, "-m", "deploy.cli", "replay", *args],
@@ -102,7 +75,7 @@ def test_replay_keeps_order_bytes_and_timing_and_max_keeps_order(
 ) -> None:
     rec = tmp_path / "a.mcap"
     messages = _recording(rec)
-    listener = _Listener(router.zenoh / "recorder.json5", everything(ANY_RUN))
+    listener = Listener(router.zenoh / "recorder.json5", everything(ANY_RUN))
     try:
         p = _replay(str(rec), "--connect", router.endpoint, "--run-dir", str(router.run_dir))
         got = listener.wait(len(messages), 30)
@@ -134,7 +107,7 @@ def test_replay_keeps_order_bytes_and_timing_and_max_keeps_order(
 
 
 def test_the_replay_role_may_publish_only_under_its_run(router: SharedRouter) -> None:
-    listener = _Listener(router.zenoh / "recorder.json5", everything(ANY_RUN))
+    listener = Listener(router.zenoh / "recorder.json5", everything(ANY_RUN))
     try:
         with open_session(router.zenoh / "replay.json5") as s:
             mine, other = (

@@ -1,6 +1,7 @@
 """``lcdm sites plan`` / ``lcdm sites check``: one folder per party, each with only its own
 secrets, checked file by file; a bundle's findings name the file and the reason; and a TLS
-bundle started party by party from its folders trains over loopback."""
+bundle started party by party from its folders trains over loopback, its view following,
+then evaluates from the folders' checkpoints."""
 
 from __future__ import annotations
 
@@ -13,17 +14,31 @@ import stat
 import subprocess
 import sys
 import time
+import urllib.request
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from bus_schema import children
 from bus_schema.jsonlog import read_log
 from deploy.bus import tls
+from deploy.run.metrics import summarize_eval
 from deploy.run.spec import RunSpec
 from deploy.scenario.model import load_scenario
 from deploy.sites.check import check_sites
-from deploy.sites.plan import PLAN_FILE, START, SitePlan, plan_sites, renew
+from deploy.sites.plan import (
+    EVAL,
+    PLAN_FILE,
+    START,
+    START_EVAL,
+    SitePlan,
+    plan_sites,
+    renew,
+    unit_name,
+)
+from dso_service.profiles import load_profiles
 from tests.runs import fast_scenario
 
 
@@ -39,19 +54,21 @@ def _files(folder: Path) -> dict[Path, bytes]:
 
 
 def _secrets(bundle: Path, party: str) -> list[bytes]:
-    """What only ``party`` may hold: its private key, its password, its private config's
-    data (an agent's meter series and load parameters, the DSO's connection limits)."""
+    """What only ``party`` may hold: its private key, its password, its private configs' data
+    of both phases (an agent's meter series, load parameters and allowance, the DSO's
+    connection limits)."""
     folder = bundle / party
     out = [b"".join(key.read_bytes().splitlines()[1:-1])[:64] for key in folder.glob("tls/*.key")]
     for config in folder.glob("zenoh/*.json5"):
         auth = json.loads(config.read_text()).get("transport", {}).get("auth", {})
         if "usrpwd" in auth:
             out.append(auth["usrpwd"]["password"].encode())
-    for private in folder.glob("private/*.json"):
+    for private in [*folder.glob("private/*.json"), *folder.glob("eval/private/*.json")]:
         cfg = json.loads(private.read_text())
         for field in ("uc_mw", "loads", "connection_limit_mw"):
             if field in cfg:
                 out.append(json.dumps(cfg[field])[:200].encode())
+        out += [json.dumps(load["allowance_t"]).encode() for load in cfg.get("loads", [])]
     return out
 
 
@@ -60,7 +77,18 @@ def test_each_party_folder_holds_its_own_secrets_only(tmp_path: Path, transport:
     plan = _plan(tmp_path, f"{transport}/127.0.0.1:7447")
     bundle = tmp_path / "bundle"
     names = [p.name for p in plan.parties]
-    assert names[0] == "router" and {"dso", "recorder", "replay", "agent-12"} <= set(names)
+    assert names[0] == "router" and {"dso", "recorder", "replay", "view", "agent-12"} <= set(names)
+    # the view's folder: its credentials and its commands, nothing else
+    key = ["tls/ca.pem", "tls/view.key", "tls/view.pem"] if transport == "tls" else []
+    assert sorted(str(p.relative_to(bundle / "view")) for p in _files(bundle / "view")) == sorted(
+        [*key, "zenoh/view.json5", "start.sh", "start-eval.sh", "lcdm-view.service",
+         "lcdm-view-eval.service"]
+    )  # fmt: skip
+    for n in names:  # both phases' private configs, each for its run
+        for private, run in (("private", plan.run), ("eval/private", plan.eval_run)):
+            if n == "dso" or n.startswith("agent-"):
+                cfg = json.loads((bundle / n / private / f"{n}.json").read_text())
+                assert cfg["run"] == run and cfg["zenoh_config"] == f"zenoh/{n}.json5"
     secrets = {n: _secrets(bundle, n) for n in names}
     for n in names:
         if n != "router":
@@ -86,7 +114,13 @@ def test_each_party_folder_holds_its_own_secrets_only(tmp_path: Path, transport:
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze")
 def test_every_unit_passes_systemd_analyze_verify(tmp_path: Path) -> None:
     plan = _plan(tmp_path, "tls/127.0.0.1:7447")
-    units = [tmp_path / "bundle" / p.name / f"lcdm-{p.name}.service" for p in plan.parties]
+    units = [
+        tmp_path / "bundle" / p.name / unit_name(p.name, phase)
+        for p in plan.parties
+        for phase in ("train", "eval")
+        if phase == "train" or p.eval_argv is not None
+    ]
+    assert len(units) == 2 * len(plan.parties) - 2  # the router and the replay: training only
     done = subprocess.run(["systemd-analyze", "verify", *map(str, units)], capture_output=True)
     assert done.returncode == 0 and done.stderr == b"", done.stderr.decode()
 
@@ -140,42 +174,96 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _until(
+    what: str, cond: Callable[[], Any], procs: dict[str, subprocess.Popen], timeout_s: float
+) -> Any:
+    """Wait for ``cond()`` to hold (its value); fail if a party exits non-zero first."""
+    deadline = time.monotonic() + timeout_s
+    while not (got := cond()):
+        failed = {n: p.returncode for n, p in procs.items() if p.poll() not in (None, 0)}
+        assert not failed, f"{what}: parties failed first: {failed}"
+        assert time.monotonic() < deadline, f"{what}: not within {timeout_s} s"
+        time.sleep(0.2)
+    return got
+
+
+def _done(log: Path) -> bool:
+    return log.exists() and any(e["event"] == "dso done" for e in read_log(log))
+
+
+def _view_state(url: str) -> dict[str, Any]:
+    with urllib.request.urlopen(url + "state", timeout=10) as r:
+        return json.loads(r.read())
+
+
 @pytest.mark.integration
 @pytest.mark.timeout(300)
-def test_a_tls_bundle_started_from_its_folders_trains(tmp_path: Path) -> None:
-    """Each party started by its own start.sh in its own folder (as on its own machine):
-    the router is reachable for sites check, the DSO runs its episodes, the agent process
-    trains and the recorder records, all over mutual TLS. A centralised learner (cpo: one
+def test_a_tls_bundle_started_from_its_folders_trains_and_evaluates(tmp_path: Path) -> None:
+    """Each party started by its own start.sh in its own folder (as on its own machine),
+    all over mutual TLS: the router is reachable for sites check, the view follows the run,
+    the DSO runs its episodes, the agent process trains and the recorder records; then, by
+    start-eval.sh through the same router, the DSO, the agent (from its folder's checkpoint)
+    and the recorder run the evaluation on every test day. A centralised learner (cpo: one
     agent process) keeps the start-up short; the privacy tests above plan cmacpo's five."""
     scenario = str(fast_scenario(tmp_path))
     plan = _plan(tmp_path, f"tls/127.0.0.1:{_free_port()}", 2, scenario, algo="cpo")
     bundle = tmp_path / "bundle"
     procs: dict[str, subprocess.Popen] = {}
+
+    def start(party: str, script: str = START, *args: str, **kw: Any) -> subprocess.Popen:
+        name = party if script == START else f"{party}-eval"
+        if "stdout" not in kw:
+            kw["stdout"] = (bundle / party / "logs" / f"{name}.stderr").open("w")
+            kw["stderr"] = subprocess.STDOUT
+        procs[name] = children.spawn([str(bundle / party / script), *args], **kw)
+        return procs[name]
+
     try:
-        for party in plan.parties:
-            if party.role == "replay":
-                continue  # it plays a recording: after the training
-            out = (bundle / party.name / "logs" / "start.stderr").open("w")
-            procs[party.name] = children.spawn(
-                [str(bundle / party.name / START)], stdout=out, stderr=subprocess.STDOUT
-            )
-            if party.role == "router":
-                deadline = time.monotonic() + 30
-                while not (bundle / "router" / "router.serving.json").exists():
-                    assert time.monotonic() < deadline, "the router did not serve"
-                    time.sleep(0.1)
-                assert check_sites(bundle) == []  # online: the recorder's session opens
-        dso_log = bundle / "dso" / "logs" / "dso.jsonl"
-        deadline = time.monotonic() + 240
-        while not (dso_log.exists() and any(e["event"] == "dso done" for e in read_log(dso_log))):
-            assert procs["dso"].poll() in (None, 0), "the DSO failed"
-            assert time.monotonic() < deadline, "the DSO did not finish"
-            time.sleep(0.5)
+        start("router")
+        _until("the router serves", (bundle / "router" / "router.serving.json").exists, procs, 30)
+        assert check_sites(bundle) == []  # online: the recorder's session opens
+        view = start(
+            "view", START, "--port", "0", stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+            text=True,
+        )  # fmt: skip
+        assert view.stdout is not None
+        url = view.stdout.readline().split()[-1]
+        _until(
+            "the view follows the run",
+            lambda: _view_state(url)["status"] == f"following run {plan.run} (train)",
+            procs,
+            60,
+        )
+        for party in ("recorder", "agent-central", "dso"):
+            start(party)
+        _until("the DSO's training", lambda: _done(bundle / "dso/logs/dso.jsonl"), procs, 240)
         assert procs["dso"].wait(60) == 0  # done: it exits on its own
         with (bundle / "agent-central" / "metrics" / "agent-central.csv").open() as f:
             rows = list(csv.DictReader(f))
         assert {r["episode"] for r in rows} == {"0", "1"}
         assert len(rows) == 2 * len(load_scenario("ieee33").agent_ids)  # a row per load
+        seen = _until(  # every cleared hour, told by the DSO to the view's certificate
+            "the view's hours",
+            lambda: (d := _view_state(url))["state"]["hours_cleared"] == 2 * 24 and d,
+            procs,
+            30,
+        )
+        assert seen["state"]["run"] == plan.run and seen["feeder"]["allowance_t"] is None
+
+        for party in ("agent-central", "recorder"):  # the training's processes go
+            procs[party].send_signal(signal.SIGTERM)
+            assert procs[party].wait(30) == 0
+        for party in ("recorder", "agent-central", "dso"):
+            start(party, START_EVAL)
+        dso_log = bundle / "dso" / EVAL.logs / "dso.jsonl"
+        _until("the DSO's evaluation", lambda: _done(dso_log), procs, 240)
+        assert procs["dso-eval"].wait(60) == 0
+        agent_dir = bundle / "agent-central"
+        summary = summarize_eval(agent_dir / EVAL.agent_eval, bundle / "dso" / EVAL.dso_results)
+        assert len(summary["days"]) == len(load_profiles().test_days) == plan.eval_n_envs
+        loaded = [e for e in read_log(agent_dir / EVAL.logs / "agent-central.jsonl")
+                  if e["event"] == "checkpoint loaded"]  # fmt: skip
+        assert [e["episodes_done"] for e in loaded] == [2]
     finally:
         for p in reversed(procs.values()):
             if p.poll() is None:
@@ -183,3 +271,4 @@ def test_a_tls_bundle_started_from_its_folders_trains(tmp_path: Path) -> None:
         codes = {n: p.wait(30) for n, p in procs.items()}
     assert set(codes.values()) == {0}, codes
     assert (bundle / "recorder" / "bus.mcap").stat().st_size > 0
+    assert (bundle / "recorder" / EVAL.dir / "bus.mcap").stat().st_size > 0

@@ -265,7 +265,7 @@ def test_the_follower_takes_the_latest_phase_whose_router_serves(tmp_path: Path)
 
 def test_the_command_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["view"]) == 2
-    assert "give a recording FILE.mcap or --run-dir DIR" in capsys.readouterr().err
+    assert "give a recording FILE.mcap, --run-dir DIR of a deployment" in capsys.readouterr().err
     assert main(["view", str(tmp_path / "none.mcap")]) == 2
     assert "none.mcap: no such recording" in capsys.readouterr().err
     assert main(["view", "--run-dir", str(tmp_path), "--port", "70000"]) == 2
@@ -273,6 +273,14 @@ def test_the_command_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFix
     (tmp_path / "b.mcap").write_bytes(b"")
     assert main(["view", "--run-dir", str(tmp_path), "--compare", str(tmp_path / "b.mcap")]) == 2
     assert "--compare: needs a recording FILE.mcap" in capsys.readouterr().err
+    assert main(["view", "--run", "r1"]) == 2
+    assert "--run, --network, --agents: only with --zenoh-config" in capsys.readouterr().err
+    config = tmp_path / "view.json5"
+    config.write_text("{}")
+    assert main(["view", "--zenoh-config", str(config), "--run", "r1"]) == 2
+    assert "--zenoh-config: needs --run, --network and --agents" in capsys.readouterr().err
+    assert main(["view", "--zenoh-config", str(config), "--run-dir", str(tmp_path)]) == 2
+    assert "--zenoh-config: not with FILE or --run-dir" in capsys.readouterr().err
 
 
 @pytest.mark.integration

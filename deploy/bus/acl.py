@@ -173,17 +173,29 @@ Identified = Literal["usernames", "cert_common_names"]
 name of its TLS client certificate (``--transport tls``); either way, its process name."""
 
 
+def _joined(a: Role, b: Role) -> Role:
+    return Role(
+        a.publishes + b.publishes, a.tokens + b.tokens, a.subscribes + b.subscribes,
+        a.watches + b.watches,
+    )  # fmt: skip
+
+
 def access_control(
     speakers: Mapping[str, Sequence[str]],
     edges: Sequence[tuple[str, str]],
     run: str = keys.ANY_RUN,
     replay_run: str | None = None,
     by: Identified = "usernames",
+    more_runs: Sequence[str] = (),
 ) -> dict[str, Any]:
     """The router's ``access_control`` config section (Zenoh 1.x schema): default deny, one
     subject per process (its user name, or its certificate's common name: ``by``) allowed
-    exactly what its ``roles`` entry says."""
+    exactly what its ``roles`` entry says, under ``run`` and under each of ``more_runs`` (a
+    sites bundle's router serves the training run and its evaluation run ``<run>-eval``)."""
     by_name = roles(speakers, edges, run, replay_run)
+    for other in more_runs:
+        for name, role in roles(speakers, edges, other).items():
+            by_name[name] = _joined(by_name[name], role)
     role_rules = {
         name: _role_rules(name, role, [r for n, r in by_name.items() if n != name])
         for name, role in by_name.items()

@@ -92,6 +92,28 @@ def tls_link(identity: tls.Identity, side: Literal["listen", "connect"]) -> dict
     }
 
 
+TLS_FILES = ("root_ca_certificate", "connect_private_key", "connect_certificate",
+             "listen_private_key", "listen_certificate")  # fmt: skip
+"""The fields of ``transport.link.tls`` that name files."""
+
+
+def config_transport(cfg: Mapping[str, Any]) -> Transport:
+    """The transport a Zenoh config of ours is for: tls if it has a TLS link section."""
+    return "tls" if "tls" in cfg.get("transport", {}).get("link", {}) else "tcp"
+
+
+def rooted(cfg: Mapping[str, Any], base: Path) -> dict[str, Any]:
+    """``cfg`` (a copy) with the TLS files it names made absolute against ``base``: a sites
+    bundle's configs name them relative to the party's folder (its working directory), so a
+    config opened from elsewhere (``lcdm sites check``, ``lcdm replay --run-dir``) needs it."""
+    out = json.loads(json.dumps(cfg))
+    link = out.get("transport", {}).get("link", {}).get("tls", {})
+    for field in TLS_FILES:
+        if field in link:
+            link[field] = str((Path(base) / link[field]).resolve())
+    return out
+
+
 SHARED_MEMORY_OFF = {"enabled": False}
 """Zenoh 1.10 moves a payload over 3 KiB between processes of one machine through /dev/shm
 (on by default, measured: tests/test_netns_tls.py saw every critic after the first vanish from

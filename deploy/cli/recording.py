@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from deploy.cli.bus import check_transport
+
 
 def add_record(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     rc = sub.add_parser(
@@ -88,7 +90,16 @@ def add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--connect",
         default=None,
         metavar="ENDPOINT",
-        help="a running router (tcp/HOST:PORT); needs --run-dir of its configs",
+        help="a running router (tcp/HOST:PORT or tls/HOST:PORT, the transport of its configs); "
+        "needs --run-dir of its configs (DIR/zenoh/replay.json5: a run directory, or the "
+        "replay folder of lcdm sites plan)",
+    )
+    pl.add_argument(
+        "--transport",
+        default=None,
+        choices=["tcp", "tls"],
+        help="for its own router and --into dso: tcp (default) or tls (mutual TLS on every "
+        "link, a certificate per process from a CA made for the replay)",
     )
     pl.add_argument(
         "--run-dir",
@@ -154,12 +165,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from bus_schema.files import atomic_write_text
     from bus_schema.jsonlog import setup_logging
     from bus_schema.session import Bus
-    from deploy.bus.router import start_router_process
+    from deploy.bus.router import config_transport, rooted, start_router_process
     from deploy.recording.format import RecordingReader
     from deploy.recording.replay import ReplayOptions, replay
     from deploy.scenario.model import load_scenario
     from deploy.scenario.processes import speakers
 
+    check_transport(args)
     if args.into == "dso":
         return _replay_into_dso(args)
     for flag, given in (("--set", args.set), ("--seed", args.seed), ("--json", args.json),
@@ -189,7 +201,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
                     f"--run-dir {args.run_dir}: no zenoh/replay.json5 (start the "
                     "router with a replay role: lcdm router --replay-run RUN)"
                 )
-            cfg = json.loads(own.read_text())
+            if args.transport is not None:
+                raise ValueError("--transport: not with --connect (its endpoint says it)")
+            cfg = rooted(json.loads(own.read_text()), Path(args.run_dir))
+            wanted, given = config_transport(cfg), args.connect.partition("/")[0]
+            if given != wanted:
+                raise ValueError(
+                    f"--connect {args.connect}: {own} is a {wanted} client config; connect "
+                    f"with {wanted}/HOST:PORT"
+                )
             cfg["connect"]["endpoints"] = [args.connect]
             config = Path(tmp) / "replay.json5"
             atomic_write_text(config, json.dumps(cfg), mode=0o600)
@@ -205,6 +225,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 speakers=speakers(scn.agent_ids, meta.algo or None),
                 run=target,
                 replay_run=target,
+                transport=args.transport or "tcp",
             )
             config = run_dir / "zenoh" / "replay.json5"
         try:
@@ -250,6 +271,7 @@ def _replay_into_dso(args: argparse.Namespace) -> int:
         args.seed,
         lambda m: print(m, file=sys.stderr, flush=True),
         args.record,
+        args.transport or "tcp",
     )
     out = args.json or run_dir / REPORT_FILE
     atomic_write_text(out, diff.model_dump_json(indent=1))

@@ -16,17 +16,20 @@ def add_sites(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "sites",
         help="per-party bundles for a deployment across machines, and their check",
         description="plan: write one folder per party (router, DSO, each agent, recorder, "
-        "replay) with its configs, only its own credentials and the command that starts it; "
-        "check: validate such a bundle.",
+        "replay, view) with its configs, only its own credentials and the commands that start "
+        "it (training, then evaluation); check: validate such a bundle; renew: a party's "
+        "certificate.",
     )
     verbs = sites.add_subparsers(dest="sites_command", required=True, metavar="VERB")
     pl = verbs.add_parser(
         "plan",
-        help="write the bundle of a training across machines",
-        description="Write DIR/<party>/ for every party of a training of --scenario: its Zenoh "
-        "config, private config, credentials (mode 0600), start.sh and a systemd unit, and "
-        "DIR/site.json. With --router tls/HOST:PORT every link is mutual TLS with a "
-        "certificate per party from a CA made into DIR/ca/ (or --ca).",
+        help="write the bundle of a training and its evaluation across machines",
+        description="Write DIR/<party>/ for every party of a training of --scenario and its "
+        "evaluation on the test days: its Zenoh config, private configs (training, and "
+        "eval/private/ for the evaluation), credentials (mode 0600), start.sh and "
+        "start-eval.sh with a systemd unit each, and DIR/site.json. One router serves both "
+        "phases. With --router tls/HOST:PORT every link is mutual TLS with a certificate per "
+        "party from a CA made into DIR/ca/ (or --ca).",
     )
     pl.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
     add_algo(pl, "the learner of every agent process")
@@ -35,6 +38,13 @@ def add_sites(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--envs", dest="n_envs", type=int, default=8, help="parallel days per episode E (default 8)"
     )
     pl.add_argument("--seed", type=int, default=0, help="seed of the DSO and the learners")
+    pl.add_argument(
+        "--eval-envs",
+        dest="eval_n_envs",
+        type=int,
+        default=0,
+        help="days per evaluation episode (default: all test days in one)",
+    )
     pl.add_argument(
         "--router",
         required=True,
@@ -90,18 +100,20 @@ def add_sites(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def cmd_plan(args: argparse.Namespace) -> int:
     from deploy.run.spec import RunSpec
-    from deploy.sites.plan import START, plan_sites
+    from deploy.sites.plan import START, START_EVAL, plan_sites
 
     spec = RunSpec(
         scenario=args.scenario, algo=args.algo, episodes=args.episodes, n_envs=args.n_envs,
         seed=args.seed, run=f"r{secrets.token_hex(4)}",
     )  # fmt: skip
     plan = plan_sites(
-        spec, args.router, args.out, args.listen, args.ca, args.python, args.install_dir
-    )
+        spec, args.router, args.out, args.listen, args.ca, args.python, args.install_dir,
+        args.eval_n_envs,
+    )  # fmt: skip
     print(f"bundle of run {plan.run} ({plan.transport}) in {args.out}:")
     for party in plan.parties:
-        print(f"  {party.name:<14} {args.out / party.name / START}")
+        evaluation = f", then {START_EVAL}" if party.eval_argv is not None else ""
+        print(f"  {party.name:<14} {args.out / party.name / START}{evaluation}")
     return 0
 
 

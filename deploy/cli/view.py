@@ -23,7 +23,9 @@ def add_view(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "after the run ends; FILE.mcap plays a recording with its recorded timing, with pause, "
         "seek and speed on the page; --compare B.mcap shows a second recording of the same "
         "episodes beside it at the same hour (the what-if of lcdm replay FILE --into dso --set "
-        "... --record B.mcap). The page needs no network: Plotly is served from the "
+        "... --record B.mcap). --zenoh-config FILE --run RUN --network NET --agents IDS "
+        "follows a run through a router elsewhere (the view folder of lcdm sites plan: no run "
+        "directory, no allowances). The page needs no network: Plotly is served from the "
         "installed plotly package (pip install -c constraints.txt '.[view]').",
     )
     vw.add_argument("file", nargs="?", type=Path, default=None, help="a recording (FILE.mcap)")
@@ -48,6 +50,20 @@ def add_view(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "episode, attempt and hour (e.g. lcdm replay FILE --into dso --set v_min_pu=0.95 "
         "--record B.mcap)",
     )
+    vw.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        help="live through a router elsewhere: the view role's client config (with --run, "
+        "--network, --agents)",
+    )
+    vw.add_argument("--run", default=None, help="with --zenoh-config: the run id to follow")
+    vw.add_argument(
+        "--network", default=None, help="with --zenoh-config: the built-in network, e.g. ieee33"
+    )
+    vw.add_argument(
+        "--agents", nargs="+", default=None, help="with --zenoh-config: the agents' ids (buses)"
+    )
     vw.add_argument("--host", default="127.0.0.1", help="address to serve on (127.0.0.1)")
     vw.add_argument("--port", type=int, default=8765, help="port (8765; 0: any free port)")
     vw.set_defaults(func=cmd_view)
@@ -56,8 +72,20 @@ def add_view(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def cmd_view(args: argparse.Namespace) -> int:
     from deploy.view.server import Hub, serve  # the standard library only: serve at once
 
-    if args.file is None and args.run_dir is None:
-        raise ValueError("view: give a recording FILE.mcap or --run-dir DIR of a deployment")
+    remote = [args.run, args.network, args.agents]
+    if args.zenoh_config is not None:
+        if args.file is not None or args.run_dir is not None:
+            raise ValueError("--zenoh-config: not with FILE or --run-dir (one source)")
+        if None in remote:
+            raise ValueError("--zenoh-config: needs --run, --network and --agents")
+        if not Path(args.zenoh_config).is_file():
+            raise FileNotFoundError(f"--zenoh-config {args.zenoh_config}: no such file")
+    elif any(v is not None for v in remote):
+        raise ValueError("--run, --network, --agents: only with --zenoh-config")
+    elif args.file is None and args.run_dir is None:
+        raise ValueError(
+            "view: give a recording FILE.mcap, --run-dir DIR of a deployment or --zenoh-config"
+        )
     for path in (args.file, args.compare):
         if path is not None and not Path(path).is_file():
             raise FileNotFoundError(f"{path}: no such recording")
@@ -125,6 +153,11 @@ def _play(args: argparse.Namespace, hub: object, stop: threading.Event) -> None:
 
 def _follow(args: argparse.Namespace, hub: object, stop: threading.Event) -> None:
     from bus_schema.jsonlog import setup_logging
-    from deploy.view.live import Follower
+    from deploy.view.live import Follower, Remote
 
-    Follower(args.run_dir, hub, stop, setup_logging("view", None)).run()  # type: ignore[arg-type]
+    source: Path | Remote = (
+        Path(args.run_dir)
+        if args.run_dir is not None
+        else Remote(Path(args.zenoh_config), args.run, args.network, args.agents)
+    )
+    Follower(source, hub, stop, setup_logging("view", None)).run()  # type: ignore[arg-type]

@@ -9,8 +9,10 @@ change during the repeat is split); the ratio (median over repeats of each
 training's ratio to its own baseline) says what the distribution costs. Each repeat trains
 once per ``--groups`` value (the DSO clearing the days in that many groups, overlapping the
 agents' bids: docs/design.md#overlapped-clearing) and per ``--transports`` value (tcp, or
-mutual TLS on every link), back to back, so they see the same load; the cost of TLS is the
-median over repeats of each TLS training's rate over its repeat's tcp one.
+mutual TLS on every link), back to back, so they see the same load, the transports in turn
+first (tcp then tls in odd repeats, tls then tcp in even ones, so a load that drifts within a
+repeat favours neither); the cost of TLS is the median over repeats of each TLS training's rate
+over its repeat's tcp one.
 """
 
 from __future__ import annotations
@@ -98,7 +100,7 @@ def bench_train(
     for r in range(repeats):
         before = bare_clearing_steps_per_s(scenario, n_envs)
         for g in groups:
-            for t in transports:
+            for t in transports if r % 2 == 0 else transports[::-1]:  # each first in turn
                 try:
                     rate, result = train_steps_per_s(scenario, n_envs, episodes, g, t)
                 except RuntimeError as exc:

@@ -26,7 +26,7 @@ from pydantic import BaseModel, Field
 
 from bus_schema.jsonlog import setup_logging
 from bus_schema.session import Bus
-from deploy.bus.router import start_router_process
+from deploy.bus.router import Transport, start_router_process
 from deploy.recording.agent_script import read_script
 from deploy.recording.compare import HourDiff, Worst, compare_clearings
 from deploy.recording.follow import FollowOptions, follow_dso
@@ -86,10 +86,12 @@ def replay_into_dso(
     seed: int | None = None,
     report: Callable[[str], None] = lambda _m: None,
     record: Path | None = None,
+    transport: Transport = "tcp",
 ) -> ReplayDiff:
     """Replay ``path``'s agents' side into a fresh DSO of ``scenario`` (default the
-    recording's) with ``changes`` to its grid; its files go under ``run_dir``; ``record``:
-    record the replayed run there."""
+    recording's) with ``changes`` to its grid, over ``transport`` (tls: the replay and the
+    DSO each with a certificate of a CA made here); its files go under ``run_dir``;
+    ``record``: record the replayed run there."""
     script = read_script(path)
     meta = script.meta
     if seed is None:
@@ -137,7 +139,7 @@ def replay_into_dso(
     started = time.monotonic()
     router, _ = start_router_process(
         scn.agent_ids, scn.edges, phase.dir, speakers=speakers(scn.agent_ids, meta.algo or None),
-        run=run, replay_run=run,
+        run=run, replay_run=run, transport=transport,
     )  # fmt: skip
     dso = Supervised(
         "dso",

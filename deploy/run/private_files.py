@@ -95,13 +95,15 @@ def private_configs(
     plan: FaultPlan | None = None,
     links: bool = False,
     tensorboard: Path | None = None,
+    zenoh_dir: Path | None = None,
 ) -> dict[str, DSOConfig | AgentConfig]:
     """Split the scenario: one private config per process, each with only what it may know
     (and, with a fault plan, the message faults it applies to what it receives; with
     ``tensorboard``, its own directory ``tensorboard/<process>`` of TensorBoard scalars), its
     files where ``phase`` lays them out (relative to the process's working directory when
-    ``phase`` is: ``lcdm sites plan``)."""
-    zenoh = phase.dir / "zenoh"
+    ``phase`` is: ``lcdm sites plan``), its client config in ``zenoh_dir`` (default the
+    phase's ``zenoh/``; a sites bundle's phases share one)."""
+    zenoh = zenoh_dir or phase.dir / "zenoh"
     procs_of = speakers(scn.agent_ids, spec.algo)
 
     def faults(process: str) -> MessageFaults | None:

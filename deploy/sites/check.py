@@ -4,9 +4,9 @@ Every finding names the file and the reason: a party's folder or file missing or
 others; a client config that does not connect to the planned router endpoint over the
 planned transport; over TLS a key that is not its certificate's, a certificate not signed by
 the CA the router trusts, not named for its party, expired, or (the router's) not naming the
-host clients reach it by; over tcp a password the router's dictionary does not hold; a router
-ACL other than the one the scenario gives; and (unless offline) a router endpoint nothing
-answers on.
+host clients reach it by; over tcp a password the router's dictionary does not hold; a DSO's
+or agent's private config of either phase missing or for another run; a router ACL other than
+the one the scenario gives; and (unless offline) a router endpoint nothing answers on.
 """
 
 from __future__ import annotations
@@ -18,10 +18,11 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from deploy.bus import acl, tls
-from deploy.bus.router import ROUTER, endpoint_host
+from deploy.bus.router import ROUTER, endpoint_host, rooted
+from deploy.run.layout import Phase
 from deploy.scenario.model import load_scenario
 from deploy.scenario.processes import speakers
-from deploy.sites.plan import PLAN_FILE, SitePlan
+from deploy.sites.plan import EVAL, PLAN_FILE, SitePlan, bundle_policy
 
 
 def _json(path: Path, errors: list[str]) -> dict | None:
@@ -34,7 +35,15 @@ def _json(path: Path, errors: list[str]) -> dict | None:
     return None
 
 
-SECRET_FILES = ("zenoh/*", "tls/*.key", "tls/*[!a].pem", "private/*", "*.json5", "*.txt")
+SECRET_FILES = (
+    "zenoh/*",
+    "tls/*.key",
+    "tls/*[!a].pem",
+    "private/*",
+    "eval/private/*",
+    "*.json5",
+    "*.txt",
+)
 """The planned files only their party may read (what the processes write later, its logs and
 checkpoints, is kept private by its unit's umask)."""
 
@@ -55,11 +64,7 @@ def _reachable(bundle: Path, plan: SitePlan) -> str | None:
     import zenoh
 
     folder = bundle / acl.RECORDER
-    cfg = json.loads((folder / "zenoh" / f"{acl.RECORDER}.json5").read_text())
-    link = cfg.get("transport", {}).get("link", {}).get("tls", {})
-    for field in ("root_ca_certificate", "connect_private_key", "connect_certificate"):
-        if field in link:
-            link[field] = str((folder / link[field]).resolve())
+    cfg = rooted(json.loads((folder / "zenoh" / f"{acl.RECORDER}.json5").read_text()), folder)
     try:
         with zenoh.open(zenoh.Config.from_json5(json.dumps(cfg))):
             return None
@@ -80,6 +85,8 @@ def check_sites(bundle: Path, offline: bool = False) -> list[str]:
     scn = load_scenario(plan.scenario)
     procs_of = speakers(scn.agent_ids, plan.algo)
     expected = {ROUTER, acl.DSO, acl.RECORDER, acl.REPLAY, *procs_of}
+    if isinstance(scn.network, str):
+        expected.add(acl.VIEW)
     if missing := sorted(expected - {p.name for p in plan.parties}):
         errors.append(f"{bundle / PLAN_FILE}: the scenario's parties {missing} are not planned")
     roots: dict[str, bytes] = {}
@@ -92,6 +99,11 @@ def check_sites(bundle: Path, offline: bool = False) -> list[str]:
         _private(folder, errors)
         if party.role == "router":
             continue
+        if party.role in ("dso", "agent"):
+            for phase, run in ((Phase(Path("."), "train"), plan.run), (EVAL, plan.eval_run)):
+                private = folder / phase.private / f"{party.name}.json"
+                if (cfg := _json(private, errors)) is not None and cfg.get("run") != run:
+                    errors.append(f"{private}: run {cfg.get('run')!r}, not {run!r}")
         config = folder / "zenoh" / f"{party.name}.json5"
         cfg = _json(config, errors)
         if cfg is None:
@@ -119,7 +131,7 @@ def check_sites(bundle: Path, offline: bool = False) -> list[str]:
     router_dir = bundle / ROUTER
     rcfg = _json(router_dir / "router.json5", errors) if router_dir.is_dir() else None
     if rcfg is not None:
-        errors += _check_router(plan, router_dir, rcfg, roots, passwords, procs_of, scn.edges)
+        errors += _check_router(plan, router_dir, rcfg, roots, passwords)
     if not offline and not errors and (why := _reachable(bundle, plan)) is not None:
         errors.append(why)
     return errors
@@ -131,8 +143,6 @@ def _check_router(
     rcfg: dict,
     roots: dict[str, bytes],
     passwords: dict[str, str],
-    procs_of: dict[str, list[str]],
-    edges: list[tuple[str, str]],
 ) -> list[str]:
     errors: list[str] = []
     config = folder / "router.json5"
@@ -142,12 +152,11 @@ def _check_router(
     if plan.listen.rsplit(":", 1)[1] != plan.router.rsplit(":", 1)[1]:
         errors.append(f"{folder.parent / PLAN_FILE}: the router listens on another port than "
                       f"clients connect to ({plan.listen} vs {plan.router})")  # fmt: skip
-    by: acl.Identified = "cert_common_names" if plan.transport == "tls" else "usernames"
-    want = acl.access_control(procs_of, edges, plan.run, plan.replay_run, by)
-    if rcfg.get("access_control") != want:
+    if rcfg.get("access_control") != bundle_policy(plan):
+        by = "certificates" if plan.transport == "tls" else "user names"
         errors.append(
             f"{config}: access_control is not the one the scenario {plan.scenario!r} gives "
-            f"(algo {plan.algo}, run {plan.run}, subjects by {by})"
+            f"(algo {plan.algo}, runs {plan.run} and {plan.eval_run}, subjects by {by})"
         )
     if plan.transport == "tls":
         link = rcfg.get("transport", {}).get("link", {}).get("tls")

@@ -12,6 +12,10 @@ itself; whenever the serving file changes (a restarted router, a resumed run wit
 credentials) the session is opened again; when the evaluation phase's router serves
 (``DIR/eval``) it follows that run; when the deployment ends the page keeps the last state.
 The DSO counts as alive only while a session sees its token.
+
+``lcdm view --zenoh-config FILE --run RUN --network NET --agents ...`` (a sites bundle's view
+folder, ``Remote``) follows one run through a router elsewhere: no run directory, no serving
+file (it opens its session until the router answers), no metrics, no allowances.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from deploy.run.layout import Phase
 from deploy.run.metrics import episode_totals
 from deploy.scenario.model import load_scenario
 from deploy.view.document import Document
-from deploy.view.feeder import Feeder, feeder_of
+from deploy.view.feeder import Feeder, feeder_of, network_feeder
 from deploy.view.server import Hub
 from deploy.view.state import ViewState
 
@@ -44,31 +48,43 @@ METRICS_EVERY_S = 1.0
 
 
 @dataclass(frozen=True)
+class Remote:
+    """A run served by a router elsewhere: the view's client config, the run, the network
+    (a built-in name) and the agents' ids (a sites bundle's view folder)."""
+
+    config: Path
+    run: str
+    network: str
+    agent_ids: list[str]
+
+
+@dataclass(frozen=True)
 class _Phase:
     run: str
     split: str
-    zenoh: Path
-
-    @property
-    def serving(self) -> Path:
-        return self.zenoh / SERVING_FILE
-
-    @property
-    def config(self) -> Path:
-        return self.zenoh / f"{acl.VIEW}.json5"
+    config: Path
+    serving: Path | None = None
+    """The router's serving file (a run directory's); None: a router elsewhere."""
 
 
 def _phases(run_dir: Path, run: str) -> list[_Phase]:
     """The training phase and the evaluation phase after it (run id ``<run>-eval``)."""
+    train, evaluation = (
+        Phase(run_dir, "train").dir / "zenoh",
+        Phase(run_dir, "eval").dir / "zenoh",
+    )
     return [
-        _Phase(run, "train", Phase(run_dir, "train").dir / "zenoh"),
-        _Phase(f"{run}-eval", "eval", Phase(run_dir, "eval").dir / "zenoh"),
+        _Phase(run, "train", train / f"{acl.VIEW}.json5", train / SERVING_FILE),
+        _Phase(f"{run}-eval", "eval", evaluation / f"{acl.VIEW}.json5", evaluation / SERVING_FILE),
     ]
 
 
 def _serving_now(phases: list[_Phase]) -> tuple[_Phase, str] | None:
-    """The latest phase whose router has served, and its serving file's text."""
+    """The latest phase whose router has served, and its serving file's text ("" for a
+    router elsewhere: it serves as far as the view can tell)."""
     for phase in reversed(phases):
+        if phase.serving is None:
+            return phase, ""
         try:
             return phase, phase.serving.read_text()
         except OSError:
@@ -77,10 +93,13 @@ def _serving_now(phases: list[_Phase]) -> tuple[_Phase, str] | None:
 
 
 class Follower:
-    """Follows the run in ``run_dir`` until ``stop`` is set, publishing to ``hub``."""
+    """Follows the run in ``source`` (a run directory, or a ``Remote`` run) until ``stop`` is
+    set, publishing to ``hub``."""
 
-    def __init__(self, run_dir: Path, hub: Hub, stop: threading.Event, logger: logging.Logger):
-        self.run_dir, self.hub, self.stop, self.logger = Path(run_dir), hub, stop, logger
+    def __init__(
+        self, source: Path | Remote, hub: Hub, stop: threading.Event, logger: logging.Logger
+    ):
+        self.source, self.hub, self.stop, self.logger = source, hub, stop, logger
         self.feeder: Feeder | None = None
         self.state: ViewState | None = None
 
@@ -93,21 +112,34 @@ class Follower:
         )
         self.hub.publish(doc.encode())
 
-    def run(self) -> None:
-        spec_path = self.run_dir / "run.json"
+    def _phases(self) -> list[_Phase] | None:
+        """The feeder, the state and the phases to follow (None: stopped while waiting)."""
+        if isinstance(self.source, Remote):
+            r = self.source
+            self.feeder = network_feeder(r.network, r.agent_ids)
+            self.state = ViewState(r.run, r.agent_ids, len(self.feeder.bus_names))
+            split = "eval" if r.run.endswith("-eval") else "train"
+            return [_Phase(r.run, split, r.config)]
+        spec_path = self.source / "run.json"
         self.publish(f"waiting for {spec_path}")
         while not spec_path.exists():
             if self.stop.wait(POLL_S):
-                return
+                return None
         spec = json.loads(spec_path.read_text())
         scenario = load_scenario(spec["scenario"])
         self.feeder = feeder_of(scenario)
         self.state = ViewState(spec["run"], scenario.agent_ids, len(self.feeder.bus_names))
-        phases = _phases(self.run_dir, spec["run"])
+        return _phases(self.source, spec["run"])
+
+    def run(self) -> None:
+        phases = self._phases()
+        if phases is None:
+            return
+        assert self.state is not None
         while not self.stop.is_set():
             now = _serving_now(phases)
             if now is None:
-                self.publish(f"waiting for the router of run {spec['run']}")
+                self.publish(f"waiting for the router of run {phases[0].run}")
                 self.stop.wait(POLL_S)
                 continue
             phase, serving = now
@@ -166,8 +198,10 @@ class Follower:
 
     def _read_returns(self) -> None:
         assert self.state is not None
+        if isinstance(self.source, Remote):
+            return  # the agents' metrics are theirs, on their machines
         try:
-            totals = episode_totals(Phase(self.run_dir, "train").metrics)
+            totals = episode_totals(Phase(self.source, "train").metrics)
         except (OSError, ValueError, KeyError) as err:  # a row being written: next time
             self.logger.debug("metrics not read: %s", err)
             return
