@@ -24,6 +24,7 @@ import pytest
 from bus_schema import children
 from bus_schema.jsonlog import read_log
 from deploy.bus import tls
+from deploy.bus.acl import put_rights
 from deploy.run.metrics import summarize_eval
 from deploy.run.spec import RunSpec
 from deploy.scenario.model import load_scenario
@@ -34,6 +35,7 @@ from deploy.sites.plan import (
     START,
     START_EVAL,
     SitePlan,
+    bundle_policy,
     plan_sites,
     renew,
     unit_name,
@@ -84,6 +86,13 @@ def test_each_party_folder_holds_its_own_secrets_only(tmp_path: Path, transport:
         [*key, "zenoh/view.json5", "start.sh", "start-eval.sh", "lcdm-view.service",
          "lcdm-view-eval.service"]
     )  # fmt: skip
+    rights = put_rights(bundle_policy(plan))  # one router serves both phases
+    assert rights["agent-12"] == sorted(
+        f"lcdm/{r}/agent/12/{k}"
+        for r in (plan.run, plan.eval_run)
+        for k in ("bid", "critic", "ready")
+    )
+    assert rights["view"] == [] and rights["replay"] == [f"lcdm/{plan.replay_run}/**"]
     for n in names:  # both phases' private configs, each for its run
         for private, run in (("private", plan.run), ("eval/private", plan.eval_run)):
             if n == "dso" or n.startswith("agent-"):
