@@ -35,6 +35,7 @@ LONGEST = (  # --durations=25 of a whole-suite run (2026-12-17): 40-80 s each on
     "test_cmacpo_learns_within_the_allowance_and_the_unconstrained_case_exceeds_it",
     "test_a_run_is_reproducible_from_its_seed",
     "test_the_page_follows_a_deployment_in_a_browser",  # 25-40 s here (2026-12-17)
+    "test_a_tls_bundle_started_from_its_folders_trains_and_evaluates",  # 40-57 s at load 12
 )
 """Started first, so no worker ends the run alone on one of them."""
 

@@ -123,18 +123,20 @@ def test_the_replay_role_may_publish_only_under_its_run(router: SharedRouter) ->
         listener.close()
 
 
-def test_replay_under_another_run_through_its_own_router(tmp_path: Path) -> None:
-    """--run NEW --keys 'agent/*/bid' with a router of its own: a subscriber that joins with the
-    configs it writes gets only the bids, under NEW, each still a valid Bid of run NEW."""
+@pytest.mark.parametrize("transport", ["tcp", "tls"])
+def test_replay_under_another_run_through_its_own_router(tmp_path: Path, transport: str) -> None:
+    """--run NEW --keys 'agent/*/bid' with a router of its own (over tcp, or mutual TLS with
+    a certificate per process): a subscriber that joins with the configs it writes gets only
+    the bids, under NEW, each still a valid Bid of run NEW."""
     rec = tmp_path / "a.mcap"
     messages = _recording(rec)
     run_dir = tmp_path / "own"
     p = _replay(
         str(rec), "--run", "rp-new", "--keys", "agent/*/bid", "--max",
-        "--run-dir", str(run_dir), "--wait", "30",
+        "--run-dir", str(run_dir), "--wait", "30", "--transport", transport,
     )  # fmt: skip
     line = p.stderr.readline()  # the router is up once it says so
-    assert "router listening" in line, line
+    assert f"router listening on {transport}/" in line, line
     config = run_dir / "zenoh" / "recorder.json5"
     with open_session(config) as s:
         sub = declare_subscriber(s, everything("rp-new"))

@@ -218,6 +218,7 @@ def test_a_tls_bundle_started_from_its_folders_trains_and_evaluates(tmp_path: Pa
     plan = _plan(tmp_path, f"tls/127.0.0.1:{_free_port()}", 2, scenario, algo="cpo")
     bundle = tmp_path / "bundle"
     procs: dict[str, subprocess.Popen] = {}
+    marks = [time.monotonic()]
 
     def start(party: str, script: str = START, *args: str, **kw: Any) -> subprocess.Popen:
         name = party if script == START else f"{party}-eval"
@@ -239,10 +240,11 @@ def test_a_tls_bundle_started_from_its_folders_trains_and_evaluates(tmp_path: Pa
         url = view.stdout.readline().split()[-1]
         _until(
             "the view follows the run",
-            lambda: _view_state(url)["status"] == f"following run {plan.run} (train)",
+            lambda: _view_state(url).get("status") == f"following run {plan.run} (train)",
             procs,
             60,
         )
+        marks.append(time.monotonic())  # the view follows
         for party in ("recorder", "agent-central", "dso"):
             start(party)
         _until("the DSO's training", lambda: _done(bundle / "dso/logs/dso.jsonl"), procs, 240)
@@ -259,14 +261,15 @@ def test_a_tls_bundle_started_from_its_folders_trains_and_evaluates(tmp_path: Pa
         )
         assert seen["state"]["run"] == plan.run and seen["feeder"]["allowance_t"] is None
 
-        for party in ("agent-central", "recorder"):  # the training's processes go
-            procs[party].send_signal(signal.SIGTERM)
-            assert procs[party].wait(30) == 0
+        marks.append(time.monotonic())  # the view saw every hour
         for party in ("recorder", "agent-central", "dso"):
             start(party, START_EVAL)
+        for party in ("agent-central", "recorder"):  # meanwhile the training's go (another run)
+            procs[party].send_signal(signal.SIGTERM)
         dso_log = bundle / "dso" / EVAL.logs / "dso.jsonl"
         _until("the DSO's evaluation", lambda: _done(dso_log), procs, 240)
         assert procs["dso-eval"].wait(60) == 0
+        marks.append(time.monotonic())
         agent_dir = bundle / "agent-central"
         summary = summarize_eval(agent_dir / EVAL.agent_eval, bundle / "dso" / EVAL.dso_results)
         assert len(summary["days"]) == len(load_profiles().test_days) == plan.eval_n_envs
@@ -281,3 +284,5 @@ def test_a_tls_bundle_started_from_its_folders_trains_and_evaluates(tmp_path: Pa
     assert set(codes.values()) == {0}, codes
     assert (bundle / "recorder" / "bus.mcap").stat().st_size > 0
     assert (bundle / "recorder" / EVAL.dir / "bus.mcap").stat().st_size > 0
+    lap = [round(b - a, 1) for a, b in zip(marks, marks[1:], strict=False)]
+    print(f"\nbundle: router and view up {lap[0]} s, training {lap[1]} s, evaluation {lap[2]} s")
