@@ -210,6 +210,8 @@ def test_a_tls_recording_replays_through_a_tls_router(
     assert [k for k, _, _ in got] == [m.key.replace(old, f"lcdm/{new}/") for m in puts]
     run_bytes = (meta.run.encode(), new.encode())
     assert [b for _, b, _ in got] == [m.payload.replace(*run_bytes) for m in puts]
+    size = sum(len(m.payload) for m in puts)
+    print(f"\nreplayed through a TLS router: {len(puts)} puts, {size} B, in order, exact")
 
 
 def test_a_tls_recording_replays_into_a_fresh_dso_over_tls(

@@ -25,10 +25,11 @@ from bus_schema import children
 from bus_schema.jsonlog import read_log
 from deploy.bus import tls
 from deploy.bus.acl import put_rights
-from deploy.run.metrics import summarize_eval
+from deploy.cli.main import main
 from deploy.run.spec import RunSpec
 from deploy.scenario.model import load_scenario
 from deploy.sites.check import check_sites
+from deploy.sites.evaluation import bundle_eval
 from deploy.sites.plan import (
     EVAL,
     PLAN_FILE,
@@ -177,6 +178,17 @@ def test_renew_issues_a_fresh_identity_the_check_accepts(tmp_path: Path) -> None
         renew(b, "mallory")
 
 
+def test_sites_eval_names_the_results_not_pooled(tmp_path: Path) -> None:
+    plan = _plan(tmp_path, "tcp/127.0.0.1:7447")
+    b = tmp_path / "bundle"
+    with pytest.raises(ValueError, match="missing") as err:
+        bundle_eval(b)
+    agents = [p.name for p in plan.parties if p.role == "agent"]
+    assert str(err.value).count("agent_eval") == len(agents) and "dso_results.jsonl" in str(
+        err.value
+    )
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -271,8 +283,12 @@ def test_a_tls_bundle_started_from_its_folders_trains_and_evaluates(tmp_path: Pa
         assert procs["dso-eval"].wait(60) == 0
         marks.append(time.monotonic())
         agent_dir = bundle / "agent-central"
-        summary = summarize_eval(agent_dir / EVAL.agent_eval, bundle / "dso" / EVAL.dso_results)
+        assert main(["sites", "eval", str(bundle)]) == 0  # the parties' results, in place
+        summary = json.loads((bundle / "eval.json").read_text())
         assert len(summary["days"]) == len(load_profiles().test_days) == plan.eval_n_envs
+        assert summary["algo"] == "cpo" and set(summary["agents"]) == set(
+            load_scenario("ieee33").agent_ids
+        )
         loaded = [e for e in read_log(agent_dir / EVAL.logs / "agent-central.jsonl")
                   if e["event"] == "checkpoint loaded"]  # fmt: skip
         assert [e["episodes_done"] for e in loaded] == [2]

@@ -239,6 +239,7 @@ def write_router_files(
     replay_run: str | None = None,
     transport: Transport = "tcp",
     authority: tls.Authority | None = None,
+    shared_memory: bool | None = None,
 ) -> RouterFiles:
     """Generate fresh credentials, the router config and one client config per process.
 
@@ -248,6 +249,9 @@ def write_router_files(
     certificate). Processes: ``dso``, ``recorder``, ``view``, every key of ``speakers`` and, if
     ``replay_run`` is given, ``replay`` (see ``deploy.bus.acl``). Over TLS the certificates
     are issued by ``authority``, by default a CA made here whose key is then forgotten.
+    Zenoh's shared memory is on over tcp on loopback, off otherwise (``SHARED_MEMORY_OFF``);
+    ``shared_memory=False`` turns it off over tcp on loopback too (``lcdm bench train``'s
+    ``tcp-noshm``, which sets the cost of TLS apart from that of losing shared memory).
     """
     by: acl.Identified = "cert_common_names" if transport == "tls" else "usernames"
     policy = acl.access_control(speakers, edges, run, replay_run, by)
@@ -261,7 +265,7 @@ def write_router_files(
     router_path = zdir / "router.json5"
     clients = {p: zdir / f"{p}.json5" for p in processes}
     credentials: Path | None = None
-    shm = host == LOCALHOST and connect is None  # one machine: on (tcp), off over TLS
+    shm = host == LOCALHOST and connect is None and shared_memory is not False
     if transport == "tls":
         tls.require_cryptography()
         ca = authority or tls.new_authority()

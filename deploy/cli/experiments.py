@@ -226,10 +226,11 @@ def add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     bt.add_argument(
         "--transports",
         nargs="+",
-        choices=["tcp", "tls"],
+        choices=["tcp", "tcp-noshm", "tls"],
         default=["tcp"],
-        help="one training per transport each repeat; with both, the TLS/tcp rate ratio "
-        "(default tcp)",
+        help="one training per transport each repeat: tcp, tcp-noshm (Zenoh's shared memory "
+        "off, as between machines and over TLS), tls; with tls and a tcp one, the TLS/tcp rate "
+        "ratios (default tcp)",
     )
     bt.set_defaults(func=cmd_bench_train)
     bs = what.add_parser(

@@ -18,7 +18,7 @@ def add_sites(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         description="plan: write one folder per party (router, DSO, each agent, recorder, "
         "replay, view) with its configs, only its own credentials and the commands that start "
         "it (training, then evaluation); check: validate such a bundle; renew: a party's "
-        "certificate.",
+        "certificate; eval: the evaluation table from the parties' pooled results.",
     )
     verbs = sites.add_subparsers(dest="sites_command", required=True, metavar="VERB")
     pl = verbs.add_parser(
@@ -83,6 +83,15 @@ def add_sites(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     rn.add_argument("party", help="the party's name, e.g. agent-12 or router")
     rn.add_argument("--ca", type=Path, default=None, help="the CA directory (default DIR/ca)")
     rn.set_defaults(func=cmd_renew)
+    ev = verbs.add_parser(
+        "eval",
+        help="the evaluation table of a bundle, from its parties' pooled results",
+        description="After the evaluation (start-eval.sh), with each agent's "
+        "eval/agent_eval/<party>.json and the DSO's eval/dso_results.jsonl copied back into "
+        "their folders of DIR: write DIR/eval.json and print the table lcdm up prints.",
+    )
+    ev.add_argument("dir", type=Path, help="the bundle's directory")
+    ev.set_defaults(func=cmd_eval)
     ck = verbs.add_parser(
         "check",
         help="validate a bundle: certificates, endpoints, ACL",
@@ -134,4 +143,13 @@ def cmd_renew(args: argparse.Namespace) -> int:
     identity = renew(args.dir, args.party, args.ca)
     print(f"{args.party}: new key {args.dir / args.party / identity.key}, certificate "
           f"{args.dir / args.party / identity.certificate}")  # fmt: skip
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from deploy.run.metrics import eval_table
+    from deploy.sites.evaluation import EVAL_FILE, bundle_eval
+
+    print(eval_table(bundle_eval(args.dir)))
+    print(f"wrote {args.dir / EVAL_FILE}", file=sys.stderr)
     return 0

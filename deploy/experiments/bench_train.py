@@ -8,11 +8,12 @@ one batch, measured right before and after each repeat's trainings (their mean, 
 change during the repeat is split); the ratio (median over repeats of each
 training's ratio to its own baseline) says what the distribution costs. Each repeat trains
 once per ``--groups`` value (the DSO clearing the days in that many groups, overlapping the
-agents' bids: docs/design.md#overlapped-clearing) and per ``--transports`` value (tcp, or
-mutual TLS on every link), back to back, so they see the same load, the transports in turn
-first (tcp then tls in odd repeats, tls then tcp in even ones, so a load that drifts within a
-repeat favours neither); the cost of TLS is the median over repeats of each TLS training's rate
-over its repeat's tcp one.
+agents' bids: docs/design.md#overlapped-clearing) and per ``--transports`` value (tcp; tcp with
+Zenoh's shared memory off, as between machines; or mutual TLS on every link, which has it off
+too), back to back, so they see the same load, each transport first in turn (the order rotates
+by one each repeat, so a load that drifts within a repeat favours none); the cost of TLS is the
+median over repeats of each TLS training's rate over its repeat's tcp one, and over its
+tcp-noshm one (the cost of the encryption alone, shared memory being off in both).
 """
 
 from __future__ import annotations
@@ -23,11 +24,11 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
 from bus_schema.jsonlog import read_log
-from deploy.bus.router import Transport
 from deploy.run.layout import Phase
 from deploy.run.phase import PhaseResult, run_phase
 from deploy.run.spec import RunSpec
@@ -64,8 +65,12 @@ def bare_clearing_steps_per_s(
     return statistics.median(rates[1:])
 
 
+BenchTransport = Literal["tcp", "tcp-noshm", "tls"]
+"""tcp as ``lcdm up`` on one machine (shared memory on), tcp with shared memory off, TLS."""
+
+
 def train_steps_per_s(
-    scenario: str, n_envs: int, episodes: int, n_groups: int, transport: Transport = "tcp"
+    scenario: str, n_envs: int, episodes: int, n_groups: int, transport: BenchTransport = "tcp"
 ) -> tuple[float, PhaseResult]:
     """Median env-steps/s over the episodes of one short cmacpo training over the bus."""
     with tempfile.TemporaryDirectory(prefix="lcdm-bench-") as tmp:
@@ -74,7 +79,11 @@ def train_steps_per_s(
             scenario=scenario, algo="cmacpo", episodes=episodes, n_envs=n_envs, seed=0,
             run="bench", clear_groups=n_groups,
         )  # fmt: skip
-        result = run_phase(spec, Phase(run_dir, "train"), episodes, n_envs, transport=transport)
+        result = run_phase(
+            spec, Phase(run_dir, "train"), episodes, n_envs,
+            transport="tls" if transport == "tls" else "tcp",
+            shared_memory=False if transport == "tcp-noshm" else None,
+        )  # fmt: skip
         if not result.ok:
             raise RuntimeError(f"bench: training failed: {result.exit_codes}")
         walls = [
@@ -91,7 +100,7 @@ def bench_train(
     scenario: str = "ieee33",
     groups: tuple[int, ...] = (1,),
     repeats: int = 1,
-    transports: tuple[Transport, ...] = ("tcp",),
+    transports: tuple[BenchTransport, ...] = ("tcp",),
 ) -> int:
     load = os.getloadavg()
     bus: dict[tuple[int, str], list[float]] = {(g, t): [] for g in groups for t in transports}
@@ -100,7 +109,7 @@ def bench_train(
     for r in range(repeats):
         before = bare_clearing_steps_per_s(scenario, n_envs)
         for g in groups:
-            for t in transports if r % 2 == 0 else transports[::-1]:  # each first in turn
+            for t in transports[r % len(transports) :] + transports[: r % len(transports)]:
                 try:
                     rate, result = train_steps_per_s(scenario, n_envs, episodes, g, t)
                 except RuntimeError as exc:
@@ -123,12 +132,13 @@ def bench_train(
                 f"env-steps/s, ratio bus/bare {statistics.median(ratios):.3f} "
                 f"(repeats {' '.join(f'{x:.3f}' for x in ratios)})"
             )
-        if "tcp" in transports and "tls" in transports:
-            tls = [s / c for s, c in zip(bus[g, "tls"], bus[g, "tcp"], strict=True)]
-            print(
-                f"TLS/tcp, {g} group(s): {statistics.median(tls):.3f} "
-                f"(repeats {' '.join(f'{x:.3f}' for x in tls)})"
-            )
+        for base in ("tcp", "tcp-noshm"):
+            if base in transports and "tls" in transports:
+                tls = [s / c for s, c in zip(bus[g, "tls"], bus[g, base], strict=True)]
+                print(
+                    f"TLS/{base}, {g} group(s): {statistics.median(tls):.3f} "
+                    f"(repeats {' '.join(f'{x:.3f}' for x in tls)})"
+                )
     for g in groups:
         if g > 1:
             grouped = bare_clearing_steps_per_s(scenario, n_envs, n_groups=g)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -90,15 +91,18 @@ def _rates(daily_t: list[float], allowance_t: float) -> dict[str, float]:
     }
 
 
-def summarize_eval(agent_eval_dir: Path, dso_results: Path) -> dict:
+def summarize_eval(agent_eval: Path | Sequence[Path], dso_results: Path) -> dict:
     """eval.json: per agent and in total, profit ($/day), emission (t/day), the paper's
     violation rate and the mean daily excess (``_rates``), the share of days over; the
-    network's voltage range and the load the OPF shed, with the hours it shed in."""
+    network's voltage range and the load the OPF shed, with the hours it shed in. The agents'
+    results are every ``*.json`` of the directory ``agent_eval``, or the files it lists (a
+    sites bundle's: one in each agent's folder)."""
+    paths = sorted(Path(agent_eval).glob("*.json")) if isinstance(agent_eval, Path) else agent_eval
     agents: dict[str, AgentEval] = {}
-    for path in sorted(Path(agent_eval_dir).glob("*.json")):
+    for path in paths:
         agents.update(read_eval(path))
     if not agents:
-        raise ValueError(f"no agent evaluation results in {agent_eval_dir}")
+        raise ValueError(f"no agent evaluation results in {agent_eval}")
     days = sorted({d for a in agents.values() for d in a.days}, key=int)
     out_agents = {}
     for agent_id, entry in sorted(agents.items(), key=lambda kv: kv[0]):
