@@ -1,6 +1,8 @@
 """Which days of the profile year an episode runs, and its sampling seed, for the DSO process
 and the in-process simulator alike: E distinct training days drawn by the DSO's RNG, or the
-held-out test days in order; then the episode's seed (``EpisodeStart.seed``) from the same RNG."""
+held-out test days in order; then the episode's seed (``EpisodeStart.seed``) from the same RNG.
+``split_days`` names the year's splits, validation days included (a fixed set of training
+days: the learning curves of ``lcdm simulate --validate-every`` and the PettingZoo env's)."""
 
 from __future__ import annotations
 
@@ -11,6 +13,26 @@ from typing import Literal
 import numpy as np
 
 from dso_service.profiles import load_profiles
+
+Split = Literal["train", "validation", "test"]
+VALIDATION_EVERY = 6
+"""Every sixth training day (from the fourth) is a validation day: 52, like the test days."""
+
+
+def split_days(split: Split, hold_out_validation: bool = True) -> np.ndarray:
+    """The profile year's days of ``split``: the held-out test days, the validation days
+    (``VALIDATION_EVERY``-th training days), or the training days less those (all of them
+    with ``hold_out_validation=False``, when there is no validation split)."""
+    profiles = load_profiles()
+    train = np.asarray(profiles.train_days, dtype=np.int64)
+    validation = train[VALIDATION_EVERY // 2 :: VALIDATION_EVERY]
+    if split == "test":
+        return np.asarray(profiles.test_days, dtype=np.int64)
+    if not hold_out_validation:
+        if split == "validation":
+            raise ValueError("split 'validation' needs hold_out_validation=True")
+        return train
+    return validation if split == "validation" else np.setdiff1d(train, validation)
 
 
 def episode_days(

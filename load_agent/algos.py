@@ -6,9 +6,9 @@ and the CLI need), as it turns a plug-in ``module:Class`` into one.
 
 | algo         | loads | actor reward r_t             | critic input | cost constraint     | step |
 |--------------|-------|------------------------------|--------------|---------------------|------|
-| cmacpo       | own   | own r_i, consensus V (43)    | public       | own allowance (7)   | CPO  |
-| macpo        | own   | own r_i, local V             | public       | own allowance       | CPO  |
-| case2        | own   | own r_i, consensus V         | public       | none                | TRPO |
+| cmacpo       | own   | own r_i, consensus V (43)    | public+own   | own allowance (7)   | CPO  |
+| macpo        | own   | own r_i, local V             | public+own   | own allowance       | CPO  |
+| case2        | own   | own r_i, consensus V         | public+own   | none                | TRPO |
 | cpo          | all   | team reward (sum)            | public+all   | total allowance     | CPO  |
 | ppo-penalty  | all   | team reward - penalty        | public+all   | penalty in reward   | PPO  |
 | ppo-lag      | all   | team reward                  | public+all   | Lagrange multiplier | PPO  |

@@ -16,11 +16,12 @@ def weighted_mean(x: Tensor, w: Tensor) -> Tensor:
 
 @dataclass(frozen=True)
 class ActorBatch:
-    """One episode's [E, T] actor batch: observations, masks, actions, the behaviour policy,
-    (reward) advantages, cost advantages, sample weights, and the number of parallel days E."""
+    """One episode's [E, T] actor batch: observations, start hours left (the mask), actions,
+    the behaviour policy, (reward) advantages, cost advantages, sample weights, and the number
+    of parallel days E."""
 
     obs: Tensor
-    free: Tensor
+    starts_left: Tensor
     action: HybridAction
     old: HybridDist
     old_logp: Tensor

@@ -46,12 +46,15 @@ class Market(Protocol):
 @dataclass(frozen=True)
 class EpisodeLog:
     """One episode: every agent's return ($) and emission (t) on each day, [E, A]; the
-    consensus distance after the round; each learner's update diagnostics."""
+    consensus distance after the round; each learner's update diagnostics; the DLMP at every
+    agent's bus and its transferable load, [E, T, A] (what the start-hour analysis prices)."""
 
     returns: np.ndarray
     costs: np.ndarray
     consensus_distance: float
     diagnostics: list[dict[str, float]]
+    dlmp_usd_per_mwh: np.ndarray
+    p_tr_mw: np.ndarray
 
     @property
     def team_return(self) -> float:
@@ -108,6 +111,8 @@ def run_days(
         rewards = np.zeros((n_envs, n_agents))
         costs = np.zeros((n_envs, n_agents))
         valid = np.ones((n_envs, 1), dtype=bool)
+        dlmp = np.zeros((n_envs, market.horizon, n_agents))
+        p_tr = np.zeros((n_envs, market.horizon, n_agents))
         for t in range(market.horizon):
             inp = market.inputs(days, t, last)
             demand = np.zeros((n_envs, n_agents))
@@ -117,12 +122,15 @@ def run_days(
                     type(learner).__name__, own, n_envs, len(cols)
                 )
             last = market.clear(days, t, demand)
+            dlmp[:, t] = last.dlmp_usd_per_mwh
             for learner, cols in groups:
                 c = list(cols)
                 r, k = learner.settle(last.dlmp_usd_per_mwh[:, c], last.ci_t_per_mwh[:, c], valid)
                 rewards[:, c] += r
                 costs[:, c] += k
+        for learner, cols in groups:
+            p_tr[:, :, list(cols)] = learner.episode_loads()[1]
         diags = [learner.update() for learner, _ in groups]
         distance = consensus_round(groups, market.agent_ids, edges) if train else 0.0
-        logs.append(EpisodeLog(rewards, costs, distance, diags))
+        logs.append(EpisodeLog(rewards, costs, distance, diags, dlmp, p_tr))
     return logs

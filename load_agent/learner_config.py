@@ -27,10 +27,25 @@ class LearnerConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    gamma: float = Field(0.95, gt=0, le=1, description="reward discount (Table II)")
-    gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda (Table II)")
+    gamma: float = Field(
+        1.0,
+        gt=0,
+        le=1,
+        description="reward discount (Table II: 0.95; 1: the day's profit, undiscounted, as "
+        "it is evaluated: below 1 a run's payment deferred k hours weighs gamma^k less, so "
+        "every run started at the last feasible hour)",
+    )
+    gae_lambda: float = Field(
+        1.0,
+        ge=0,
+        le=1,
+        description="GAE lambda (Table II: 0.95; 1: the return to the day's end minus V, so a "
+        "start is credited with its whole run, whatever the critic has learnt)",
+    )
     cost_gamma: float = Field(1.0, gt=0, le=1, description="cost discount (1: undiscounted c)")
-    cost_gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda of the cost")
+    cost_gae_lambda: float = Field(
+        1.0, ge=0, le=1, description="GAE lambda of the cost (1, as the reward's)"
+    )
     hidden: tuple[int, ...] = Field((128, 32), description="actor and critic hidden layers")
     critic_lr: float = Field(5e-4, gt=0, description="Adam step of all critics (Table II)")
     critic_epochs: int = Field(10, ge=1, description="full-batch critic steps per update")
@@ -58,6 +73,16 @@ class LearnerConfig(BaseModel):
     lagrangian_init: float = Field(0.0, ge=0)
     cost_margin: float = Field(
         0.05, ge=0, lt=1, description="aim at (1 - margin) x allowance: room for cost noise"
+    )
+    start_prior: bool = Field(
+        True,
+        description="start-time hazard logit offset -log(k - 1), k start hours left: the "
+        "initial policy starts uniformly over the feasible hours (load_agent/policy.py)",
+    )
+    critic_sees_own_state: bool = Field(
+        True,
+        description="a networked learner's reward critic sees its own load's private part "
+        "too (whether its run is still to pay, hours left), not the public part alone",
     )
     split_exogenous: bool = Field(
         True,

@@ -5,9 +5,12 @@ ones) and runs the episode protocol (docs/design.md#episode-protocol) through
 ``begin_episode`` / ``act`` / ``settle`` / ``update``. What differs by algorithm is the table
 ``load_agent.algos.ALGOS``.
 
-The reward critic V(s_pub) of a networked learner sees public inputs only and is TD(lambda)-
-trained on the learner's own reward; ``critic_vector`` is what consensus (53) averages, so every
-V_i tracks the value of the team-average reward (Zhang et al. 2018). The actor's TD error uses
+The reward critic V of a networked learner sees the public inputs and its own load's private
+part (``critic_sees_own_state``; whether its run is still to pay) and is TD(lambda)-trained on
+the learner's own reward (gamma = lambda = 1 by default: the day's remaining return, so a
+one-shot start is credited with its whole run, docs/design.md#advantages); ``critic_vector``
+is what consensus (53) averages, so every V_i tracks the value of the team-average reward
+(Zhang et al. 2018). The actor's TD error uses
 the own reward r_i (43): a reward head r_hat(s_pub+) on the post-decision public observation
 (their Algorithm 2) misattributes the utility here, because the public cleared demand cannot
 tell adjustable from transferable load (docs/experiments.md, "Learner design choices"; it was
@@ -59,7 +62,7 @@ class _Hour:
     obs: np.ndarray
     alpha: np.ndarray
     o: np.ndarray
-    free: np.ndarray
+    starts_left: np.ndarray
     p_a_mw: np.ndarray
     demand_mw: np.ndarray
     uc_mw: np.ndarray
@@ -127,8 +130,9 @@ class Learner:
         gen = torch.Generator().manual_seed(int(torch_seed))
         self._sampling_seed = int(np_seed)
         self.rng = np.random.default_rng(self._sampling_seed)
-        self.actor = HybridPolicy(d_obs, self.n_loads, cfg.hidden, gen)
-        critic_in = d_obs if self.centralised else self.d_pub
+        self.actor = HybridPolicy(d_obs, self.n_loads, cfg.hidden, gen, cfg.start_prior)
+        self._critic_sees_state = self.centralised or cfg.critic_sees_own_state
+        critic_in = d_obs if self._critic_sees_state else self.d_pub
         self.value = ValueNet(critic_in, cfg.hidden, cfg.value_norm_beta, gen)
         self.cost_value = ValueNet(d_obs, cfg.hidden, cfg.value_norm_beta, gen)
         critic_params = [p for m in self._critics() for p in m.parameters()]
@@ -205,20 +209,21 @@ class Learner:
             raise RuntimeError("the episode's horizon is over: call update()")
         obs = observe(inp, self.cfg.obs_scales, state, grp.uc[:, state.t])
         pub = obs[:, : self.d_pub]
-        forced_on, free = state.mask()
+        forced_on, _ = state.mask()
+        starts_left = state.starts_left()
         if self.learns:
             with torch.no_grad():
-                dist = self.actor(torch.from_numpy(obs), torch.from_numpy(free))
+                dist = self.actor(torch.from_numpy(obs), torch.from_numpy(starts_left))
             if deterministic:
                 alpha, o, grp.not_started = dist.mode(forced_on, grp.not_started)
             else:
                 alpha, o = dist.sample(grp.rng, forced_on)
         else:
-            alpha, o = np.ones(free.shape), state.default_schedule()
+            alpha, o = np.ones(starts_left.shape), state.default_schedule()
         uc_now = grp.uc[:, state.t]
         state.step(o)
         p_a, demand = load_mw(uc_now, alpha, o, self.loads)
-        hours.append(_Hour(inp, pub, obs, alpha, o, free, p_a, demand, uc_now))
+        hours.append(_Hour(inp, pub, obs, alpha, o, starts_left, p_a, demand, uc_now))
         return demand
 
     def settle(
@@ -372,14 +377,14 @@ class Learner:
         stack = lambda name: torch.from_numpy(self._stacked(name))  # noqa: E731
         obs, pub = stack("obs"), stack("pub")
         action = HybridAction(stack("alpha").float(), stack("o"))
-        free = stack("free")
+        starts_left = stack("starts_left")
         w = stack("valid").all(-1).float()  # [E, T]
         n_envs = obs.shape[0]
         reward_t = torch.from_numpy(reward).float()
         cost_t = torch.from_numpy(cost).float()
         if self.spec.constraint == "penalty":
             reward_t[:, -1] -= cfg.penalty_coef * (day_cost - self.allowance_t).clamp(min=0.0)
-        critic_in = obs if self.centralised else pub
+        critic_in = obs if self._critic_sees_state else pub
         values, cost_values = self._estimates(critic_in, obs)
         adv, ret = gae(reward_t, values, cfg.gamma, cfg.gae_lambda)
         adv_c, ret_c = gae(cost_t, cost_values, cfg.cost_gamma, cfg.cost_gae_lambda)
@@ -390,9 +395,9 @@ class Learner:
         c = j_c - (1.0 - cfg.cost_margin) * self.allowance_t
 
         with torch.no_grad():
-            old = self.actor(obs, free).detach()
+            old = self.actor(obs, starts_left).detach()
             old_logp = old.log_prob(action)
-        batch = ActorBatch(obs, free, action, old, old_logp, adv, adv_c, w, n_envs)
+        batch = ActorBatch(obs, starts_left, action, old, old_logp, adv, adv_c, w, n_envs)
         step = self._cpo_step if self.spec.trust_region else self._ppo_step
         diag = step(batch, c)
         diag["c"] = c
@@ -453,7 +458,7 @@ class Learner:
             cost_sur = (ratio * batch.adv_c * batch.w).sum() / batch.n_envs * cost_weight
             return reward_sur, cost_sur, weighted_mean(batch.old.kl(dist), batch.w)
 
-        dist = self.actor(batch.obs, batch.free)
+        dist = self.actor(batch.obs, batch.starts_left)
         reward0, cost0, kl0 = surrogates(dist)
         g = _flat(torch.autograd.grad(reward0, params, retain_graph=True))
         b = (
@@ -475,7 +480,7 @@ class Learner:
         @torch.no_grad()
         def evaluate(candidate: Tensor) -> tuple[float, float, float]:
             nn.utils.vector_to_parameters(theta0 + candidate, params)
-            r, cs, kl = surrogates(self.actor(batch.obs, batch.free))
+            r, cs, kl = surrogates(self.actor(batch.obs, batch.starts_left))
             return float(kl), float(r - reward0), float(cs - cost0)
 
         result = cpo.line_search(
@@ -490,7 +495,7 @@ class Learner:
         )
         with torch.no_grad():
             nn.utils.vector_to_parameters(theta0 + result.fraction * step, params)
-            entropy = weighted_mean(self.actor(batch.obs, batch.free).entropy(), batch.w)
+            entropy = weighted_mean(self.actor(batch.obs, batch.starts_left).entropy(), batch.w)
         return {
             "kl": result.kl,
             "entropy": float(entropy),

@@ -123,6 +123,12 @@ class LoadState:
         free = ~self.started & (self.hours_left > self.delta)
         return forced_on, free
 
+    def starts_left(self) -> np.ndarray:
+        """[E, n] the hours at which the run can still start, this one included (0 once
+        started): o is free where there are at least 2, forced on at the last chance (1)."""
+        left = np.maximum(self.hours_left - self.delta + 1, 0)
+        return np.where(self.started, 0, left).astype(np.int64)
+
     def default_schedule(self) -> np.ndarray:
         """[E, n] o of the inflexible Case I: on during [default_start, default_start + Delta)."""
         start = np.array([p.default_start_h for p in self.params])

@@ -3,7 +3,9 @@
 The rows go to a CSV file (columns ``METRIC_FIELDS``, then the learner's own ``metric_names``;
 ``deploy.metrics`` reads it for the progress line and ``lcdm report``) and, with
 ``--tensorboard``, as the same values to TensorBoard (``metric_scalars``). Values the algorithm
-does not compute are NaN (empty ``cpo_case``).
+does not compute are NaN (empty ``cpo_case``). ``val_return`` / ``val_cost`` are the load's
+mean return and emission on the validation days after the episode, where it was validated
+(``lcdm simulate --validate-every K``; NaN elsewhere, and in every row of a bus run).
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ METRIC_FIELDS = [
     "consensus_distance",
     "neighbours_heard",
     "imputed_hours",
+    "val_return",
+    "val_cost",
 ]
 DIAGNOSTICS = ("kl", "cpo_case", "lam", "nu", "accepted_fraction", "loss_v", "loss_c")
 """The common columns a learner's ``update()`` diagnostics fill (NaN where it gives none)."""
@@ -71,6 +75,8 @@ def metrics_rows(
             "consensus_distance": consensus_distance,
             "neighbours_heard": neighbours_heard,
             "imputed_hours": imputed_hours,
+            "val_return": math.nan,
+            "val_cost": math.nan,
             **{k: float(diag.get(k, math.nan)) for k in metric_names},
         }
         for i, load in enumerate(loads)

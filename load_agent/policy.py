@@ -6,6 +6,12 @@ network outputs two Beta concentrations (softplus + 1, so the density is unimoda
 a forced (on or off) o has probability 1, so it contributes zero log-probability, entropy and KL.
 The joint log-probability / entropy / KL of an action is the sum over its continuous parts and
 its free discrete parts.
+
+The free o of a day is a start-time hazard: the probability of starting now given not started
+yet. With ``start_prior`` the logit is the network's output plus -log(k - 1), k the start hours
+left (``LoadState.starts_left``), so the freshly initialised policy (output about 0) starts
+uniformly over every feasible hour instead of at hour 0-2 (a constant hazard of 1/2): every
+start hour is explored, and the deterministic start is mid-day, not a default.
 """
 
 from __future__ import annotations
@@ -112,17 +118,33 @@ class HybridDist:
         return alpha, masked(remaining < 0.5, forced_on, free), remaining
 
 
+def start_prior_logit(starts_left: Tensor) -> Tensor:
+    """-log(k - 1) where k >= 2 start hours are left (0 elsewhere, where o is forced): the
+    hazard 1/k of a start time uniform over the k hours."""
+    return -torch.log((starts_left.to(torch.float32) - 1.0).clamp(min=1.0))
+
+
 class HybridPolicy(nn.Module):
-    """Actor pi(alpha, o | s) for n loads from one observation vector."""
+    """Actor pi(alpha, o | s) for n loads from one observation vector and the loads' start
+    hours left ([N, n] from ``LoadState.starts_left``: o is free where at least 2 are)."""
 
     def __init__(
-        self, obs_dim: int, n_loads: int, hidden: Sequence[int], generator: torch.Generator
+        self,
+        obs_dim: int,
+        n_loads: int,
+        hidden: Sequence[int],
+        generator: torch.Generator,
+        start_prior: bool = True,
     ) -> None:
         super().__init__()
         self.n_loads = n_loads
+        self.start_prior = start_prior
         self.net = mlp(obs_dim, hidden, 3 * n_loads, out_gain=0.01, generator=generator)
 
-    def forward(self, obs: Tensor, free: Tensor) -> HybridDist:
+    def forward(self, obs: Tensor, starts_left: Tensor) -> HybridDist:
         out = self.net(obs).view(*obs.shape[:-1], self.n_loads, 3)
         conc = nn.functional.softplus(out[..., :2]) + 1.0
-        return HybridDist(conc[..., 0], conc[..., 1], out[..., 2], free)
+        logit = out[..., 2]
+        if self.start_prior:
+            logit = logit + start_prior_logit(starts_left)
+        return HybridDist(conc[..., 0], conc[..., 1], logit, starts_left >= 2)

@@ -39,7 +39,7 @@ def ppo_update(
     policy exceeds 1.5 x ``target_kl``; returns (that KL, the last epoch's entropy)."""
     kl = torch.zeros(())
     for _ in range(epochs):
-        dist = actor(batch.obs, batch.free)
+        dist = actor(batch.obs, batch.starts_left)
         ratio = torch.exp(dist.log_prob(batch.action) - batch.old_logp)
         clipped = ratio.clamp(1.0 - clip, 1.0 + clip)
         surrogate = weighted_mean(torch.minimum(ratio * adv, clipped * adv), batch.w)
@@ -48,7 +48,7 @@ def ppo_update(
         (-surrogate - entropy_coef * entropy).backward()
         opt.step()
         with torch.no_grad():
-            kl = weighted_mean(batch.old.kl(actor(batch.obs, batch.free)), batch.w)
+            kl = weighted_mean(batch.old.kl(actor(batch.obs, batch.starts_left)), batch.w)
         if kl > 1.5 * target_kl:
             break
     return float(kl), float(entropy.detach())

@@ -236,3 +236,36 @@ def test_the_papers_violation_rate_and_the_mean_daily_excess_differ_as_defined()
     assert r["mean_daily_excess"] == pytest.approx(0.1)
     assert r["emission_t_per_day"] == pytest.approx(0.9)
     assert _rates([1.2, 1.0], 1.0)["violation_rate"] == pytest.approx(0.1)
+
+
+def _simulate_out(path: Path, algo: str, seed: int, val_returns: list[float | None]) -> Path:
+    """An ``lcdm simulate --out`` file whose history validated where a return is given."""
+    history = [
+        {
+            "episode": k,
+            "validation": None if v is None else {"return": v, "emission": 4.0 + v / 1e3},
+        }
+        for k, v in enumerate(val_returns)
+    ]
+    result = {"scenario": "ieee33", "algo": algo, "seed": seed}
+    path.write_text(json.dumps({"result": result, "history": history}))
+    return path
+
+
+def test_curves_draws_the_validation_figures_and_rejects_runs_without_validation(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    files = [
+        str(_simulate_out(tmp_path / f"c{s}.json", "cmacpo", s, [None, -300.0 - s, None, -290.0]))
+        for s in range(3)
+    ] + [str(_simulate_out(tmp_path / "m.json", "macpo", 0, [None, -310.0, None, -305.0]))]
+    assert main(["curves", *files, "--out", str(tmp_path / "figs")]) == 0
+    written = capsys.readouterr().out.split()
+    assert [Path(p).name for p in written] == [
+        "fig03_validation_reward.png",
+        "fig04_validation_cost.png",
+    ]
+    assert all(Path(p).stat().st_size > 0 for p in written)
+    bare = _simulate_out(tmp_path / "bare.json", "cmacpo", 0, [None, None])
+    assert main(["curves", str(bare)]) == 2
+    assert "no validation rows" in capsys.readouterr().err

@@ -123,6 +123,28 @@ def test_cmacpo_learns_within_the_allowance_and_the_unconstrained_case_exceeds_i
     assert free_cost_end.sum() > 1.05 * ALLOWANCE.sum()
 
 
+def _eval_starts(groups: list[tuple[Learner, list[int]]], grid: SyntheticGrid) -> np.ndarray:
+    """[E, A] the deterministic start hours of the transferable loads on 8 fixed days."""
+    (log,) = run(groups, grid, episodes=1, n_envs=8, seed=123, train=False, deterministic=True)
+    return (log.p_tr_mw > 0).argmax(axis=1)
+
+
+def test_transferable_starts_move_to_the_cheap_hours() -> None:
+    """Prices of 25 $/MWh in hours 0-7 and 75 after: a short cmacpo training (defaults) moves
+    the deterministic starts from mid-day (the fresh policy's uniform start) into the cheap
+    hours. With Table II's gamma = lambda = 0.95 they went to the last feasible hour instead
+    (a payment deferred k hours weighs 0.95^k less; docs/experiments.md)."""
+    grid = SyntheticGrid(harness_loads())
+    grid.price_shape = np.where(np.arange(24) < 8, 25.0, 75.0)
+    groups = _groups("cmacpo")
+    before = _eval_starts(groups, grid)
+    run(groups, grid, episodes=15, n_envs=8, seed=0)
+    after = _eval_starts(groups, grid)
+    print(f"mean start per agent {before.mean(0)} -> {after.mean(0)}")
+    assert before.mean() > 8  # mid-day: the start prior, not the last hour (20-21)
+    assert after.mean() < 5 and np.median(after) < 4
+
+
 def _one_episode(learner: Learner, valid: bool) -> dict[str, float]:
     grid = SyntheticGrid(harness_loads())
     days = grid.sample_days(np.random.default_rng(0), 3)

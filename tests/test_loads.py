@@ -63,6 +63,39 @@ def test_policy_rollouts_through_the_learner_respect_the_mask() -> None:
         _assert_one_contiguous_run((p_tr_mw > 0).astype(int), np.array([params.delta_h]))
 
 
+def _deterministic_start(o_bias: float) -> int:
+    """The evaluation's start hour of a cmacpo learner (harness load 0, Delta = 4) whose
+    Bernoulli logit is the constant ``o_bias`` plus the start prior."""
+    import torch
+
+    params = harness_loads()[0]
+    learner = make_learner(LearnerSpec(algo="cmacpo", seed=0), [params], 5, 2)
+    with torch.no_grad():
+        last = learner.actor.net[-1]
+        last.weight[2].zero_()
+        last.bias[2] = o_bias
+    rng = np.random.default_rng(0)
+    learner.begin_episode(rng.uniform(0.1, 0.3, (1, T, 1)), train=False)
+    for t in range(T):
+        inp = PublicInputs(
+            t, *(rng.uniform(0, 1, s) for s in (1, 1, (1, 2), (1, 5), (1, 5), (1, 5)))
+        )
+        learner.act(inp, deterministic=True)
+        learner.settle(np.full((1, 1), 50.0), np.full((1, 1), 0.1), np.ones(1, bool))
+    _, p_tr_mw = learner.episode_loads()
+    return int(np.argmax(p_tr_mw[0, :, 0] > 0))
+
+
+def test_the_evaluation_start_is_the_policys_median_start_not_a_default() -> None:
+    """Deterministic actions start the run where the policy's start distribution has its
+    median: at once for a high hazard, mid-day (hour 10 of the 21 feasible) for the uniform
+    prior of a fresh policy, and at the forced last chance (20) only when the policy never
+    wants to start."""
+    assert _deterministic_start(30.0) == 0
+    assert _deterministic_start(0.0) == 10
+    assert _deterministic_start(-30.0) == T - harness_loads()[0].delta_h
+
+
 def test_mask_rejects_an_infeasible_decision() -> None:
     params = harness_loads()[0]
     state = LoadState([params], 1, T)

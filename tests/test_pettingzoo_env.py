@@ -13,10 +13,10 @@ from pettingzoo.test import parallel_api_test
 
 from deploy.experiments.market import RealMarket
 from deploy.experiments.oracle import case1_plans
-from deploy.experiments.pettingzoo_env import MarketEnv, split_days
+from deploy.experiments.pettingzoo_env import MarketEnv
 from deploy.experiments.simulate import make_groups
 from deploy.scenario.model import load_scenario
-from dso_service.days import EpisodeDraw, draw_episode
+from dso_service.days import EpisodeDraw, draw_episode, split_days
 from dso_service.profiles import load_profiles
 from load_agent.episode_loop import run_days
 from load_agent.loads import settle

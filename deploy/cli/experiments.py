@@ -24,6 +24,15 @@ def add_simulate(
         "Prints one line per episode on stderr and the result as JSON on stdout.",
     )
     add_training_args(sm, seed_help="seed of the day draws and the learners")
+    sm.add_argument(
+        "--validate-every",
+        type=int,
+        default=10,
+        metavar="K",
+        help="after every K-th training episode, a deterministic run on the 52 validation days "
+        "of the training year (never test days), in the metrics and history (default 10; "
+        "0: never; it changes nothing of the training)",
+    )
     sm.add_argument("--out", type=Path, default=None, help="write result and history as JSON")
     sm.set_defaults(func=cmd_simulate)
 
@@ -37,11 +46,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     check_learner_overrides(args.algo, overrides)
     check_tensorboard(args)
 
+    if args.validate_every < 0:
+        raise ValueError("--validate-every: must be >= 0 (0: never)")
+
     def progress(row: dict) -> None:
+        val = row["validation"]
+        seen = "" if val is None else (
+            f" | validation return {val['return']:8.1f} emission {val['emission']:.3f} t"
+        )  # fmt: skip
         print(
             f"ep {row['episode']:4d} return {row['team_return']:8.1f} emission "
             f"{row['team_emission']:.3f} t violation {row['violation']:.3f} "
-            f"cases {row['cases']} {row['seconds']:.0f}s",
+            f"cases {row['cases']} {row['seconds']:.0f}s{seen}",
             file=sys.stderr,
             flush=True,
         )
@@ -58,10 +74,45 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         args.tensorboard,
         args.opf,
         evaluate=not args.no_eval,
+        validate_every=args.validate_every,
     )
     print(json.dumps(out["result"]))
     if args.out is not None:
         atomic_write_text(args.out, json.dumps(out))
+    return 0
+
+
+def add_curves(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    cv = sub.add_parser(
+        "curves",
+        help="draw validation learning curves (Figs. 3/4) of lcdm simulate --out files",
+        description="Draw the team return and emission on the validation days against the "
+        "training episode (the paper's Figs. 3 and 4) from the JSON files of lcdm simulate "
+        "--validate-every K --out FILE: one curve per method (the files' algo), the mean "
+        "over its files (seeds) and the 95%% t-interval of that mean.",
+    )
+    cv.add_argument("files", nargs="+", type=Path, help="lcdm simulate --out files")
+    cv.add_argument("--out", type=Path, default=Path("."), help="directory of the PNGs")
+    cv.set_defaults(func=cmd_curves)
+
+
+def cmd_curves(args: argparse.Namespace) -> int:
+    from deploy.experiments.figures import validation_curves
+    from deploy.scenario.model import load_scenario
+
+    runs: dict[str, list[list[dict]]] = {}
+    scenarios = set()
+    for path in args.files:
+        out = json.loads(path.read_text())
+        if not any(row.get("validation") for row in out["history"]):
+            raise ValueError(f"{path}: no validation rows (run with --validate-every K)")
+        runs.setdefault(out["result"]["algo"], []).append(out["history"])
+        scenarios.add(out["result"].get("scenario", "ieee33"))
+    if len(scenarios) > 1:
+        raise ValueError(f"files: runs of several scenarios {sorted(scenarios)}")
+    allowance = load_scenario(scenarios.pop()).allowance_total_t
+    for path in validation_curves(runs, allowance, args.out):
+        print(path)
     return 0
 
 
@@ -291,6 +342,7 @@ def cmd_bench_scale(args: argparse.Namespace) -> int:
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     add_simulate(sub)
+    add_curves(sub)
     add_report(sub)
     add_reproduce(sub)
     add_bench(sub)

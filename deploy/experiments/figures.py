@@ -1,7 +1,8 @@
 """The paper's figures (Figs. 3-12) from run directories, as matplotlib PNGs.
 
 Convergence (Figs. 3/4 on ieee33, 11/12 on ieee123) and consensus distance (Fig. 5) come from
-the agents' training metrics; the sample test day's wholesale price and grid intensity (Fig. 6)
+the agents' training metrics, or (``validation_curves``) from the validation runs of ``lcdm
+simulate --validate-every K``; the sample test day's wholesale price and grid intensity (Fig. 6)
 and renewable output (Fig. 7) from the DSO's profiles; the per-bus load, DLMP, intensity
 (Figs. 8, 9) and voltage (Fig. 10) from an evaluation's hourly trace (``DIR/eval/trace.json``)
 when the evaluation wrote one.
@@ -64,6 +65,44 @@ def convergence(
         if key == "emission_t":
             ax.axhline(allowance_t, color="k", ls="--", label=f"allowance {allowance_t:g} t")
         ax.set_xlabel(f"training episode (moving average of {SMOOTH})")
+        ax.set_ylabel(ylabel)
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        written.append(_save(fig, out / name))
+    return written
+
+
+def validation_curves(
+    runs: dict[str, Sequence[Sequence[dict]]], allowance_t: float, out: Path
+) -> list[Path]:
+    """Figs. 3 and 4 from validation: team return and emission on the fixed validation days
+    against the training episode, per method the mean over seeds and, with two or more, the
+    95% t-interval of that mean; the allowance drawn. ``runs`` maps a method to the
+    ``history`` of each of its ``lcdm simulate --validate-every K`` runs (their rows with a
+    ``validation``), cut to the validations every seed has."""
+    from scipy import stats
+
+    written = []
+    for key, ylabel, name in (
+        ("return", "team return on the validation days ($/day)", "fig03_validation_reward.png"),
+        ("emission", "team emission on the validation days (t/day)", "fig04_validation_cost.png"),
+    ):
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for algo, histories in runs.items():
+            points = [[(r["episode"] + 1, r["validation"][key]) for r in h if r["validation"]]
+                      for h in histories]  # fmt: skip
+            n = min((len(p) for p in points), default=0)
+            if n == 0:
+                continue
+            x = np.array([e for e, _ in points[0][:n]])
+            y = np.array([[v for _, v in p[:n]] for p in points])
+            ax.plot(x, y.mean(0), marker="o", ms=3, label=f"{algo} ({len(y)} seeds)")
+            if len(y) > 1:
+                half = stats.t.ppf(0.975, len(y) - 1) * y.std(0, ddof=1) / np.sqrt(len(y))
+                ax.fill_between(x, y.mean(0) - half, y.mean(0) + half, alpha=0.2)
+        if key == "emission":
+            ax.axhline(allowance_t, color="k", ls="--", label=f"allowance {allowance_t:g} t")
+        ax.set_xlabel("training episode")
         ax.set_ylabel(ylabel)
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)

@@ -33,17 +33,18 @@ An episode is one day: ``reset`` draws it with ``dso_service.days.draw_episode``
 without a seed draws the next day). ``split`` keeps the days apart: "train" draws distinct
 training days at random, "validation" and "test" walk their days in order, one per reset
 (``reset(seed=...)`` starts the walk again). The validation days are every sixth training day
-(``VALIDATION_DAYS``), left out of "train"; with ``hold_out_validation=False`` "train" draws
-from every training day, and ``reset(seed=s)`` then gives the days ``lcdm simulate --envs 1
---seed s`` trains on. The day ends after hour 23 (``terminations`` True: V(s_T) = 0, as in
-the learner's GAE); the final observation has no forecast and no hour (those components 0).
+(``dso_service.days.split_days``), left out of "train"; with ``hold_out_validation=False``
+"train" draws from every training day, and ``reset(seed=s)`` then gives the days ``lcdm
+simulate --envs 1 --seed s`` trains on. The day ends after hour 23 (``terminations`` True:
+V(s_T) = 0, as in the learner's GAE); the final observation has no forecast and no hour
+(those components 0).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
@@ -51,8 +52,7 @@ from pettingzoo import ParallelEnv
 
 from deploy.experiments.market import ProfileDays, RealMarket
 from deploy.scenario.model import load_scenario
-from dso_service.days import draw_episode
-from dso_service.profiles import load_profiles
+from dso_service.days import Split, draw_episode, split_days
 from load_agent.loads import LoadState, load_mw, masked, settle
 from load_agent.observation import (
     ObservedClearing,
@@ -63,26 +63,6 @@ from load_agent.observation import (
     public_dim,
     public_inputs,
 )
-
-Split = Literal["train", "validation", "test"]
-VALIDATION_EVERY = 6
-"""Every sixth training day (from the fourth) is a validation day: 52, like the test days."""
-
-
-def split_days(split: Split, hold_out_validation: bool = True) -> np.ndarray:
-    """The profile year's days of ``split``: the held-out test days, the validation days
-    (``VALIDATION_EVERY``-th training days), or the training days less those (all of them
-    with ``hold_out_validation=False``, when there is no validation split)."""
-    profiles = load_profiles()
-    train = np.asarray(profiles.train_days, dtype=np.int64)
-    validation = train[VALIDATION_EVERY // 2 :: VALIDATION_EVERY]
-    if split == "test":
-        return np.asarray(profiles.test_days, dtype=np.int64)
-    if not hold_out_validation:
-        if split == "validation":
-            raise ValueError("split 'validation' needs hold_out_validation=True")
-        return train
-    return validation if split == "validation" else np.setdiff1d(train, validation)
 
 
 class MarketEnv(ParallelEnv[str, np.ndarray, dict[str, Any]]):
