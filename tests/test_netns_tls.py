@@ -85,7 +85,7 @@ def _train_captured(tmp: Path, transport: str) -> Captured:
             time.sleep(0.01)
         sniffer = children.spawn(
             ["ip", "netns", "exec", hub.name, sys.executable, str(CAPTURE), "br0", str(wire_file)],
-            stdout=subprocess.PIPE, text=True,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         assert sniffer.stdout is not None and sniffer.stdout.readline() == "capturing\n"
         _, err = up.communicate(timeout=600)
@@ -95,8 +95,8 @@ def _train_captured(tmp: Path, transport: str) -> Captured:
             up.kill()
         if sniffer is not None:
             sniffer.terminate()
-            last, _ = sniffer.communicate(timeout=10)
-    assert last == "dropped 0\n", f"the capture missed frames: {last}"
+            last, why = sniffer.communicate(timeout=10)
+    assert last == "dropped 0\n", f"the capture missed frames: {last!r} {why[-2000:]!r}"
     assert leftover(run) == [], "namespaces left behind"
     payloads = capture.tcp_payloads(wire_file, PORT)
     return Captured(run_dir, recording, b"\0|\0".join(payloads), len(payloads))
