@@ -88,7 +88,8 @@ def add_curves(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="draw validation learning curves (Figs. 3/4) of lcdm simulate --out files",
         description="Draw the team return and emission on the validation days against the "
         "training episode (the paper's Figs. 3 and 4) from the JSON files of lcdm simulate "
-        "--validate-every K --out FILE: one curve per method (the files' algo), the mean "
+        "--validate-every K --out FILE: one curve per method (the files' algo and --set "
+        "settings), the mean "
         "over its files (seeds) and the 95%% t-interval of that mean.",
     )
     cv.add_argument("files", nargs="+", type=Path, help="lcdm simulate --out files")
@@ -106,7 +107,10 @@ def cmd_curves(args: argparse.Namespace) -> int:
         out = json.loads(path.read_text())
         if not any(row.get("validation") for row in out["history"]):
             raise ValueError(f"{path}: no validation rows (run with --validate-every K)")
-        runs.setdefault(out["result"]["algo"], []).append(out["history"])
+        result = out["result"]
+        settings = ", ".join(f"{k}={v}" for k, v in sorted(result.get("overrides", {}).items()))
+        method = result["algo"] + (f" [{settings}]" if settings else "")
+        runs.setdefault(method, []).append(out["history"])
         scenarios.add(out["result"].get("scenario", "ieee33"))
     if len(scenarios) > 1:
         raise ValueError(f"files: runs of several scenarios {sorted(scenarios)}")
