@@ -117,6 +117,7 @@ class Attempt:
     slots: int = 0  # agent-hours in all
     opf_s: float = 0.0  # time clearing
     bids_s: float = 0.0  # time waiting for each slot's last bid
+    ready_s: float = 0.0  # time from the last Signals to the last Ready (agents learning)
     retries: int = 0  # signals re-published
     aborted: bool = False  # no agent left to wait for
     taken: set[tuple[str, int, int]] = field(default_factory=set)  # (agent, t, start) bid
@@ -641,7 +642,12 @@ class DSOService:
         last = [s.model_copy(update={"void": run.void}) for s in last]
         for signal in last:
             pubs.signal.put(encode(signal))
-        return set() if run.void else self._wait_ready(inbox, pubs, run, last)
+        if run.void:
+            return set()
+        tic = time.perf_counter()
+        ready = self._wait_ready(inbox, pubs, run, last)
+        run.ready_s = time.perf_counter() - tic
+        return ready
 
     def _log_attempt(self, run: Attempt, ready: set[str], wall_s: float) -> None:
         """Log the attempt; a counted one's numbers also go to TensorBoard (step: episode)."""
@@ -663,6 +669,7 @@ class DSOService:
             days=run.start.days.tolist(),
             took_part=sorted(self.attendance.took_part),
             ready=sorted(ready),
+            ready_s=round(run.ready_s, 3),
             **numbers,
         )
         if not run.void:

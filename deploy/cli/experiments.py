@@ -219,8 +219,8 @@ def add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     bn = sub.add_parser(
         "bench",
         help="benchmarks: OPF throughput, training over the bus, its cost vs agents",
-        description="opf: OPF time per instance vs Clarabel's own time; train: env-steps/s of "
-        "a short training over the bus vs the DSO's bare OPF throughput at the same E, and "
+        description="opf: OPF time per instance vs Clarabel's own time; train: seconds per "
+        "episode of a short training over the bus vs the same training in one process, and "
         "every process's peak PSS; scale: the cost of training over the bus vs agents.",
     )
     what = bn.add_subparsers(dest="what", required=True, metavar="WHAT")
@@ -261,19 +261,25 @@ def add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     bo.set_defaults(func=cmd_bench_opf)
     bt = what.add_parser(
         "train",
-        help="env-steps/s of a short training over the bus vs the bare batched OPF",
-        description="Train cmacpo on ieee33 for --episodes over a real deployment and compare "
-        "its env-steps/s with the DSO's bare batched OPF at the same E.",
+        help="seconds per episode of training over the bus vs the same training in one process",
+        description="Each repeat trains cmacpo for --episodes at the same seed and E in one "
+        "process (lcdm simulate, the same results) and over a real deployment per --groups and "
+        "--transports value, back to back; print the median seconds per episode after the "
+        "first of each, the ratio one process/bus (1.0: as fast), where an episode over the bus "
+        "goes, the DSO's bare batched OPF at the same E and every process's peak PSS.",
     )
     bt.add_argument("--envs", dest="n_envs", type=int, default=4, help="E (default 4)")
-    bt.add_argument("--episodes", type=int, default=3, help="training episodes (default 3)")
+    bt.add_argument(
+        "--episodes", type=int, default=3, help="training episodes, the first not timed (default 3)"
+    )
+    bt.add_argument("--seed", type=int, default=0, help="seed of both trainings (default 0)")
     bt.add_argument("--scenario", default="ieee33", help="built-in name or a .toml file")
     bt.add_argument(
         "--groups",
         nargs="+",
         type=int,
-        default=[1, 2],
-        help="groups of days the DSO clears apart, one training each (default 1 2)",
+        default=[1],
+        help="groups of days the DSO clears apart, one training over the bus each (default 1)",
     )
     bt.add_argument(
         "--repeats", type=int, default=3, help="trainings per --groups value (default 3)"
@@ -333,6 +339,7 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
         tuple(args.groups),
         args.repeats,
         tuple(args.transports),
+        args.seed,
     )
 
 

@@ -1,19 +1,22 @@
-"""``lcdm bench train``: env-steps per second of training over the bus vs the bare OPF.
+"""``lcdm bench train``: training over the bus against the same training in one process.
 
-One env-step is one agent-hour of one of the E parallel days being bid, cleared and settled.
-The bus figure of one training is the median over its episodes of E x T / wall time of an
-episode (from the DSO's log: publish, bids, OPF, settle, update, consensus, Ready). The
-baseline is the DSO's own clearing of the same hours at the same E with no bus, all E days in
-one batch, measured right before and after each repeat's trainings (their mean, so a load
-change during the repeat is split); the ratio (median over repeats of each
-training's ratio to its own baseline) says what the distribution costs. Each repeat trains
-once per ``--groups`` value (the DSO clearing the days in that many groups, overlapping the
-agents' bids: docs/design.md#overlapped-clearing) and per ``--transports`` value (tcp; tcp with
-Zenoh's shared memory off, as between machines; or mutual TLS on every link, which has it off
-too), back to back, so they see the same load, each transport first in turn (the order rotates
-by one each repeat, so a load that drifts within a repeat favours none); the cost of TLS is the
-median over repeats of each TLS training's rate over its repeat's tcp one, and over its
-tcp-noshm one (the cost of the encryption alone, shared memory being off in both).
+Each repeat trains cmacpo for ``episodes`` episodes at the same seed and E twice, back to back
+so both see the same load: once in one process (``lcdm simulate``, which gives the bus's
+results bit for bit) and once over the bus per ``--groups`` value (the DSO clearing the days in
+that many groups, overlapping the agents' bids: docs/design.md#overlapped-clearing) and per
+``--transports`` value (tcp; tcp with Zenoh's shared memory off, as between machines; or mutual
+TLS on every link, which has it off too; each transport first in turn, the order rotating by
+one each repeat, so a load that drifts within a repeat favours none). An episode's time is the
+time from the end of the one before to its own end (over the bus: the DSO log's ``episode
+done`` lines, so everything between two episodes counts: agents' update, consensus, checkpoint,
+Ready, the next EpisodeStart); the first episode is left out (start-up, warm caches). A
+training's figure is the median over its episodes; the bus/one-process ratio is the median over
+repeats of each repeat's ratio of one process's time to the bus's (1.0: as fast). Beside them:
+where the bus's episode goes (the DSO's OPF, its wait for bids, its wait for Ready, the rest;
+the agents' update and consensus round) and the DSO's bare batched OPF clearing the same hours
+at the same E with no bus (before and after each repeat's trainings, their mean). With TLS and
+a tcp one, the cost of TLS is the median over repeats of the tcp training's time over the TLS
+one's (against tcp-noshm: the cost of the encryption alone).
 """
 
 from __future__ import annotations
@@ -23,12 +26,14 @@ import statistics
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
 from bus_schema.jsonlog import read_log
+from deploy.experiments.simulate import simulate
 from deploy.run.layout import Phase
 from deploy.run.phase import PhaseResult, run_phase
 from deploy.run.spec import RunSpec
@@ -69,14 +74,40 @@ BenchTransport = Literal["tcp", "tcp-noshm", "tls"]
 """tcp as ``lcdm up`` on one machine (shared memory on), tcp with shared memory off, TLS."""
 
 
-def train_steps_per_s(
-    scenario: str, n_envs: int, episodes: int, n_groups: int, transport: BenchTransport = "tcp"
-) -> tuple[float, PhaseResult]:
-    """Median env-steps/s over the episodes of one short cmacpo training over the bus."""
+def episode_times(ends: list[float]) -> list[float]:
+    """Seconds of every episode after the first, from the times the episodes ended."""
+    return [b - a for a, b in zip(ends[:-1], ends[1:], strict=True)]
+
+
+def simulate_episode_s(scenario: str, n_envs: int, episodes: int, seed: int) -> float:
+    """Median seconds per episode after the first of ``lcdm simulate`` (cmacpo, no eval)."""
+    run = simulate(scenario, "cmacpo", episodes, n_envs, seed, {}, evaluate=False)
+    return statistics.median(episode_times([row["seconds"] for row in run["history"]]))
+
+
+@dataclass(frozen=True)
+class BusTraining:
+    """One training over the bus: median seconds per episode after the first, and where they
+    went (the DSO's OPF, its waits for bids and for Ready; the agents' update and consensus
+    round), medians over the same episodes."""
+
+    episode_s: float
+    opf_s: float
+    bids_s: float
+    ready_s: float
+    update_s: float
+    consensus_s: float
+    result: PhaseResult
+
+
+def bus_training(
+    scenario: str, n_envs: int, episodes: int, n_groups: int, transport: BenchTransport, seed: int
+) -> BusTraining:
+    """One short cmacpo training over a real deployment, timed from its processes' logs."""
     with tempfile.TemporaryDirectory(prefix="lcdm-bench-") as tmp:
         run_dir = Path(tmp)
         spec = RunSpec(
-            scenario=scenario, algo="cmacpo", episodes=episodes, n_envs=n_envs, seed=0,
+            scenario=scenario, algo="cmacpo", episodes=episodes, n_envs=n_envs, seed=seed,
             run="bench", clear_groups=n_groups,
         )  # fmt: skip
         result = run_phase(
@@ -86,12 +117,30 @@ def train_steps_per_s(
         )  # fmt: skip
         if not result.ok:
             raise RuntimeError(f"bench: training failed: {result.exit_codes}")
-        walls = [
-            e["wall_s"] for e in read_log(run_dir / "logs" / "dso.jsonl")
-            if e["event"] == "episode done"
+        logs = run_dir / "logs"
+        done = [e for e in read_log(logs / "dso.jsonl") if e["event"] == "episode done"]
+        agents = [
+            e for path in sorted(logs.glob("agent-*.jsonl")) for e in read_log(path)
+            if e["event"] == "episode done" and e["episode"] > 0
         ]  # fmt: skip
-    horizon = load_scenario(scenario).horizon
-    return statistics.median(horizon * n_envs / w for w in walls), result
+
+    def median(entries: list[dict], key: str) -> float:
+        return statistics.median(e[key] for e in entries)
+
+    later = done[1:]
+    return BusTraining(
+        episode_s=statistics.median(episode_times([e["time"] for e in done])),
+        opf_s=median(later, "opf_s"),
+        bids_s=median(later, "bids_s"),
+        ready_s=median(later, "ready_s"),
+        update_s=median(agents, "update_s"),
+        consensus_s=median(agents, "consensus_s"),
+        result=result,
+    )
+
+
+def _repeats(values: list[float]) -> str:
+    return f"(repeats {' '.join(f'{x:.3f}' for x in values)})"
 
 
 def bench_train(
@@ -101,43 +150,75 @@ def bench_train(
     groups: tuple[int, ...] = (1,),
     repeats: int = 1,
     transports: tuple[BenchTransport, ...] = ("tcp",),
+    seed: int = 0,
 ) -> int:
+    if episodes < 2:
+        raise ValueError("--episodes: must be at least 2 (the first episode is not timed)")
     load = os.getloadavg()
-    bus: dict[tuple[int, str], list[float]] = {(g, t): [] for g in groups for t in transports}
+    bus: dict[tuple[int, str], list[BusTraining]] = {(g, t): [] for g in groups for t in transports}
+    one: list[float] = []
     bare: list[float] = []
-    result: PhaseResult | None = None
     for r in range(repeats):
         before = bare_clearing_steps_per_s(scenario, n_envs)
+        one.append(simulate_episode_s(scenario, n_envs, episodes, seed))
+        print(f"repeat {r + 1}/{repeats}, one process: {one[-1]:.3f} s/episode", file=sys.stderr)
         for g in groups:
             for t in transports[r % len(transports) :] + transports[: r % len(transports)]:
                 try:
-                    rate, result = train_steps_per_s(scenario, n_envs, episodes, g, t)
+                    training = bus_training(scenario, n_envs, episodes, g, t, seed)
                 except RuntimeError as exc:
                     print(exc, file=sys.stderr)
                     return 1
-                bus[g, t].append(rate)
+                bus[g, t].append(training)
                 print(
-                    f"repeat {r + 1}/{repeats}, {g} group(s), {t}: {rate:.1f} env-steps/s",
+                    f"repeat {r + 1}/{repeats}, {g} group(s), {t}: "
+                    f"{training.episode_s:.3f} s/episode",
                     file=sys.stderr,
                 )
         bare.append((before + bare_clearing_steps_per_s(scenario, n_envs)) / 2)
     load_after = os.getloadavg()
-    print(f"scenario {scenario}, cmacpo, E = {n_envs}, {episodes} episodes, {repeats} repeat(s)")
+    horizon = load_scenario(scenario).horizon
+    steps = horizon * n_envs  # env-steps of one episode
+    print(
+        f"scenario {scenario}, cmacpo, E = {n_envs}, seed {seed}, {episodes} episodes "
+        f"(the last {episodes - 1} timed), {repeats} repeat(s); medians"
+    )
+    print(
+        f"one process (lcdm simulate): {statistics.median(one):.3f} s/episode, "
+        f"{steps / statistics.median(one):.1f} env-steps/s {_repeats(one)}"
+    )
     print(f"bare batched OPF (one batch of E): {statistics.median(bare):8.1f} env-steps/s")
     for g in groups:
         for t in transports:
-            ratios = [b / a for b, a in zip(bus[g, t], bare, strict=True)]
+            runs = bus[g, t]
+            episode_s = statistics.median(b.episode_s for b in runs)
+            vs_one = [o / b.episode_s for o, b in zip(one, runs, strict=True)]
+            vs_bare = [steps / b.episode_s / a for b, a in zip(runs, bare, strict=True)]
             print(
-                f"over the bus ({t}), {g} group(s): {statistics.median(bus[g, t]):8.1f} "
-                f"env-steps/s, ratio bus/bare {statistics.median(ratios):.3f} "
-                f"(repeats {' '.join(f'{x:.3f}' for x in ratios)})"
+                f"over the bus ({t}), {g} group(s): {episode_s:.3f} s/episode, "
+                f"{steps / episode_s:.1f} env-steps/s; one process/bus "
+                f"{statistics.median(vs_one):.3f} {_repeats(vs_one)}; bus/bare OPF "
+                f"{statistics.median(vs_bare):.3f}"
+            )
+
+            def part(key: str, runs: list[BusTraining] = runs) -> float:
+                return statistics.median(getattr(b, key) for b in runs)
+
+            other = episode_s - part("opf_s") - part("bids_s") - part("ready_s")
+            print(
+                f"  an episode over the bus: DSO OPF {part('opf_s'):.3f} s, waiting for bids "
+                f"{part('bids_s'):.3f} s ({part('bids_s') / horizon * 1e3:.1f} ms an hour)"
+                f", waiting for Ready {part('ready_s'):.3f} s, the rest {other:.3f} s; "
+                f"agents' update {part('update_s'):.3f} s, consensus {part('consensus_s'):.3f} s"
             )
         for base in ("tcp", "tcp-noshm"):
             if base in transports and "tls" in transports:
-                tls = [s / c for s, c in zip(bus[g, "tls"], bus[g, base], strict=True)]
+                tls = [
+                    c.episode_s / s.episode_s
+                    for s, c in zip(bus[g, "tls"], bus[g, base], strict=True)
+                ]
                 print(
-                    f"TLS/{base}, {g} group(s): {statistics.median(tls):.3f} "
-                    f"(repeats {' '.join(f'{x:.3f}' for x in tls)})"
+                    f"TLS/{base} speed, {g} group(s): {statistics.median(tls):.3f} {_repeats(tls)}"
                 )
     for g in groups:
         if g > 1:
@@ -149,8 +230,7 @@ def bench_train(
         + ", after "
         + " ".join(f"{x:.1f}" for x in load_after)
     )
-    assert result is not None
-    print(memory_summary(result))
+    print(memory_summary(bus[groups[0], transports[0]][-1].result))
     return 0
 
 
