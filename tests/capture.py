@@ -1,9 +1,9 @@
 """A packet capture on one interface, for the tests that look at what crosses the wire.
 
 Run as ``python tests/capture.py IFACE OUT`` (inside a namespace: ``ip netns exec NS ...``):
-waits up to 30 s for IFACE to exist, then appends every frame seen on it (both directions,
-an ``AF_PACKET`` raw socket, so root) to OUT as a 4-byte big-endian length and the frame,
-until SIGTERM and all it had queued is read, or until IFACE goes (the run removed its
+waits up to 30 s for IFACE to exist and be up, then appends every frame seen on it (both
+directions, an ``AF_PACKET`` raw socket, so root) to OUT as a 4-byte big-endian length and the
+frame, until SIGTERM and all it had queued is read, or until IFACE goes (the run removed its
 namespaces); then prints how many frames the kernel dropped for want of buffer.
 ``tcp_payloads`` is the reading side: the TCP payload bytes of the frames to or from a port.
 """
@@ -23,6 +23,13 @@ SO_RCVBUFFORCE = 33  # Linux's, as root: past net.core.rmem_max
 SOL_PACKET, PACKET_STATISTICS = 263, 6
 
 
+IFF_UP = 0x1
+
+
+def _is_up(iface: str) -> bool:
+    return bool(int(Path(f"/sys/class/net/{iface}/flags").read_text(), 16) & IFF_UP)
+
+
 def capture(iface: str, out: Path) -> None:
     stop: list[int] = []
     signal.signal(signal.SIGTERM, lambda signum, _f: stop.append(signum))
@@ -30,14 +37,17 @@ def capture(iface: str, out: Path) -> None:
     # a burst of critics overflows the default buffer: frames would be lost to the capture
     sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 64 << 20)
     deadline = time.monotonic() + 30
-    while True:
+    while True:  # the interface made and up: a bridge bound while still down ends at once
         try:
             sock.bind((iface, 0))
-            break
+            if _is_up(iface):
+                break
         except OSError:
             if time.monotonic() > deadline:
                 raise
-            time.sleep(0.02)
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{iface} is not up")
+        time.sleep(0.02)
     sock.settimeout(0.2)
     with out.open("ab") as f:
         print("capturing", flush=True)

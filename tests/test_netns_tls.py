@@ -95,7 +95,8 @@ def _train_captured(tmp: Path, transport: str) -> Captured:
             up.kill()
         if sniffer is not None:
             sniffer.terminate()
-            last, why = sniffer.communicate(timeout=10)
+            sniffer.wait(10)  # its few lines fit the pipes; read through the buffered readline's
+            last, why = sniffer.stdout.read(), sniffer.stderr.read()  # type: ignore[union-attr]
     assert last == "dropped 0\n", f"the capture missed frames: {last!r} {why[-2000:]!r}"
     assert leftover(run) == [], "namespaces left behind"
     payloads = capture.tcp_payloads(wire_file, PORT)
