@@ -11,6 +11,7 @@ when the evaluation wrote one.
 from __future__ import annotations
 
 import json
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -87,7 +88,7 @@ def validation_curves(
         ("return", "team return on the validation days ($/day)", "fig03_validation_reward.png"),
         ("emission", "team emission on the validation days (t/day)", "fig04_validation_cost.png"),
     ):
-        fig, ax = plt.subplots(figsize=(7, 4))
+        fig, ax = plt.subplots(figsize=(7, 5.5))
         for algo, histories in runs.items():
             points = [[(r["episode"] + 1, r["validation"][key]) for r in h if r["validation"]]
                       for h in histories]  # fmt: skip
@@ -96,7 +97,8 @@ def validation_curves(
                 continue
             x = np.array([e for e, _ in points[0][:n]])
             y = np.array([[v for _, v in p[:n]] for p in points])
-            ax.plot(x, y.mean(0), marker="o", ms=3, label=f"{algo} ({len(y)} seeds)")
+            label = textwrap.fill(f"{algo} ({len(y)} seed{'s' * (len(y) > 1)})", 70)
+            ax.plot(x, y.mean(0), marker="o", ms=3, label=label)
             if len(y) > 1:
                 half = stats.t.ppf(0.975, len(y) - 1) * y.std(0, ddof=1) / np.sqrt(len(y))
                 ax.fill_between(x, y.mean(0) - half, y.mean(0) + half, alpha=0.2)
@@ -104,7 +106,7 @@ def validation_curves(
             ax.axhline(allowance_t, color="k", ls="--", label=f"allowance {allowance_t:g} t")
         ax.set_xlabel("training episode")
         ax.set_ylabel(ylabel)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.15))
         ax.grid(alpha=0.3)
         written.append(_save(fig, out / name))
     return written
