@@ -463,9 +463,13 @@ def test_the_page_follows_a_deployment_in_a_browser(tmp_path: Path, browser: Any
         assert browser.execute_script(_SHOWN)["cleared"] >= later["cleared"]
         _choose(browser, "ci")  # the selector recolours the buses
         _wait("the intensity scale", lambda: "intensity t/MWh" in _diagram_text(browser), 30.0)
-        _choose(browser, "voltage")  # every bus has a voltage now
-        _wait("the voltage scale", lambda: "voltage p.u." in _diagram_text(browser), 30.0)
-        assert browser.find_element("id", "colour-note").text == ""
+        _choose(browser, "voltage")
+        if _state(view.url)["state"]["buses"] is not None:  # every bus has a voltage now
+            _wait("the voltage scale", lambda: "voltage p.u." in _diagram_text(browser), 30.0)
+            assert browser.find_element("id", "colour-note").text == ""
+        else:  # the run ended between an attempt's first Signal and its first dso/buses
+            note = lambda: browser.find_element("id", "colour-note").text  # noqa: E731
+            _wait("the note: no voltages", lambda: "by voltage none" in note(), 30.0)
         _choose(browser, "dlmp")
         _wait("the DLMP scale", lambda: "DLMP $/MWh" in _diagram_text(browser), 30.0)
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
