@@ -59,6 +59,14 @@ def dso_samples(path: Path, run: str) -> list[_Sample]:
     return out
 
 
+def _apply(state: ViewState, s: _Sample) -> None:
+    """One recorded sample into ``state``: the DSO's token, or a payload."""
+    if s.payload is None:
+        state.set_dso_alive(s.alive)
+    else:
+        state.apply(s.key, s.payload)
+
+
 @dataclass(frozen=True)
 class Source:
     """A recording to show beside the played one: its DSO samples, run id and label."""
@@ -96,11 +104,7 @@ class Beside:
         if self.applied and self.at[self.applied - 1] > at:
             self._reset()
         while self.applied < len(self.samples) and self.at[self.applied] <= at:
-            s = self.samples[self.applied]
-            if s.payload is None:
-                self.state.set_dso_alive(s.alive)
-            else:
-                self.state.apply(s.key, s.payload)
+            _apply(self.state, self.samples[self.applied])
             self.applied += 1
         return Shown(label=self.label, state=self.state.snapshot())
 
@@ -183,11 +187,7 @@ class Player:
             if self.applied and self.samples[self.applied - 1].offset_s > pos:
                 self._reset()
             while self.applied < len(self.samples) and self.samples[self.applied].offset_s <= pos:
-                s = self.samples[self.applied]
-                if s.payload is None:
-                    self.state.set_dso_alive(s.alive)
-                else:
-                    self.state.apply(s.key, s.payload)
+                _apply(self.state, self.samples[self.applied])
                 self.applied += 1
             if pos >= self.duration_s and self.playing:
                 self._rebase(self.duration_s)
