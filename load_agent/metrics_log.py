@@ -6,6 +6,10 @@ The rows go to a CSV file (columns ``METRIC_FIELDS``, then the learner's own ``m
 does not compute are NaN (empty ``cpo_case``). ``val_return`` / ``val_cost`` are the load's
 mean return and emission on the validation days after the episode, where it was validated
 (``lcdm simulate --validate-every K``; NaN elsewhere, and in every row of a bus run).
+``days_over`` / ``mean_daily_excess`` count the episode's E days one by one (the share over
+the load's allowance, and each day's relative excess averaged): a training's safety as
+safe-RL benchmarks report it (``deploy.experiments.reproduce``), which the E-day mean ``cost``
+cannot give.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ METRIC_FIELDS = [
     "return",
     "cost",
     "allowance",
+    "days_over",
+    "mean_daily_excess",
     "kl",
     "cpo_case",
     "lam",
@@ -61,8 +67,9 @@ def metrics_rows(
     metric_names: Sequence[str] = (),
 ) -> list[MetricsRow]:
     """One row per load: its E-day mean return ($) and emission (t) from ``ret`` and ``cost``
-    [E, n_loads], the learner's update diagnostics (the common ones, then its own
-    ``metric_names``) and the consensus round's."""
+    [E, n_loads], the share of the E days over its allowance and their mean relative excess,
+    the learner's update diagnostics (the common ones, then its own ``metric_names``) and the
+    consensus round's."""
     return [
         {
             "episode": episode,
@@ -70,6 +77,10 @@ def metrics_rows(
             "return": float(ret[:, i].mean()),
             "cost": float(cost[:, i].mean()),
             "allowance": load.allowance_t,
+            "days_over": float((cost[:, i] > load.allowance_t).mean()),
+            "mean_daily_excess": float(
+                (np.clip(cost[:, i] - load.allowance_t, 0, None) / load.allowance_t).mean()
+            ),
             **{k: diag.get(k, math.nan) for k in DIAGNOSTICS},
             "cpo_case": diag.get("cpo_case", ""),
             "consensus_distance": consensus_distance,

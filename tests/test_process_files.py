@@ -98,6 +98,10 @@ def test_metrics_rows_have_the_schema_and_one_row_per_load(tmp_path: Path) -> No
         ("0", "12"), ("0", "17"), ("1", "12"), ("1", "17")
     ]  # fmt: skip
     assert float(rows[1]["return"]) == 30.0 and float(rows[1]["cost"]) == 0.9
+    # allowance 0.8 t: one of the two days over for each load, by 0.1 t and 0.3 t
+    assert float(rows[0]["days_over"]) == 0.5 and float(rows[1]["days_over"]) == 0.5
+    assert float(rows[0]["mean_daily_excess"]) == pytest.approx(0.1 / 0.8 / 2)
+    assert float(rows[1]["mean_daily_excess"]) == pytest.approx(0.3 / 0.8 / 2)
     assert rows[0]["cpo_case"] == "3" and math.isnan(float(rows[0]["lam"]))
 
 

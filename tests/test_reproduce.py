@@ -58,7 +58,7 @@ def test_tables_from_run_dirs(tmp_path: Path) -> None:
         "oracle, no allowance": ref | {"profit_usd_per_day": -350.0, "emission_t_per_day": 4.6},
     }
     (tmp_path / "oracle.json").write_text(json.dumps(cached))
-    md, table_csv = reproduce.tables("ieee33", 2, tmp_path)
+    md, table_csv = reproduce.tables("ieee33", reproduce.seed_counts("ieee33", 2), tmp_path)
     row = next(line for line in md.splitlines() if line.startswith("| cmacpo | 2 |"))
     assert "-410.0 ± 10.0" in row and "4.100 ± 0.100" in row
     assert "0.0 ± 0.0%" in row  # 4.1 t < 4.25 t
@@ -75,8 +75,21 @@ def test_finished_runs_are_kept(tmp_path: Path) -> None:
     for algo in reproduce.methods("ieee123"):
         _fake_run(tmp_path, algo, 0, -1.0, 1.0)
     logged: list[str] = []
-    reproduce.run_experiments("ieee123", 1, 5, 2, tmp_path, log=logged.append)
+    reproduce.run_experiments(
+        "ieee123", reproduce.seed_counts("ieee123", 1), 5, 2, tmp_path, log=logged.append
+    )
     assert len(logged) == 4 and all("finished earlier, kept" in m for m in logged)
+
+
+def test_plan_is_seed_major_with_fewer_seeds_for_the_others() -> None:
+    counts = reproduce.seed_counts("ieee33", 3, 1)
+    assert counts == {
+        "cmacpo": 3, "macpo": 3, "cpo": 3, "ppo-penalty": 1, "ppo-lag": 1, "case1": 1, "case2": 3,
+    }  # fmt: skip
+    plan = reproduce.plan_of(counts)
+    assert plan[:7] == [(a, 0) for a in counts]  # seed 0 of every method first
+    assert plan[7:] == [(a, s) for s in (1, 2) for a in ("cmacpo", "macpo", "cpo", "case2")]
+    assert reproduce.seed_counts("ieee123", 2) == dict.fromkeys(reproduce.methods("ieee123"), 2)
 
 
 def test_days_to_95() -> None:
@@ -89,6 +102,8 @@ def test_days_to_95() -> None:
 def test_cli_rejects_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["reproduce", "--seeds", "0"]) == 2
     assert "--seeds" in capsys.readouterr().err
+    assert main(["reproduce", "--seeds", "2", "--seeds-others", "0"]) == 2
+    assert "--seeds-others" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["reproduce", "--scenario", "ieee34"])
 
@@ -105,7 +120,8 @@ def test_two_jobs_run_experiments_side_by_side(tmp_path: Path) -> None:
         if algo not in ("cmacpo", "case1"):
             _fake_run(tmp_path, algo, 0, -1.0, 1.0)
     logged: list[str] = []
-    reproduce.run_experiments("ieee33", 1, 1, 1, tmp_path, log=logged.append, jobs=2)
+    counts = reproduce.seed_counts("ieee33", 1)
+    reproduce.run_experiments("ieee33", counts, 1, 1, tmp_path, log=logged.append, jobs=2)
     walls = [
         json.loads((reproduce.run_dir_of(tmp_path, a, 0) / "wall.json").read_text())
         for a in ("cmacpo", "case1")

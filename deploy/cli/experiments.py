@@ -174,7 +174,21 @@ def add_reproduce(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "OUT/tables.md, OUT/tables.csv and OUT/figures/*.png.",
     )
     rpr.add_argument("--scenario", default="ieee33", choices=["ieee33", "ieee123"])
-    rpr.add_argument("--seeds", type=int, default=1, help="seeds 0..K-1 per method (default 1)")
+    rpr.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="seeds 0..K-1 of each method compared with cmacpo for a claim of the paper "
+        "(ieee33: cmacpo, macpo, cpo, case2; ieee123: cmacpo, macpo, cpo, ppo-penalty; default 1)",
+    )
+    rpr.add_argument(
+        "--seeds-others",
+        type=int,
+        default=None,
+        help="seeds 0..K-1 of every other method (ieee33: ppo-penalty, ppo-lag, case1; default "
+        "--seeds). The runs go seed-major (seed 0 of every method, then seed 1, ...), so a "
+        "batch cut short leaves the methods with comparable seeds",
+    )
     rpr.add_argument("--episodes", type=int, default=150, help="training episodes (default 150)")
     rpr.add_argument("--envs", type=int, default=8, help="parallel days per episode (default 8)")
     rpr.add_argument(
@@ -196,16 +210,16 @@ def add_reproduce(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from deploy.experiments.reproduce import reproduce
+    from deploy.experiments.reproduce import reproduce, seed_counts
 
-    if min(args.seeds, args.episodes, args.envs, args.jobs) < 1 or args.eval_envs < 0:
+    counts = seed_counts(args.scenario, args.seeds, args.seeds_others)
+    if min(*counts.values(), args.episodes, args.envs, args.jobs) < 1 or args.eval_envs < 0:
         raise ValueError(
-            "reproduce: --seeds, --episodes, --envs and --jobs must be >= 1, --eval-envs >= 0"
+            "reproduce: --seeds, --seeds-others, --episodes, --envs and --jobs must be >= 1, "
+            "--eval-envs >= 0"
         )
     out = args.out or Path("runs") / f"reproduce-{args.scenario}"
-    md = reproduce(
-        args.scenario, args.seeds, args.episodes, args.envs, out, args.eval_envs, args.jobs
-    )
+    md = reproduce(args.scenario, counts, args.episodes, args.envs, out, args.eval_envs, args.jobs)
     print(md)
     return 0
 

@@ -291,9 +291,10 @@ def run_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
 
 
 def reproduction_figures(
-    scenario: str, tables: dict[str, list[str]], seeds: int, out: Path
+    scenario: str, tables: dict[str, list[str]], counts: dict[str, int], out: Path
 ) -> list[Path]:
-    """The paper's figures from a reproduction directory into OUT/figures."""
+    """The paper's figures from a reproduction directory (``counts``: seeds per method) into
+    OUT/figures."""
     from deploy.scenario.model import load_scenario
 
     scn = load_scenario(scenario)
@@ -304,7 +305,7 @@ def reproduction_figures(
         if table not in conv_names:
             continue
         runs = {
-            a: [d for s in range(seeds) if ((d := out / f"{a}-s{s}") / "metrics").exists()]
+            a: [d for s in range(counts[a]) if ((d := out / f"{a}-s{s}") / "metrics").exists()]
             for a in algos
         }
         r, c = conv_names[table]
@@ -314,7 +315,9 @@ def reproduction_figures(
             figs,
             (f"{r}_reward.png", f"{c}_cost.png"),
         )
-    cmacpo = [d for s in range(seeds) if ((d := out / f"cmacpo-s{s}") / "metrics").exists()]
+    cmacpo = [
+        d for s in range(counts["cmacpo"]) if ((d := out / f"cmacpo-s{s}") / "metrics").exists()
+    ]
     if (path := consensus(cmacpo, figs)) is not None:
         written.append(path)
     if cmacpo:

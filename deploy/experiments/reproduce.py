@@ -55,6 +55,13 @@ PAPER: dict[str, dict[str, tuple[float, float, float]]] = {
 }
 """The paper's (reward $, violation rate %, emission t) per table and method."""
 
+COMPARED: dict[str, tuple[str, ...]] = {
+    "ieee33": ("cmacpo", "macpo", "cpo", "case2"),
+    "ieee123": ("cmacpo", "macpo", "cpo", "ppo-penalty"),
+}
+"""The methods whose comparison with cmacpo decides a claim of the paper: they get ``--seeds``
+seeds, every other method ``--seeds-others``."""
+
 
 def methods(scenario: str) -> list[str]:
     """Every method the scenario's tables need, each once, in table order."""
@@ -70,9 +77,22 @@ def run_dir_of(out: Path, algo: str, seed: int) -> Path:
     return out / f"{algo}-s{seed}"
 
 
+def seed_counts(scenario: str, seeds: int, seeds_others: int | None = None) -> dict[str, int]:
+    """Seeds per method: ``seeds`` for the scenario's ``COMPARED`` methods, ``seeds_others``
+    (default ``seeds``) for the rest."""
+    others = seeds if seeds_others is None else seeds_others
+    return {a: seeds if a in COMPARED[scenario] else others for a in methods(scenario)}
+
+
+def plan_of(counts: dict[str, int]) -> list[tuple[str, int]]:
+    """Seed-major order (seed 0 of every method, then seed 1, ...): a batch cut short leaves
+    every method with about as many seeds as the others."""
+    return [(a, s) for s in range(max(counts.values())) for a, n in counts.items() if s < n]
+
+
 def run_experiments(
     scenario: str,
-    seeds: int,
+    counts: dict[str, int],
     episodes: int,
     n_envs: int,
     out: Path,
@@ -80,10 +100,11 @@ def run_experiments(
     eval_n_envs: int = 0,
     jobs: int = 1,
 ) -> None:
-    """Train and evaluate every (method, seed) not finished yet, one ``lcdm up`` each and up to
-    ``jobs`` at a time, with a progress line per episode: experiment k of n, episode, elapsed,
-    estimate left (over all running and waiting experiments)."""
-    plan = [(algo, seed) for algo in methods(scenario) for seed in range(seeds)]
+    """Train and evaluate every (method, seed) of ``counts`` (seeds per method) not finished
+    yet, seed-major, one ``lcdm up`` each and up to ``jobs`` at a time, with a progress line
+    per episode: experiment k of n, episode, elapsed, estimate left (over all running and
+    waiting experiments)."""
+    plan = plan_of(counts)
     work = {(a, s): 0 if a == "case1" else episodes for a, s in plan}
     todo: list[tuple[int, str, int]] = []
     for k, (algo, seed) in enumerate(plan, 1):
@@ -273,11 +294,12 @@ def _row(table: str, name: str, rs: list[dict], base: float, best: float) -> tup
     return md, row
 
 
-def tables(scenario: str, seeds: int, out: Path) -> tuple[str, str]:
-    """(Markdown, CSV) of the scenario's tables: mean ± std over the seeds that finished."""
+def tables(scenario: str, counts: dict[str, int], out: Path) -> tuple[str, str]:
+    """(Markdown, CSV) of the scenario's tables: mean ± std over the seeds (``counts`` per
+    method) that finished."""
     finished = {
-        algo: [d for s in range(seeds) if ((d := run_dir_of(out, algo, s)) / "eval.json").exists()]
-        for algo in methods(scenario)
+        algo: [d for s in range(n) if ((d := run_dir_of(out, algo, s)) / "eval.json").exists()]
+        for algo, n in counts.items()
     }
     runs = {algo: [run_summary(d) for d in dirs] for algo, dirs in finished.items()}
     any_run = next((dirs[0] for dirs in finished.values() if dirs), None)
@@ -318,21 +340,22 @@ def tables(scenario: str, seeds: int, out: Path) -> tuple[str, str]:
 
 def reproduce(
     scenario: str,
-    seeds: int,
+    counts: dict[str, int],
     episodes: int,
     n_envs: int,
     out: Path,
     eval_n_envs: int = 0,
     jobs: int = 1,
 ) -> str:
-    """Run what is missing, then write OUT/tables.md, OUT/tables.csv and OUT/figures/."""
+    """Run what is missing (``counts``: seeds per method), then write OUT/tables.md,
+    OUT/tables.csv and OUT/figures/."""
     from deploy.experiments.figures import reproduction_figures
 
     out.mkdir(parents=True, exist_ok=True)
-    run_experiments(scenario, seeds, episodes, n_envs, out, eval_n_envs=eval_n_envs, jobs=jobs)
-    md, table_csv = tables(scenario, seeds, out)
+    run_experiments(scenario, counts, episodes, n_envs, out, eval_n_envs=eval_n_envs, jobs=jobs)
+    md, table_csv = tables(scenario, counts, out)
     atomic_write_text(out / "tables.md", md)
     atomic_write_text(out / "tables.csv", table_csv)
-    for path in reproduction_figures(scenario, TABLES[scenario], seeds, out):
+    for path in reproduction_figures(scenario, TABLES[scenario], counts, out):
         print(f"wrote {path}", file=sys.stderr)
     return md
