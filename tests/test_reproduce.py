@@ -48,7 +48,14 @@ def _fake_run(out: Path, algo: str, seed: int, profit: float, emission: float) -
 def test_tables_from_run_dirs(tmp_path: Path) -> None:
     _fake_run(tmp_path, "cmacpo", 0, -400.0, 4.0)
     _fake_run(tmp_path, "cmacpo", 1, -420.0, 4.2)
+    _fake_run(tmp_path, "macpo", 0, -500.0, 4.0)
+    _fake_run(tmp_path, "macpo", 1, -520.0, 4.0)
     _fake_run(tmp_path, "case1", 0, -600.0, 6.0)
+    # two training episodes of cmacpo seed 0: agent 12 half its days over by 10%, then none
+    (reproduce.run_dir_of(tmp_path, "cmacpo", 0) / "metrics" / "agent-12.csv").write_text(
+        "episode,agent,return,cost,allowance,days_over,mean_daily_excess\n"
+        "0,12,-80,0.9,0.85,0.5,0.1\n1,12,-70,0.8,0.85,0.0,0.0\n"
+    )
     ref = {"profit_usd_per_day": -380.0, "emission_t_per_day": 4.1, "violation_rate": 0.0}
     ref |= {"agent_days_over": 0.0, "mean_excess": 0.0}
     cached = {
@@ -58,17 +65,28 @@ def test_tables_from_run_dirs(tmp_path: Path) -> None:
         "oracle, no allowance": ref | {"profit_usd_per_day": -350.0, "emission_t_per_day": 4.6},
     }
     (tmp_path / "oracle.json").write_text(json.dumps(cached))
-    md, table_csv = reproduce.tables("ieee33", reproduce.seed_counts("ieee33", 2), tmp_path)
+    md, table_csv, comparisons_csv = reproduce.tables(
+        "ieee33", reproduce.seed_counts("ieee33", 2), tmp_path
+    )
     row = next(line for line in md.splitlines() if line.startswith("| cmacpo | 2 |"))
-    assert "-410.0 ± 10.0" in row and "4.100 ± 0.100" in row
-    assert "0.0 ± 0.0%" in row  # 4.1 t < 4.25 t
+    # two seeds: the resampled means are -400, -410 and -420
+    assert "| -410.0 [-420.0, -400.0] | -410.0 [-420.0, -400.0] |" in row
+    assert "4.100 [4.000, 4.200]" in row
+    assert "0.0 [0.0, 0.0]%" in row  # 4.1 t < 4.25 t
     assert "| 86% |" in row  # (-410 + 600) / (-380 + 600)
-    assert "| case1 | 1 |" in md and "41.2 ± 0.0%" in md  # 6.0 / 4.25 - 1
-    assert "| macpo | 0 | not run |" in md
+    assert "| case1 | 1 | -600.0 | -600.0 | 41.2% |" in md  # one seed: 6.0 / 4.25 - 1, no interval
+    assert "| ppo-penalty | 0 | not run |" in md
     assert md.count("| oracle, no allowance | 1 | -350.0") == 1  # Table IV only (has case2)
+    # training safety of the one seed with per-day metrics: 25% of agent-days over, 5% excess
+    assert "| cmacpo | 2 | 25.0% | 5.0% | 0.0% | 0.0 [0.0, 0.0]% |" in md
+    assert "| macpo | 2 | - | - | - |" in md
+    # cmacpo 100 $/day above macpo on both seeds and days; one case1 seed gives no interval
+    assert "| macpo | 2, 2, 2 | 1.00 [1.00, 1.00] | 100.0 [100.0, 100.0] | better |" in md
+    assert "| case1 | 2, 1, 1 | 1.00 | 200.0 | not resolved |" in md
     lines = table_csv.splitlines()
-    assert lines[0].startswith("table,method,seeds,profit_usd_per_day_mean")
+    assert lines[0].startswith("table,method,seeds,profit_usd_per_day_mean,profit_usd_per_day_low")
     assert not any(line.startswith("IV,case2") for line in lines)  # not run: no CSV row
+    assert comparisons_csv.splitlines()[1] == "macpo,2,2,2,1,1,1,100,100,100,better"
 
 
 def test_finished_runs_are_kept(tmp_path: Path) -> None:

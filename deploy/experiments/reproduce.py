@@ -1,13 +1,16 @@
 """``lcdm reproduce``: the paper's case studies (Tables III-V) over the real deployment.
 
-Every experiment (algorithm x seed) is one ``lcdm up`` in its own run directory
-``OUT/<algo>-s<seed>`` (a child process running the same code path: router, DSO and agent
-processes on the bus, training, then the deterministic evaluation on every held-out day), up to
-``--jobs`` of them at once (``deploy.run.batch``). A run directory with an ``eval.json`` is
-finished and kept; any other is resumed by ``lcdm up`` from its checkpoints. Then
-``OUT/oracle.json`` holds the in-process Case I and perfect-foresight
-references (deploy.experiments.oracle) on the same test days, and ``OUT/tables.md`` /
-``OUT/tables.csv`` and ``OUT/figures/`` are written from what the runs left on disk.
+Every experiment (algorithm x seed; ``--seeds`` seeds of the methods compared with cmacpo for
+a claim of the paper, ``--seeds-others`` of the rest, run seed-major) is one ``lcdm up`` in
+its own run directory ``OUT/<algo>-s<seed>`` (a child process running the same code path:
+router, DSO and agent processes on the bus, training, then the deterministic evaluation on
+every held-out day), up to ``--jobs`` of them at once (``deploy.run.batch``). A run
+directory with an ``eval.json`` is finished and kept; any other is resumed by ``lcdm up``
+from its checkpoints. Then ``OUT/oracle.json`` holds the in-process Case I and
+perfect-foresight references (deploy.experiments.oracle) on the same test days, and
+``OUT/tables.md`` / ``OUT/tables.csv`` / ``OUT/comparisons.csv`` (intervals over seeds and
+cmacpo against each method: deploy.experiments.statistics) and ``OUT/figures/`` are written
+from what the runs left on disk.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from bus_schema.files import atomic_write_text
+from deploy.experiments import statistics as st
 from deploy.run.batch import Batch, fmt_s
 
 TABLES: dict[str, dict[str, list[str]]] = {
@@ -219,14 +223,20 @@ def days_to_95(totals: list[dict[str, float]], n_envs: int, window: int = 10) ->
 
 
 def run_summary(run_dir: Path) -> dict:
-    """One finished run's metrics, wall time and days of experience."""
-    from deploy.run.metrics import episode_totals
+    """One finished run's test-day metrics, its team profit per test day, its safety during
+    training (``train_*``; None before the metrics had per-day columns), wall time and days
+    of experience."""
+    from deploy.run.metrics import episode_totals, training_safety
 
     spec = json.loads((run_dir / "run.json").read_text())
-    _, profit, emission, allowance = day_matrix(run_dir / "eval" / "agent_eval")
+    days, profit, emission, allowance = day_matrix(run_dir / "eval" / "agent_eval")
     wall = run_dir / "wall.json"
     totals = episode_totals(run_dir / "metrics")
+    train = training_safety(run_dir / "metrics") or {}
     return metrics(profit, emission, allowance) | {
+        **{f"train_{c}": train.get(c) for c in TRAIN_COLUMNS},
+        "days": days,
+        "team_profit_by_day": profit.sum(1).tolist(),
         "wall_s": json.loads(wall.read_text())["wall_s"] if wall.exists() else None,
         "days_of_experience": spec["episodes"] * spec["n_envs"],
         "days_to_95": days_to_95(totals, spec["n_envs"]),
@@ -240,11 +250,16 @@ COLUMNS = (
     "mean_excess",
     "emission_t_per_day",
 )
+"""The test-day metrics of a run (``metrics``), each as mean [95% CI] over the seeds."""
+TRAIN_COLUMNS = ("agent_days_over", "mean_excess", "violation_rate")
+"""Safety over the whole training (``deploy.run.metrics.training_safety``), as ``train_*``."""
+ALL_COLUMNS = (*COLUMNS, *(f"train_{c}" for c in TRAIN_COLUMNS))
 CSV_HEADER = (
     "table",
     "method",
     "seeds",
-    *[f"{c}_{s}" for c in COLUMNS for s in ("mean", "std")],
+    *[f"{c}_{s}" for c in ALL_COLUMNS for s in ("mean", "low", "high")],
+    *[f"profit_usd_per_day_iqm{s}" for s in ("", "_low", "_high")],
     "oracle_gain_share",
     "wall_s",
     "days_of_experience",
@@ -254,28 +269,62 @@ CSV_HEADER = (
     "paper_emission_t",
 )
 MD_HEADER = (
-    "| method | seeds | profit $/day | violation (paper) | agent-days over | mean excess | "
-    "emission t/day | oracle gain share | wall time | days of experience (to 95%) | "
-    "paper: reward, violation, emission |\n" + "|---" * 11 + "|"
+    "| method | seeds | profit $/day | profit IQM $/day | violation (paper) | agent-days over | "
+    "mean excess | emission t/day | oracle gain share | wall time | days of experience "
+    "(to 95%) | paper: reward, violation, emission |\n" + "|---" * 12 + "|"
 )
+SAFETY_HEADER = (
+    "| method | seeds | training: agent-days over | training: mean excess | training: "
+    "violation (paper) | test: agent-days over | test: mean excess | test: violation (paper) "
+    "|\n" + "|---" * 8 + "|"
+)
+COMPARISON_HEADER = (
+    "| method | seeds (cmacpo, method, paired) | P(cmacpo > method) | paired difference "
+    "cmacpo - method $/day | verdict |\n" + "|---" * 5 + "|"
+)
+COMPARISON_CSV_HEADER = (
+    "method", "seeds_cmacpo", "seeds_method", "seeds_paired",
+    "p_improvement", "p_improvement_low", "p_improvement_high",
+    "difference_usd_per_day", "difference_low", "difference_high", "verdict",
+)  # fmt: skip
+
+
+def _estimates(rs: Sequence[dict]) -> dict[str, st.Estimate | None]:
+    """Mean [95% CI] over the runs of every column they have (None where none has it), and the
+    profit's interquartile mean as ``profit_iqm``."""
+    est: dict[str, st.Estimate | None] = {}
+    for c in ALL_COLUMNS:
+        x = np.array([r[c] for r in rs if r.get(c) is not None])
+        est[c] = st.mean(x) if x.size else None
+    est["profit_iqm"] = st.iqm(np.array([r["profit_usd_per_day"] for r in rs]))
+    return est
+
+
+def _cell(e: st.Estimate | None, scale: float = 1.0, digits: int = 1, unit: str = "") -> str:
+    return "-" if e is None else e.cell(scale, digits) + unit
+
+
+def _csv_values(e: st.Estimate | None) -> list[str]:
+    """value, low, high as CSV fields (empty where not computed)."""
+    xs = (np.nan,) * 3 if e is None else (e.value, e.low, e.high)
+    return [f"{x:.6g}" if np.isfinite(x) else "" for x in xs]
 
 
 def _row(table: str, name: str, rs: list[dict], base: float, best: float) -> tuple[str, list]:
     """One method's Markdown and CSV row from its runs' summaries (one per seed)."""
-    vals = {c: np.array([r[c] for r in rs]) for c in COLUMNS}
-
-    def cell(c: str, scale: float = 1.0, digits: int = 1) -> str:
-        return f"{scale * vals[c].mean():.{digits}f} ± {scale * vals[c].std():.{digits}f}"
-
-    share = (vals["profit_usd_per_day"].mean() - base) / (best - base)
+    est = _estimates(rs)
+    share = (np.mean([r["profit_usd_per_day"] for r in rs]) - base) / (best - base)
     wall = [r["wall_s"] for r in rs if r.get("wall_s")]
     exp = rs[0].get("days_of_experience")
     t95 = [r["days_to_95"] for r in rs if r.get("days_to_95")]
     paper = PAPER.get(table, {}).get(name)
     md = (
-        f"| {name} | {len(rs)} | {cell('profit_usd_per_day')} | "
-        f"{cell('violation_rate', 100)}% | {cell('agent_days_over', 100)}% | "
-        f"{cell('mean_excess', 100)}% | {cell('emission_t_per_day', digits=3)} | "
+        f"| {name} | {len(rs)} | {_cell(est['profit_usd_per_day'])} | "
+        f"{_cell(est['profit_iqm'])} | "
+        f"{_cell(est['violation_rate'], 100, unit='%')} | "
+        f"{_cell(est['agent_days_over'], 100, unit='%')} | "
+        f"{_cell(est['mean_excess'], 100, unit='%')} | "
+        f"{_cell(est['emission_t_per_day'], digits=3)} | "
         f"{100 * share:.0f}% | {fmt_s(np.mean(wall)) if wall else '-'} | "
         f"{'-' if exp is None else exp} ({int(np.mean(t95)) if t95 else '-'}) | "
         + (f"${paper[0]:.1f}, {paper[1]:.2f}%, {paper[2]:.3f} t |" if paper else "- |")
@@ -284,7 +333,8 @@ def _row(table: str, name: str, rs: list[dict], base: float, best: float) -> tup
         table,
         name,
         len(rs),
-        *[f"{x:.6g}" for c in COLUMNS for x in (vals[c].mean(), vals[c].std())],
+        *[v for c in ALL_COLUMNS for v in _csv_values(est[c])],
+        *_csv_values(est["profit_iqm"]),
         f"{share:.4f}",
         f"{np.mean(wall):.0f}" if wall else "",
         "" if exp is None else exp,
@@ -294,22 +344,56 @@ def _row(table: str, name: str, rs: list[dict], base: float, best: float) -> tup
     return md, row
 
 
-def tables(scenario: str, counts: dict[str, int], out: Path) -> tuple[str, str]:
-    """(Markdown, CSV) of the scenario's tables: mean ± std over the seeds (``counts`` per
-    method) that finished."""
+def _safety_row(name: str, rs: list[dict]) -> str:
+    """Safety during training beside the same on the test days, mean [95% CI] over seeds."""
+    est = _estimates(rs)
+    cells = [
+        _cell(est[c], 100, unit="%")
+        for c in (*(f"train_{c}" for c in TRAIN_COLUMNS), *TRAIN_COLUMNS)
+    ]
+    return f"| {name} | {len(rs)} | " + " | ".join(cells) + " |"
+
+
+def comparison(
+    ours: dict[int, dict], theirs: dict[int, dict]
+) -> tuple[st.Estimate, st.Estimate, int, st.Verdict]:
+    """cmacpo (``ours``, runs by seed) against another method: the probability that a seed of
+    cmacpo has the higher test-day profit, the paired difference of the team profit over the
+    same test days of the seeds both ran, the number of those seeds and the verdict."""
+    profit = [np.array([r["profit_usd_per_day"] for r in x.values()]) for x in (ours, theirs)]
+    p = st.probability_of_improvement(*profit)
+    both = sorted(set(ours) & set(theirs))
+    for s in both:
+        if ours[s]["days"] != theirs[s]["days"]:
+            raise ValueError(f"seed {s}: the two methods were evaluated on different test days")
+    x, y = (np.array([x[s]["team_profit_by_day"] for s in both]) for x in (ours, theirs))
+    d = st.paired_difference(x, y)
+    return p, d, len(both), st.verdict(p, d)
+
+
+def tables(scenario: str, counts: dict[str, int], out: Path) -> tuple[str, str, str]:
+    """(Markdown, CSV, comparisons CSV) of the scenario's tables over the seeds (``counts``
+    per method) that finished: every column's mean [95% CI], the profit's IQM, safety during
+    training beside the test days', and cmacpo against each other method."""
     finished = {
-        algo: [d for s in range(n) if ((d := run_dir_of(out, algo, s)) / "eval.json").exists()]
+        algo: {s: d for s in range(n) if ((d := run_dir_of(out, algo, s)) / "eval.json").exists()}
         for algo, n in counts.items()
     }
-    runs = {algo: [run_summary(d) for d in dirs] for algo, dirs in finished.items()}
-    any_run = next((dirs[0] for dirs in finished.values() if dirs), None)
+    by_seed = {
+        algo: {s: run_summary(d) for s, d in dirs.items()} for algo, dirs in finished.items()
+    }
+    runs = {algo: list(rs.values()) for algo, rs in by_seed.items()}
+    any_run = next((d for dirs in finished.values() for d in dirs.values()), None)
     if any_run is None:
         raise ValueError(f"--out {out}: no finished run")
     days, *_ = day_matrix(any_run / "eval" / "agent_eval")
     refs = references(scenario, days, out)
     base = refs["case1 (in-process)"]["profit_usd_per_day"]
     best = refs["oracle"]["profit_usd_per_day"]
-    md = [f"Scenario {scenario}, {len(days)} held-out days, mean ± std over seeds."]
+    md = [
+        f"Scenario {scenario}, {len(days)} held-out days; per method the mean over seeds (each "
+        "seed's test days averaged first) with its 95% bootstrap interval in brackets."
+    ]
     buf = io.StringIO()
     writer = csv.writer(buf)
     writer.writerow(CSV_HEADER)
@@ -320,22 +404,43 @@ def tables(scenario: str, counts: dict[str, int], out: Path) -> tuple[str, str]:
             extra.append(("oracle, no allowance", [refs["oracle, no allowance"]]))
         for name, rs in [(a, runs[a]) for a in algos] + extra:
             if not rs:
-                md.append(f"| {name} | 0 | not run |" + " |" * 8)
+                md.append(f"| {name} | 0 | not run |" + " |" * 9)
                 continue
             line, row = _row(table, name, rs, base, best)
             md.append(line)
             writer.writerow(row)
+    md += ["\n### Safety during training and on the test days\n", SAFETY_HEADER]
+    md += [_safety_row(a, rs) for a, rs in runs.items() if rs]
+    md += ["\n### cmacpo against each method\n", COMPARISON_HEADER]
+    cmp_buf = io.StringIO()
+    cmp_writer = csv.writer(cmp_buf)
+    cmp_writer.writerow(COMPARISON_CSV_HEADER)
+    for algo in [a for a in runs if a != "cmacpo" and runs[a] and runs["cmacpo"]]:
+        p, d, paired, word = comparison(by_seed["cmacpo"], by_seed[algo])
+        n = (len(runs["cmacpo"]), len(runs[algo]))
+        md.append(
+            f"| {algo} | {n[0]}, {n[1]}, {paired} | {p.cell(digits=2)} | {d.cell()} | {word} |"
+        )
+        cmp_writer.writerow([algo, *n, paired, *_csv_values(p), *_csv_values(d), word])
     md.append(
-        "\nViolation (paper): the excess of the mean daily team emission over the total "
-        "allowance, relative to it. Agent-days over: share of agent-days above the agent's own "
-        "allowance; mean excess: their relative excess averaged over all agent-days. Oracle "
-        f"gain share: (profit - Case I) / (oracle - Case I), with Case I {base:.1f} and the "
-        f"oracle {best:.1f} $/day computed in-process (deploy.experiments.oracle) on the same "
-        "days; the oracle without allowance is Case II's ceiling. Wall "
-        "time: training and evaluation of one run over the bus. Days to 95%: days of "
-        "experience until the smoothed team return covered 95% of its rise."
+        "\nIntervals: 95% percentile bootstrap over seeds (10000 resamples, stratified by "
+        "method; deploy.experiments.statistics); none with one seed. IQM: the interquartile "
+        "mean over seeds. Violation (paper): the excess of the mean daily team emission over "
+        "the total allowance, relative to it. Agent-days over: share of agent-days above the "
+        "agent's own allowance; mean excess: their relative excess averaged over all "
+        "agent-days; training: the same over every day of every training episode (cost "
+        "rate). Oracle gain share: (mean profit - Case I) / (oracle - Case I), with Case I "
+        f"{base:.1f} and the oracle {best:.1f} $/day computed in-process "
+        "(deploy.experiments.oracle) on the same days; the oracle without allowance is Case "
+        "II's ceiling. Wall time: training and evaluation of one run over the bus. Days to "
+        "95%: days of experience until the smoothed team return covered 95% of its rise. "
+        "cmacpo against each method, on the test-day team profit: P(cmacpo > method) is the "
+        "probability that a seed of cmacpo earns more than a seed of the method (ties half); "
+        "the paired difference pairs the same seed and test day. Verdict: better or worse "
+        "when both intervals exclude no difference (0.5, 0) on the same side, otherwise not "
+        "resolved."
     )
-    return "\n".join(md) + "\n", buf.getvalue()
+    return "\n".join(md) + "\n", buf.getvalue(), cmp_buf.getvalue()
 
 
 def reproduce(
@@ -348,14 +453,15 @@ def reproduce(
     jobs: int = 1,
 ) -> str:
     """Run what is missing (``counts``: seeds per method), then write OUT/tables.md,
-    OUT/tables.csv and OUT/figures/."""
+    OUT/tables.csv, OUT/comparisons.csv and OUT/figures/."""
     from deploy.experiments.figures import reproduction_figures
 
     out.mkdir(parents=True, exist_ok=True)
     run_experiments(scenario, counts, episodes, n_envs, out, eval_n_envs=eval_n_envs, jobs=jobs)
-    md, table_csv = tables(scenario, counts, out)
+    md, table_csv, comparisons_csv = tables(scenario, counts, out)
     atomic_write_text(out / "tables.md", md)
     atomic_write_text(out / "tables.csv", table_csv)
+    atomic_write_text(out / "comparisons.csv", comparisons_csv)
     for path in reproduction_figures(scenario, TABLES[scenario], counts, out):
         print(f"wrote {path}", file=sys.stderr)
     return md

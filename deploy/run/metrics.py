@@ -59,6 +59,25 @@ def episode_totals(metrics_dir: Path, n_agents: int | None = None) -> list[dict[
     return totals
 
 
+def training_safety(metrics_dir: Path) -> dict[str, float] | None:
+    """Safety over a whole training, as safe-RL benchmarks report it (cost rate): the share
+    of training agent-days over the agent's allowance, their mean relative excess, and the
+    paper's violation rate of the team's mean emission over all episodes; None without
+    training metrics or with metrics written before the per-day columns (``days_over``)."""
+    rows = read_metrics(metrics_dir)
+    latest = {(a, r["episode"]): r for a, agent_rows in rows.items() for r in agent_rows}
+    if not latest or any("days_over" not in r for r in latest.values()):
+        return None
+    totals = episode_totals(metrics_dir)
+    emission = float(np.mean([t["emission_t"] for t in totals]))
+    allowance = totals[0]["allowance_t"]
+    return {
+        "agent_days_over": float(np.mean([float(r["days_over"]) for r in latest.values()])),
+        "mean_excess": float(np.mean([float(r["mean_daily_excess"]) for r in latest.values()])),
+        "violation_rate": max(0.0, emission - allowance) / allowance,
+    }
+
+
 def progress_line(metrics_dir: Path, episodes: int, n_agents: int) -> str | None:
     """The live line: the last episode every agent has finished."""
     totals = episode_totals(metrics_dir, n_agents)
