@@ -38,6 +38,8 @@ class Attendance:
         self.took_part: set[str] = set()
         self.waited: set[str] = set()
         self.in_attempt = False
+        self.hour = -1  # the latest hour of the attempt opened
+        self.went_at: dict[str, int] = {}  # the hour open when its token went, in this attempt
 
     # --- views --------------------------------------------------------------------------
     def live(self) -> set[str]:
@@ -62,6 +64,7 @@ class Attendance:
         """Its liveliness token appeared or disappeared."""
         if not alive:
             self.status[agent_id] = Status.GONE
+            self.went_at[agent_id] = self.hour
         elif self.status[agent_id] is Status.GONE:
             returned = self.in_attempt and agent_id not in self.took_part
             self.status[agent_id] = Status.RETURNED if returned else Status.IN
@@ -77,6 +80,8 @@ class Attendance:
         one deadline, not one per attempt), unless no other agent is left to wait for."""
         self.in_attempt = True
         self.took_part.clear()
+        self.hour = -1
+        self.went_at.clear()
         for a, s in self.status.items():
             if s in (Status.WITHDRAWN, Status.RETURNED):
                 self.status[a] = Status.IN
@@ -88,10 +93,19 @@ class Attendance:
     def end_attempt(self) -> None:
         self.in_attempt = False
 
-    def bid(self, agent_id: str, in_time: bool) -> None:
-        """It bid in the current attempt (``in_time``: for a slot still open). A bid is proof
-        of life too: an agent whose token change was lost is expected again."""
+    def open_hour(self, t: int) -> None:
+        """Hour ``t`` of the attempt opens (its first Signal goes out)."""
+        self.hour = t
+
+    def bid(self, agent_id: str, in_time: bool, t: int) -> None:
+        """It bid for hour ``t`` of the current attempt (``in_time``: for a slot still open). A
+        bid is proof of life too, so an agent whose token change was lost is expected again;
+        but not a bid for an hour no later than the one open when its token went: that bid
+        was sent before the agent went (its token's end can overtake its last bid, which
+        travels another path) and the agent is not waited for again."""
         self.took_part.add(agent_id)
+        if self.status[agent_id] is Status.GONE and t <= self.went_at.get(agent_id, -1):
+            return
         if self.status[agent_id] in (Status.RETURNED, Status.GONE) or (
             in_time and self.status[agent_id] is Status.LATE
         ):

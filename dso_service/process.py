@@ -300,7 +300,7 @@ class DSOService:
         episode, attempt = run.start.episode, run.start.attempt
         current = (bid.episode, bid.attempt) == (episode, attempt)
         if current:
-            self.attendance.bid(agent_id, in_time=self.book.is_open(bid.t, bid.start))
+            self.attendance.bid(agent_id, self.book.is_open(bid.t, bid.start), bid.t)
         if not current or not self.book.is_open(bid.t, bid.start):
             if current and (agent_id, bid.t, bid.start) in run.taken:
                 why = "duplicate"  # a re-sent copy (answering a repeat) after its hour closed
@@ -550,6 +550,7 @@ class DSOService:
         """Log that hour ``t`` opens (the supervisor's clock) and, under a fault plan, hold it
         until the process faults due by then have fired: they land on their hour."""
         log_event(self.logger, "hour open", episode=run.start.episode, t=t)
+        self.attendance.open_hour(t)
         if self.gatekeeper is not None:
             for entry in self.gatekeeper.hold(run.start.episode, t):
                 log_event(self.logger, "fault not confirmed", logging.WARNING, plan_entry=entry)

@@ -43,9 +43,9 @@ def test_a_late_agent_is_not_waited_for_until_it_bids_in_time() -> None:
     att.begin_attempt()
     att.missed(["17"])
     assert att.status["17"] is Status.LATE and att.expected() == {"12", "19"}
-    att.bid("17", in_time=False)  # its late bid for a closed hour does not make it expected
+    att.bid("17", in_time=False, t=0)  # its late bid for a closed hour does not make it expected
     assert att.status["17"] is Status.LATE
-    att.bid("17", in_time=True)
+    att.bid("17", in_time=True, t=1)
     assert att.status["17"] is Status.IN
     att.missed(["17"])
     att.end_attempt()
@@ -74,14 +74,14 @@ def test_a_returning_agent_is_waited_for_once_it_has_bid_in_the_attempt() -> Non
     assert att.expected() == {"12", "17"}
     att.token("19", alive=True)  # back before it bid in this attempt: not waited for yet
     assert att.status["19"] is Status.RETURNED and "19" not in att.expected()
-    att.bid("19", in_time=False)
+    att.bid("19", in_time=False, t=0)
     assert att.status["19"] is Status.IN
 
 
 def test_an_agent_that_bid_and_flickered_is_still_in_the_attempt() -> None:
     att = _attending()
     att.begin_attempt()
-    att.bid("12", in_time=True)
+    att.bid("12", in_time=True, t=0)
     for a in AGENTS:  # this process's own link went: every token goes and comes back
         att.token(a, alive=False)
     assert not att.live() and att.gone(att.took_part) == {"12"}
@@ -92,12 +92,24 @@ def test_an_agent_that_bid_and_flickered_is_still_in_the_attempt() -> None:
 
 
 def test_a_bid_from_an_agent_thought_gone_makes_it_expected() -> None:
-    """Its token's return was lost (or came later than its bid): the bid proves it is there."""
+    """Its token's return was lost (or came later than its bid): a bid for a later hour than
+    the one open when its token went proves it is there; a bid for that hour or an earlier
+    one was sent before it went (the token's end overtook it) and proves nothing."""
     att = _attending()
     att.begin_attempt()
+    att.open_hour(11)
     att.token("17", alive=False)
-    att.bid("17", in_time=True)
+    for t in (10, 11):
+        att.bid("17", in_time=True, t=t)
+        assert att.status["17"] is Status.GONE and "17" not in att.expected()
+    att.open_hour(12)
+    att.bid("17", in_time=True, t=12)
     assert att.status["17"] is Status.IN and "17" in att.expected()
+    att.token("17", alive=False)
+    att.end_attempt()
+    att.begin_attempt()  # a new attempt: any bid in it was sent after the token went
+    att.bid("17", in_time=True, t=0)
+    assert att.status["17"] is Status.IN
 
 
 def test_a_withdrawn_agent_is_not_waited_for_in_that_attempt_only() -> None:
