@@ -115,10 +115,13 @@ def test_client_configs_are_private_clients_without_scouting(bus: Bus) -> None:
         assert cfg["scouting"]["gossip"]["enabled"] is False
         assert cfg["connect"]["endpoints"] == [bus.endpoint]
         assert cfg["transport"]["auth"]["usrpwd"]["user"] == p
+        assert cfg["transport"]["shared_memory"] == {"enabled": False}  # it loses samples
         passwords.add(cfg["transport"]["auth"]["usrpwd"]["password"])
     assert len(passwords) == len(processes), "passwords must differ per process"
     for name in ("credentials.txt", "router.json5"):
         assert stat.S_IMODE((zdir / name).stat().st_mode) == 0o600
+    router_cfg = json.loads((zdir / "router.json5").read_text())
+    assert router_cfg["transport"]["shared_memory"] == {"enabled": False}
     assert bus.endpoint.startswith("tcp/127.0.0.1:")
 
 

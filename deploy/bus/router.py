@@ -115,10 +115,16 @@ def rooted(cfg: Mapping[str, Any], base: Path) -> dict[str, Any]:
 
 
 SHARED_MEMORY_OFF = {"enabled": False}
-"""Zenoh 1.10 moves a payload over 3 KiB between processes of one machine through /dev/shm
-(on by default, measured: tests/test_netns_tls.py saw every critic after the first vanish from
-the wire, namespaces not isolating /dev/shm). Off over TLS (the payload would bypass the
-encrypted link) and wherever processes stand for separate machines (netns, sites)."""
+"""Zenoh's shared memory, off on every link of every process. Zenoh 1.10 moves a payload over
+3 KiB between processes of one machine through /dev/shm (on by default), and a receiver drops
+such a sample silently, reliable or not, when it cannot map it in time: a receiving thread
+descheduled past the sender's 100 ms watchdog (eclipse-zenoh/zenoh#2628) or a segment it
+cannot attach (#2788). Measured here: in one suite run of seven at load 4-8 none of agent-22's
+twenty re-puts of its 68 kB critic reached either neighbour, while theirs reached it; over TLS
+and between machines the payload would bypass the link (tests/test_netns_tls.py saw every
+critic after the first vanish from the wire). What it bought: 4 ms of an hour's round trip
+(12.3 against 7.9 ms), nothing measurable in training (over tcp without it against with it,
+median ratio 1.003 over 12 paired repeats, docs/experiments.md#tls)."""
 
 
 def client_config(
@@ -126,24 +132,21 @@ def client_config(
     password: str | None,
     connect: str,
     identity: tls.Identity | None = None,
-    shared_memory: bool = True,
 ) -> dict[str, Any]:
     """Config of one client process: authenticated by ``password`` or, over TLS, by
-    ``identity``; with neither, no authentication at all. ``shared_memory=False`` (or TLS):
-    every payload goes over the link."""
+    ``identity``; with neither, no authentication at all. Every payload goes over the link
+    (``SHARED_MEMORY_OFF``)."""
     cfg: dict[str, Any] = {
         "mode": "client",
         "connect": {"endpoints": [connect]},
         "listen": {"endpoints": []},
         "scouting": _no_scouting(),
-        "transport": {},
+        "transport": {"shared_memory": dict(SHARED_MEMORY_OFF)},
     }
     if password is not None:
         cfg["transport"]["auth"] = {"usrpwd": {"user": user, "password": password}}
     if identity is not None:
         cfg["transport"]["link"] = {"tls": tls_link(identity, "connect")}
-    if identity is not None or not shared_memory:
-        cfg["transport"]["shared_memory"] = dict(SHARED_MEMORY_OFF)
     return cfg
 
 
@@ -164,17 +167,16 @@ def router_config(
     dictionary_file: Path | None = None,
     password: str | None = None,
     identity: tls.Identity | None = None,
-    shared_memory: bool = True,
 ) -> dict[str, Any]:
     """Config of the router: listens on ``listen`` only, no scouting, user/password auth
     (``dictionary_file``, its own ``password``) or mutual TLS (``identity``: only ``tls``
-    links accepted), the ACL, and a client it cannot write to for ``BLOCKED_CLOSE_US`` is
-    dropped. Its admin space is on, read-only, for ``serve`` to learn the port it bound (the
-    ACL keeps clients out of it)."""
+    links accepted), the ACL, no shared memory, and a client it cannot write to for
+    ``BLOCKED_CLOSE_US`` is dropped. Its admin space is on, read-only, for ``serve`` to learn
+    the port it bound (the ACL keeps clients out of it)."""
     link: dict[str, Any] = {
         "tx": {"queue": {"congestion_control": {"block": {"wait_before_close": BLOCKED_CLOSE_US}}}}
     }
-    transport: dict[str, Any] = {"link": link}
+    transport: dict[str, Any] = {"link": link, "shared_memory": dict(SHARED_MEMORY_OFF)}
     if dictionary_file is not None:
         transport["auth"] = {
             "usrpwd": {
@@ -186,8 +188,6 @@ def router_config(
     if identity is not None:
         link["protocols"] = ["tls"]
         link["tls"] = tls_link(identity, "listen")
-    if identity is not None or not shared_memory:
-        transport["shared_memory"] = dict(SHARED_MEMORY_OFF)
     return {
         "mode": "router",
         "listen": {"endpoints": [listen]},
@@ -239,7 +239,6 @@ def write_router_files(
     replay_run: str | None = None,
     transport: Transport = "tcp",
     authority: tls.Authority | None = None,
-    shared_memory: bool | None = None,
 ) -> RouterFiles:
     """Generate fresh credentials, the router config and one client config per process.
 
@@ -249,9 +248,6 @@ def write_router_files(
     certificate). Processes: ``dso``, ``recorder``, ``view``, every key of ``speakers`` and, if
     ``replay_run`` is given, ``replay`` (see ``deploy.bus.acl``). Over TLS the certificates
     are issued by ``authority``, by default a CA made here whose key is then forgotten.
-    Zenoh's shared memory is on over tcp on loopback, off otherwise (``SHARED_MEMORY_OFF``);
-    ``shared_memory=False`` turns it off over tcp on loopback too (``lcdm bench train``'s
-    ``tcp-noshm``, which sets the cost of TLS apart from that of losing shared memory).
     """
     by: acl.Identified = "cert_common_names" if transport == "tls" else "usernames"
     policy = acl.access_control(speakers, edges, run, replay_run, by)
@@ -265,7 +261,6 @@ def write_router_files(
     router_path = zdir / "router.json5"
     clients = {p: zdir / f"{p}.json5" for p in processes}
     credentials: Path | None = None
-    shm = host == LOCALHOST and connect is None and shared_memory is not False
     if transport == "tls":
         tls.require_cryptography()
         ca = authority or tls.new_authority()
@@ -281,11 +276,9 @@ def write_router_files(
         credentials = zdir / "credentials.txt"
         _write_private(credentials, "".join(f"{p}:{passwords[p]}\n" for p in processes))
         for p in processes:
-            cfg = client_config(p, passwords[p], endpoint, shared_memory=shm)
+            cfg = client_config(p, passwords[p], endpoint)
             _write_private(clients[p], json.dumps(cfg, indent=2))
-        cfg = router_config(
-            listen, policy, credentials.resolve(), passwords[ROUTER], shared_memory=shm
-        )
+        cfg = router_config(listen, policy, credentials.resolve(), passwords[ROUTER])
     _write_private(router_path, json.dumps(cfg, indent=2))
     return RouterFiles(
         endpoint=endpoint,

@@ -301,10 +301,9 @@ def add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     bt.add_argument(
         "--transports",
         nargs="+",
-        choices=["tcp", "tcp-noshm", "tls"],
+        choices=["tcp", "tls"],
         default=["tcp"],
-        help="one training per transport each repeat: tcp, tcp-noshm (Zenoh's shared memory "
-        "off, as between machines and over TLS), tls; with tls and a tcp one, the TLS/tcp rate "
+        help="one training per transport each repeat: tcp, tls; with both, the TLS/tcp rate "
         "ratios (default tcp)",
     )
     bt.set_defaults(func=cmd_bench_train)

@@ -4,20 +4,19 @@ Each repeat trains cmacpo for ``episodes`` episodes at the same seed and E twice
 so both see the same load: once in one process (``lcdm simulate``, which gives the bus's
 results bit for bit) and once over the bus per ``--groups`` value (the DSO clearing the days in
 that many groups, overlapping the agents' bids: docs/design.md#overlapped-clearing) and per
-``--transports`` value (tcp; tcp with Zenoh's shared memory off, as between machines; or mutual
-TLS on every link, which has it off too; each transport first in turn, the order rotating by
-one each repeat, so a load that drifts within a repeat favours none). An episode's time is the
-time from the end of the one before to its own end (over the bus: the DSO log's ``episode
-done`` lines, so everything between two episodes counts: agents' update, consensus, checkpoint,
-Ready, the next EpisodeStart); the first episode is left out (start-up, warm caches). A
-training's figure is the median over its episodes; the bus/one-process ratio is the median over
-repeats of each repeat's ratio of one process's time to the bus's (1.0: as fast). Beside them:
-where the bus's episode goes (the DSO's OPF, its wait for bids, its wait for Ready, the rest;
-the agents' update and consensus round) and the DSO's bare batched OPF clearing the same hours
-at the same E with no bus (before and after each repeat's trainings, their mean). With TLS and
-a tcp one, the cost of TLS is the median over repeats of the tcp training's time over the TLS
-one's (against tcp-noshm: the cost of the encryption alone).
-"""
+``--transports`` value (tcp, or mutual TLS on every link; each transport first in turn, the
+order rotating by one each repeat, so a load that drifts within a repeat favours none). An
+episode's time is the time from the end of the one before to its own end (over the bus: the DSO
+log's ``episode done`` lines, so everything between two episodes counts: agents' update,
+consensus, checkpoint, Ready, the next EpisodeStart); the first episode is left out (start-up,
+warm caches). A training's figure is the median over its episodes; the bus/one-process ratio is
+the median over repeats of each repeat's ratio of one process's time to the bus's (1.0: as
+fast). Beside them: where the bus's episode goes (the DSO's OPF, its wait for bids, its wait
+for Ready, the rest; the agents' update and consensus round) and the DSO's bare batched OPF
+clearing the same hours at the same E with no bus (before and after each repeat's trainings,
+their mean). With TLS and a tcp one, the cost of TLS is the median over repeats of the tcp
+training's time over the TLS one's (neither uses Zenoh's shared memory:
+``deploy.bus.router.SHARED_MEMORY_OFF``)."""
 
 from __future__ import annotations
 
@@ -70,7 +69,7 @@ def bare_clearing_steps_per_s(
     return statistics.median(rates[1:])
 
 
-BenchTransport = Literal["tcp", "tcp-noshm", "tls"]
+BenchTransport = Literal["tcp", "tls"]
 """tcp as ``lcdm up`` on one machine (shared memory on), tcp with shared memory off, TLS."""
 
 
@@ -112,8 +111,7 @@ def bus_training(
         )  # fmt: skip
         result = run_phase(
             spec, Phase(run_dir, "train"), episodes, n_envs,
-            transport="tls" if transport == "tls" else "tcp",
-            shared_memory=False if transport == "tcp-noshm" else None,
+            transport=transport,
         )  # fmt: skip
         if not result.ok:
             raise RuntimeError(f"bench: training failed: {result.exit_codes}")
@@ -211,15 +209,11 @@ def bench_train(
                 f", waiting for Ready {part('ready_s'):.3f} s, the rest {other:.3f} s; "
                 f"agents' update {part('update_s'):.3f} s, consensus {part('consensus_s'):.3f} s"
             )
-        for base in ("tcp", "tcp-noshm"):
-            if base in transports and "tls" in transports:
-                tls = [
-                    c.episode_s / s.episode_s
-                    for s, c in zip(bus[g, "tls"], bus[g, base], strict=True)
-                ]
-                print(
-                    f"TLS/{base} speed, {g} group(s): {statistics.median(tls):.3f} {_repeats(tls)}"
-                )
+        if "tcp" in transports and "tls" in transports:
+            tls = [
+                c.episode_s / s.episode_s for s, c in zip(bus[g, "tls"], bus[g, "tcp"], strict=True)
+            ]
+            print(f"TLS/tcp speed, {g} group(s): {statistics.median(tls):.3f} {_repeats(tls)}")
     for g in groups:
         if g > 1:
             grouped = bare_clearing_steps_per_s(scenario, n_envs, n_groups=g)

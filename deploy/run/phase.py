@@ -219,7 +219,6 @@ def run_phase(
     hosts: Literal["local", "netns"] = "local",
     tensorboard: Path | None = None,
     transport: Transport = "tcp",
-    shared_memory: bool | None = None,
 ) -> PhaseResult:
     """Run one phase to the end of the DSO's episodes; stop everything on return or signal.
 
@@ -229,8 +228,7 @@ def run_phase(
     ``hosts="netns"`` every process runs in its own network namespace (``deploy.bus.netns``),
     removed when the phase ends however it ends. With ``tensorboard``, each process writes its
     TensorBoard scalars into ``tensorboard/<process>``. With ``transport="tls"`` every link is
-    mutual TLS and the router knows each process by its certificate (``deploy.bus.tls``);
-    ``shared_memory=False``: off over tcp too (``write_router_files``)."""
+    mutual TLS and the router knows each process by its certificate (``deploy.bus.tls``)."""
     scn = load_scenario(spec.scenario)
     run = spec.run if phase.split == "train" else f"{spec.run}-eval"
     procs_of = speakers(scn.agent_ids, spec.algo)
@@ -241,9 +239,7 @@ def run_phase(
     )
     check_resumable(phase, [files[process] for process in procs_of])
     if netns is None:
-        rfiles = write_router_files(
-            phase.dir, procs_of, scn.edges, run, transport=transport, shared_memory=shared_memory
-        )
+        rfiles = write_router_files(phase.dir, procs_of, scn.edges, run, transport=transport)
     else:
         rfiles = write_router_files(
             phase.dir,

@@ -300,13 +300,11 @@ def plan_sites(
     else:
         passwords = {p: secrets.token_urlsafe(24) for p in [ROUTER, *clients]}
         for name in clients:
-            cfg = client_config(name, passwords[name], router, shared_memory=False)
+            cfg = client_config(name, passwords[name], router)
             _write(folders[name] / "zenoh" / f"{name}.json5", json.dumps(cfg, indent=2))
         dictionary = "".join(f"{p}:{passwords[p]}\n" for p in clients)
         _write(folders[ROUTER] / "credentials.txt", dictionary)
-        rcfg = router_config(
-            listen, policy, Path("credentials.txt"), passwords[ROUTER], shared_memory=False
-        )
+        rcfg = router_config(listen, policy, Path("credentials.txt"), passwords[ROUTER])
     _write(folders[ROUTER] / "router.json5", json.dumps(rcfg, indent=2))
 
     phases = [
