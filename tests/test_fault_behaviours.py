@@ -495,11 +495,7 @@ def test_duplicated_reordered_and_delayed_bids_and_signals_change_nothing(
     """Each at 30%, on bids (at the DSO) and signals (at every agent), and 30% of liveliness
     changes dropped everywhere: nothing is lost, so every agent's metrics equal the fault-free
     run's, and a lost token appearance holds neither the start (the DSO asks for the tokens
-    again) nor consensus (a neighbour that bid in the last hour is waited for). Consensus waits
-    its scenario default of 20 s, not FAST's 5: the plan's reorders and delays hold an agent's
-    last Signal up to 1.3 s (agents began consensus 1.0-1.2 s apart at load 0.5-10), and in
-    one suite run of seven (load 4-8) two agents gave up on a neighbour's critic at 5 s; the
-    wait ends when the critics arrive, so it costs nothing unless one is lost."""
+    again) nor consensus (a neighbour that bid in the last hour is waited for)."""
     plan = """seed = 4
 [[fault]]
 kind = "drop"
@@ -520,9 +516,8 @@ probability = 0.3
 delay_ms = 200
 jitter_ms = 100
 """
-    run = _up(tmp_path, "noloss", 2, plan, timing={"consensus_deadline_s": 20.0})  # (each
-    # reordered signal waits up to 1 s: no later payload passes it before its hour clears)
-    for process in AGENTS:
+    run = _up(tmp_path, "noloss", 2, plan)  # (each reordered signal waits up to 1 s: no
+    for process in AGENTS:  # later payload passes it before its hour clears)
         ours = [list(r.values())[:COMPARED] for r in _metrics(run, process)]
         theirs = [list(r.values())[:COMPARED] for r in _metrics(baseline_run, process)]
         assert len(ours) == 2 and ours == theirs[:2], process
