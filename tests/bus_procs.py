@@ -24,11 +24,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import select
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -65,12 +67,29 @@ def _pump(sub: zenoh.Subscriber, key: str, raw: bool = False) -> None:
         return
 
 
+def _stdin_lines(poll_s: float = 0.2) -> Iterator[str]:
+    """stdin's lines until its end, back in the interpreter every ``poll_s`` while waiting:
+    the kernel may hand a SIGTERM to one of Zenoh's threads, and a main thread asleep in
+    read() would then never run its Python handler (the likeliest reason why, in one suite
+    run at load 3, a client blocked in ``for line in sys.stdin`` had not exited 10 s after its
+    SIGTERM)."""
+    rest = b""
+    while True:
+        if not select.select([sys.stdin.fileno()], [], [], poll_s)[0]:
+            continue
+        chunk = os.read(sys.stdin.fileno(), 1 << 16)
+        if not chunk:
+            return
+        *lines, rest = (rest + chunk).split(b"\n")
+        yield from (line.decode() for line in lines)
+
+
 def serve(session: zenoh.Session, pumps: list[threading.Thread]) -> None:
     """Execute commands from stdin until ``exit`` or end of input; subscriber threads are
     appended to ``pumps`` (they end when the session closes)."""
     entities: list[Any] = []
     publishers: dict[str, zenoh.Publisher] = {}
-    for line in sys.stdin:
+    for line in _stdin_lines():
         cmd = json.loads(line)
         op, key = cmd["op"], cmd.get("key")
         result: dict[str, Any] = {}
