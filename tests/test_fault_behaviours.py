@@ -264,7 +264,7 @@ target = "dso"
 [[fault]]
 kind = "drop"
 keys = ["agent/19/bid"]
-probability = 0.05
+probability = 0.2
 target = "dso"
 [[fault]]
 kind = "delay"
@@ -296,7 +296,9 @@ episodes = [1, 1]
         dup_bids
     )
     # a dropped bid costs a repeat of the Signal, which 19 answers with the same bid: nothing
-    # of 19's is imputed (the deadline is 3 s, a repeat comes within 1 s)
+    # of 19's is imputed (the deadline is 3 s, a repeat comes within 1 s, about 8 fit). At 20%
+    # some of its 72 bids are dropped (at 5% none were, in one suite run of seven: 0.95^72 =
+    # 2.5%); an hour's bid and its 8 re-sends all dropped: 0.2^9 = 5e-7.
     dropped = len([e for e in dso if e["kind"] == "drop"])
     hours = [json.loads(line) for line in (run / "dso_results.jsonl").read_text().splitlines()]
     assert dropped > 0 and not any("19" in h["imputed"] for h in hours)
