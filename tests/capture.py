@@ -27,27 +27,27 @@ IFF_UP = 0x1
 
 
 def _is_up(iface: str) -> bool:
-    return bool(int(Path(f"/sys/class/net/{iface}/flags").read_text(), 16) & IFF_UP)
+    try:
+        return bool(int(Path(f"/sys/class/net/{iface}/flags").read_text(), 16) & IFF_UP)
+    except FileNotFoundError:  # not made yet
+        return False
 
 
 def capture(iface: str, out: Path) -> None:
     stop: list[int] = []
     signal.signal(signal.SIGTERM, lambda signum, _f: stop.append(signum))
-    sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ETH_P_ALL))
-    # a burst of critics overflows the default buffer: frames would be lost to the capture
-    sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 64 << 20)
     deadline = time.monotonic() + 30
-    while True:  # the interface made and up: a bridge bound while still down ends at once
-        try:
-            sock.bind((iface, 0))
-            if _is_up(iface):
-                break
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
+    # bound only once the interface is up: a socket bound to it while down holds ENETDOWN as
+    # its error, and its first recv ends the capture, even after a second bind once it is up
+    # (the bridge of one suite run: "dropped 0" and not a frame)
+    while not _is_up(iface):
         if time.monotonic() > deadline:
             raise TimeoutError(f"{iface} is not up")
         time.sleep(0.02)
+    sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ETH_P_ALL))
+    # a burst of critics overflows the default buffer: frames would be lost to the capture
+    sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 64 << 20)
+    sock.bind((iface, 0))
     sock.settimeout(0.2)
     with out.open("ab") as f:
         print("capturing", flush=True)
