@@ -15,6 +15,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, TypeAdapter
 
 from bus_schema.files import atomic_write_text
+from load_agent.allowance import violation_rate
 from load_agent.loads import LoadParams
 
 
@@ -65,7 +66,7 @@ def append_eval(
             entry.days[str(day)] = DayEval(
                 profit_usd=float(ret[e, i]),
                 emission_t=emission,
-                violation=max(0.0, emission - load.allowance_t) / load.allowance_t,
+                violation=violation_rate(emission, load.allowance_t),
                 p_a_mw=None if loads_mw is None else loads_mw[0][e, :, i].tolist(),
                 p_tr_mw=None if loads_mw is None else loads_mw[1][e, :, i].tolist(),
             )

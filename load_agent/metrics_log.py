@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from load_agent.allowance import days_over, mean_excess
 from load_agent.loads import LoadParams
 
 METRIC_FIELDS = [
@@ -77,10 +78,8 @@ def metrics_rows(
             "return": float(ret[:, i].mean()),
             "cost": float(cost[:, i].mean()),
             "allowance": load.allowance_t,
-            "days_over": float((cost[:, i] > load.allowance_t).mean()),
-            "mean_daily_excess": float(
-                (np.clip(cost[:, i] - load.allowance_t, 0, None) / load.allowance_t).mean()
-            ),
+            "days_over": days_over(cost[:, i], load.allowance_t),
+            "mean_daily_excess": mean_excess(cost[:, i], load.allowance_t),
             **{k: diag.get(k, math.nan) for k in DIAGNOSTICS},
             "cpo_case": diag.get("cpo_case", ""),
             "consensus_distance": consensus_distance,

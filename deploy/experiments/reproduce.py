@@ -28,6 +28,7 @@ import numpy as np
 from bus_schema.files import atomic_write_text
 from deploy.experiments import statistics as st
 from deploy.run.batch import Batch, fmt_s
+from load_agent.allowance import days_over, mean_excess, violation_rate
 
 TABLES: dict[str, dict[str, list[str]]] = {
     "ieee33": {
@@ -155,15 +156,13 @@ def metrics(profit: np.ndarray, emission: np.ndarray, allowance: np.ndarray) -> 
     """Table metrics of [D, A] agent-days: profit and emission per day (team), the paper's
     violation rate (mean daily team emission over the total allowance, relative to it), the
     share of agent-days over their own allowance and their mean relative excess."""
-    team = emission.sum(1).mean()
-    total = allowance.sum()
-    excess = np.clip(emission - allowance, 0, None) / allowance
+    team = emission.sum(1)
     return {
         "profit_usd_per_day": float(profit.sum(1).mean()),
-        "emission_t_per_day": float(team),
-        "violation_rate": float(max(0.0, team - total) / total),
-        "agent_days_over": float((emission > allowance + 1e-9).mean()),
-        "mean_excess": float(excess.mean()),
+        "emission_t_per_day": float(team.mean()),
+        "violation_rate": violation_rate(team, float(allowance.sum())),
+        "agent_days_over": days_over(emission, allowance),
+        "mean_excess": mean_excess(emission, allowance),
     }
 
 

@@ -43,6 +43,7 @@ from deploy.scenario.model import Scenario, load_scenario
 from deploy.scenario.processes import learner_spec, neighbours, speakers
 from dso_service.days import EpisodeDraw, draw_episode, eval_episodes, split_days
 from dso_service.opf_paths import OPFPath
+from load_agent.allowance import violation_rate
 from load_agent.episode_loop import EpisodeLog, run_days
 from load_agent.learner_interface import AgentLearner
 from load_agent.learner_kind import learner_kind, make_learner
@@ -164,7 +165,7 @@ def validation_row(log: EpisodeLog, allowance_t: float) -> dict[str, float]:
     return {
         "return": log.team_return,
         "emission": emission,
-        "violation_rate": max(0.0, emission - allowance_t) / allowance_t,
+        "violation_rate": violation_rate(emission, allowance_t),
     }
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from dso_service.results import read_results
+from load_agent.allowance import days_over, mean_excess, violation_rate
 from load_agent.eval_log import AgentEval, read_eval
 
 
@@ -53,7 +54,7 @@ def episode_totals(metrics_dir: Path, n_agents: int | None = None) -> list[dict[
                 "return": ret,
                 "emission_t": cost,
                 "allowance_t": allowance,
-                "violation": max(0.0, cost - allowance) / allowance,
+                "violation": violation_rate(cost, allowance),
             }
         )
     return totals
@@ -74,7 +75,7 @@ def training_safety(metrics_dir: Path) -> dict[str, float] | None:
     return {
         "agent_days_over": float(np.mean([float(r["days_over"]) for r in latest.values()])),
         "mean_excess": float(np.mean([float(r["mean_daily_excess"]) for r in latest.values()])),
-        "violation_rate": max(0.0, emission - allowance) / allowance,
+        "violation_rate": violation_rate(emission, allowance),
     }
 
 
@@ -99,14 +100,11 @@ def _rates(daily_t: list[float], allowance_t: float) -> dict[str, float]:
     """Both ways to count going over an allowance, each named by its definition: the paper's
     violation rate (the excess of the mean emission over the allowance, relative to it) and
     the mean over days of each day's relative excess (a day under cannot offset a day over)."""
-    mean = float(np.mean(daily_t))
     return {
-        "emission_t_per_day": mean,
-        "violation_rate": max(0.0, mean - allowance_t) / allowance_t,
-        "mean_daily_excess": float(
-            np.mean([max(0.0, e - allowance_t) / allowance_t for e in daily_t])
-        ),
-        "days_over": float(np.mean([e > allowance_t for e in daily_t])),
+        "emission_t_per_day": float(np.mean(daily_t)),
+        "violation_rate": violation_rate(daily_t, allowance_t),
+        "mean_daily_excess": mean_excess(daily_t, allowance_t),
+        "days_over": days_over(daily_t, allowance_t),
     }
 
 
