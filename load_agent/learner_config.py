@@ -79,6 +79,12 @@ class LearnerConfig(BaseModel):
         description="start-time hazard logit offset -log(k - 1), k start hours left: the "
         "initial policy starts uniformly over the feasible hours (load_agent/policy.py)",
     )
+    start_credit: bool = Field(
+        True,
+        description="credit each free start decision o with its run's own payment and "
+        "emission against the mean over the starts still open (load_agent/start_credit.py), "
+        "not with the whole rest of the day's return",
+    )
     critic_sees_own_state: bool = Field(
         True,
         description="a networked learner's reward critic sees its own load's private part "

@@ -43,7 +43,7 @@ from bus_schema import group_starts
 from load_agent import cpo, ppo
 from load_agent.adam import Adam
 from load_agent.algos import ALGOS
-from load_agent.batch import ActorBatch, weighted_mean
+from load_agent.batch import ActorBatch, surrogate, weighted_mean
 from load_agent.critics import ValueNet, from_vector, to_vector
 from load_agent.gae import gae
 from load_agent.learner_config import LearnerConfig
@@ -51,6 +51,7 @@ from load_agent.learner_interface import LearnerSetup
 from load_agent.loads import LoadState, load_mw, settle
 from load_agent.observation import PRIVATE_DIM, PublicInputs, observe, public_dim
 from load_agent.policy import HybridAction, HybridDist, HybridPolicy
+from load_agent.start_credit import learned_starts, run_totals, start_advantages
 
 
 @dataclass
@@ -68,6 +69,8 @@ class _Hour:
     uc_mw: np.ndarray
     reward: np.ndarray | None = None
     cost: np.ndarray | None = None
+    dlmp: np.ndarray | None = None
+    ci: np.ndarray | None = None
     exo_reward: np.ndarray | None = None
     exo_cost: np.ndarray | None = None
     valid: np.ndarray | None = None
@@ -245,6 +248,8 @@ class Learner:
             hour.demand_mw, hour.p_a_mw, dlmp_usd_per_mwh, ci_t_per_mwh, self.loads
         )
         hour.reward, hour.cost = reward, cost
+        hour.dlmp = np.broadcast_to(np.asarray(dlmp_usd_per_mwh, dtype=float), reward.shape).copy()
+        hour.ci = np.broadcast_to(np.asarray(ci_t_per_mwh, dtype=float), reward.shape).copy()
         hour.exo_reward, hour.exo_cost = settle(
             hour.uc_mw, 0.0 * hour.p_a_mw, dlmp_usd_per_mwh, ci_t_per_mwh, self.loads
         )
@@ -388,22 +393,54 @@ class Learner:
         values, cost_values = self._estimates(critic_in, obs)
         adv, ret = gae(reward_t, values, cfg.gamma, cfg.gae_lambda)
         adv_c, ret_c = gae(cost_t, cost_values, cfg.cost_gamma, cfg.cost_gae_lambda)
-        adv = (adv - weighted_mean(adv, w)) / weighted_mean(
-            (adv - weighted_mean(adv, w)) ** 2, w
-        ).sqrt().clamp(1e-8)
+        scale = weighted_mean((adv - weighted_mean(adv, w)) ** 2, w).sqrt().clamp(1e-8)
+        adv = (adv - weighted_mean(adv, w)) / scale
         adv_c = adv_c - weighted_mean(adv_c, w)
+        adv_o, adv_co = self._start_advantages(adv, adv_c, day_cost, scale, starts_left, w)
         c = j_c - (1.0 - cfg.cost_margin) * self.allowance_t
 
         with torch.no_grad():
             old = self.actor(obs, starts_left).detach()
             old_logp = old.log_prob(action)
-        batch = ActorBatch(obs, starts_left, action, old, old_logp, adv, adv_c, w, n_envs)
+        batch = ActorBatch(
+            obs, starts_left, action, old, old_logp, adv, adv_o, adv_c, adv_co, w, n_envs
+        )
         step = self._cpo_step if self.spec.trust_region else self._ppo_step
         diag = step(batch, c)
         diag["c"] = c
         targets = [(self.value, critic_in, ret), (self.cost_value, obs, ret_c)]
         diag.update(self._fit_critics(targets, w))
         return diag
+
+    def _start_advantages(
+        self,
+        adv: Tensor,
+        adv_c: Tensor,
+        day_cost: Tensor,
+        scale: Tensor,
+        starts_left: Tensor,
+        w: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """[E, T, n] reward and cost advantages of each load's free o.
+
+        With ``start_credit`` (load_agent.start_credit) they are the run's own payment and
+        emission against the mean over the starts still open, at the day's own prices; the
+        payment in units of the reward advantage (divided by its ``scale``), ppo-penalty's
+        with the penalty's slope on days over the allowance. Only days with every hour
+        cleared and bid (``w``) count; the others get 0. Without, every free o gets its hour's
+        A and A_C, the joint action's."""
+        free = (starts_left >= 2).float()
+        if not self.cfg.start_credit:
+            return adv[..., None] * free, adv_c[..., None] * free
+        starts = learned_starts(self._stacked("o"))
+        pay = start_advantages(run_totals(self._stacked("dlmp"), self.loads), starts, self.horizon)
+        emit = -start_advantages(run_totals(self._stacked("ci"), self.loads), starts, self.horizon)
+        adv_o, adv_co = torch.from_numpy(pay).float(), torch.from_numpy(emit).float()
+        if self.spec.constraint == "penalty":
+            over = (day_cost > self.allowance_t).float()[:, None, None]
+            adv_o = adv_o - self.cfg.penalty_coef * over * adv_co
+        whole_day = (w > 0).all(1).float()[:, None, None]
+        return adv_o / scale * whole_day, adv_co * whole_day
 
     def _cost_estimate(self, cost: np.ndarray, exo_cost: np.ndarray) -> float:
         """J_C, the expected day emission of the policy, from this episode's [E, T] cost.
@@ -453,9 +490,9 @@ class Learner:
         c_step = c if constrained else 0.0
 
         def surrogates(dist: HybridDist) -> tuple[Tensor, Tensor, Tensor]:
-            ratio = torch.exp(dist.log_prob(batch.action) - batch.old_logp)
-            reward_sur = weighted_mean(ratio * batch.adv, batch.w)
-            cost_sur = (ratio * batch.adv_c * batch.w).sum() / batch.n_envs * cost_weight
+            reward_sur = weighted_mean(surrogate(dist, batch, batch.adv, batch.adv_o), batch.w)
+            cost = surrogate(dist, batch, batch.adv_c, batch.adv_co)
+            cost_sur = (cost * batch.w).sum() / batch.n_envs * cost_weight
             return reward_sur, cost_sur, weighted_mean(batch.old.kl(dist), batch.w)
 
         dist = self.actor(batch.obs, batch.starts_left)
@@ -508,7 +545,7 @@ class Learner:
     def _ppo_step(self, batch: ActorBatch, c: float) -> dict[str, float]:
         """PPO-clip (load_agent.ppo); with the lagrange constraint the multiplier steps first."""
         cfg = self.cfg
-        adv = batch.adv
+        adv = (batch.adv, batch.adv_o)
         lagrange = self.spec.constraint == "lagrange"
         if lagrange:
             self.multiplier = ppo.update_multiplier(self.multiplier, cfg.lagrangian_lr, c)

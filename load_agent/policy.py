@@ -69,11 +69,14 @@ class HybridDist:
         self.bernoulli = Bernoulli(logits=logit)
         self.free = free.to(conc1.dtype)
 
-    def log_prob(self, action: HybridAction) -> Tensor:
-        """[N] joint log-probability: Beta log-densities plus the free Bernoulli log-probs."""
+    def log_prob(self, action: HybridAction) -> tuple[Tensor, Tensor]:
+        """The action's log-probability in its two factors: [N] the Beta log-densities of the
+        n alpha summed, and [N, n] each load's free Bernoulli log-prob (0 where o is forced).
+        The joint log-probability is their sum; the actor updates weigh each factor with its
+        own advantage (docs/design.md#advantages)."""
         alpha = action.alpha.clamp(ALPHA_EPS, 1.0 - ALPHA_EPS)
         discrete = self.bernoulli.log_prob(action.o.to(alpha.dtype)) * self.free
-        return (self.beta.log_prob(alpha) + discrete).sum(-1)
+        return self.beta.log_prob(alpha).sum(-1), discrete
 
     def entropy(self) -> Tensor:
         """[N] joint entropy (differential for alpha, Shannon for the free o)."""

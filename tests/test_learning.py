@@ -132,14 +132,17 @@ def _eval_starts(groups: list[tuple[Learner, list[int]]], grid: SyntheticGrid) -
 def test_transferable_starts_move_to_the_cheap_hours() -> None:
     """Prices of 25 $/MWh in hours 0-7 and 75 after: a short training (cpo, one learner for
     the five loads, defaults) moves the deterministic starts from mid-day (the fresh policy's
-    uniform start) into the cheap hours. With Table II's gamma = lambda = 0.95 (a payment
-    deferred k hours weighs 0.95^k less) the mean start went to 6.9 instead, one agent's to
-    18; without the start prior every start was at 0-1 h before any training."""
+    uniform start) into the cheap hours. With the start decisions' own credit the mean start
+    was 5.6 after 15 episodes and 2.2 after 30 (1.0 after 60 in a scratch run); with the
+    whole rest of the day's return as their advantage (``start_credit=False``) 3.8 after 15,
+    one agent's at 12. With Table II's gamma = lambda = 0.95 (a payment deferred k hours
+    weighs 0.95^k less) the mean start went to 6.9 instead, one agent's to 18; without the
+    start prior every start was at 0-1 h before any training."""
     grid = SyntheticGrid(harness_loads())
     grid.price_shape = np.where(np.arange(24) < 8, 25.0, 75.0)
     groups = _groups("cpo")
     before = _eval_starts(groups, grid)
-    run(groups, grid, episodes=15, n_envs=8, seed=0)
+    run(groups, grid, episodes=30, n_envs=8, seed=0)
     after = _eval_starts(groups, grid)
     print(f"mean start per agent {before.mean(0)} -> {after.mean(0)}")
     assert before.mean() > 8  # mid-day: the start prior, not the last hour (20-21)

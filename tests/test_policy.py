@@ -28,7 +28,7 @@ def _left(free: torch.Tensor) -> torch.Tensor:
     return free.long() * 5
 
 
-def test_log_prob_and_entropy_are_the_masked_sums() -> None:
+def test_log_prob_factors_and_entropy_are_the_masked_sums() -> None:
     policy = _policy()
     obs = torch.randn(64, 10, generator=torch.Generator().manual_seed(1))
     free = torch.rand(64, 3, generator=torch.Generator().manual_seed(2)) < 0.5
@@ -39,9 +39,10 @@ def test_log_prob_and_entropy_are_the_masked_sums() -> None:
     c1 = torch.nn.functional.softplus(out[..., 0]) + 1
     c0 = torch.nn.functional.softplus(out[..., 1]) + 1
     beta, bern = Beta(c1, c0), Bernoulli(logits=out[..., 2])
-    expected_logp = beta.log_prob(alpha).sum(-1) + (bern.log_prob(o.float()) * free).sum(-1)
+    continuous, discrete = dist.log_prob(HybridAction(alpha, o))
+    torch.testing.assert_close(continuous, beta.log_prob(alpha).sum(-1))
+    torch.testing.assert_close(discrete, bern.log_prob(o.float()) * free)
     expected_ent = beta.entropy().sum(-1) + (bern.entropy() * free).sum(-1)
-    torch.testing.assert_close(dist.log_prob(HybridAction(alpha, o)), expected_logp)
     torch.testing.assert_close(dist.entropy(), expected_ent)
 
 
@@ -54,12 +55,14 @@ def test_forced_discrete_parts_contribute_nothing() -> None:
     only_beta = forced.beta.log_prob(alpha).sum(-1)
     for o in (0, 1):  # forced on or off: the o part has log-prob 0
         action = HybridAction(alpha, torch.full((32, 1), o))
-        torch.testing.assert_close(forced.log_prob(action), only_beta)
+        continuous, discrete = forced.log_prob(action)
+        torch.testing.assert_close(continuous, only_beta)
+        torch.testing.assert_close(discrete, torch.zeros(32, 1))
     torch.testing.assert_close(forced.entropy(), forced.beta.entropy().sum(-1))
     # a free o does contribute: log p(1) + log p(0) differ from 0 and sum to the two logs
-    on = free.log_prob(HybridAction(alpha, torch.ones(32, 1, dtype=torch.long))) - only_beta
-    off = free.log_prob(HybridAction(alpha, torch.zeros(32, 1, dtype=torch.long))) - only_beta
-    torch.testing.assert_close(on.exp() + off.exp(), torch.ones(32))
+    on = free.log_prob(HybridAction(alpha, torch.ones(32, 1, dtype=torch.long)))[1]
+    off = free.log_prob(HybridAction(alpha, torch.zeros(32, 1, dtype=torch.long)))[1]
+    torch.testing.assert_close(on.exp() + off.exp(), torch.ones(32, 1))
     assert torch.all(free.entropy() > forced.entropy())
 
 

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deploy.experiments.start_hours import learned_starts, start_hours_report
+from deploy.experiments.start_hours import start_hours_report
 from load_agent.loads import LoadParams
+from load_agent.start_credit import learned_starts
 
 T = 24
 

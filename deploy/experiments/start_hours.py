@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from load_agent.loads import LoadParams
+from load_agent.start_credit import learned_starts, run_totals
 
 
 class StartHours(BaseModel):
@@ -37,25 +38,6 @@ class StartHours(BaseModel):
     )
 
 
-def learned_starts(p_tr_mw: np.ndarray) -> np.ndarray:
-    """[D, A] the hour each transferable run starts, from the hourly load [D, T, A]."""
-    on = np.asarray(p_tr_mw) > 0
-    if not on.any(axis=1).all():
-        raise ValueError("p_tr_mw: a day where a transferable load never ran")
-    return on.argmax(axis=1)
-
-
-def start_costs(dlmp_usd_per_mwh: np.ndarray, loads: Sequence[LoadParams]) -> list[np.ndarray]:
-    """Per agent, [D, S] the run's payment ($) for every feasible start 0..T - Delta."""
-    dlmp = np.asarray(dlmp_usd_per_mwh, dtype=float)
-    horizon = dlmp.shape[1]
-    out = []
-    for a, load in enumerate(loads):
-        window = np.lib.stride_tricks.sliding_window_view(dlmp[:, :, a], load.delta_h, axis=1)
-        out.append(load.p_tr_mw * window.sum(-1)[:, : horizon - load.delta_h + 1])
-    return out
-
-
 def start_hours_report(
     loads: Sequence[LoadParams],
     eval_dlmp_usd_per_mwh: np.ndarray,
@@ -66,8 +48,8 @@ def start_hours_report(
     training days' DLMP [N, T, A]."""
     starts = learned_starts(eval_p_tr_mw)
     rows = np.arange(starts.shape[0])
-    at_eval = start_costs(eval_dlmp_usd_per_mwh, loads)
-    at_train = start_costs(train_dlmp_usd_per_mwh, loads)
+    at_eval = run_totals(eval_dlmp_usd_per_mwh, loads)
+    at_train = run_totals(train_dlmp_usd_per_mwh, loads)
     loads = list(loads)
     fixed = {p.agent_id: int(c.mean(0).argmin()) for p, c in zip(loads, at_train, strict=True)}
     learned = sum(float(c[rows, starts[:, a]].mean()) for a, c in enumerate(at_eval))
