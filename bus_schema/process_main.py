@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
 from pydantic import BaseModel
+
+from bus_schema.session import stopping
 
 Config = TypeVar("Config", bound=BaseModel)
 
@@ -43,4 +46,14 @@ def process_main(
     except (OSError, ValueError) as err:
         print(f"error: --config {args.config}: {err}", file=sys.stderr)
         return EXIT_BAD_CONFIG
-    return run(cfg)
+    try:
+        return run(cfg)
+    except Exception:
+        # The SIGTERM handler raises SystemExit wherever the main thread is, and inside a
+        # queue's Condition wait that can break the lock's own bookkeeping ("release unlocked
+        # lock") as the stack unwinds: an orderly stop still, so exit 0, with the trace shown.
+        if not stopping():
+            raise
+        traceback.print_exc()
+        print("the exception above was raised while stopping on SIGTERM: exit 0", file=sys.stderr)
+        return 0

@@ -81,6 +81,11 @@ def raise_if_stopping() -> None:
         raise SystemExit(0)
 
 
+def stopping() -> bool:
+    """Whether SIGTERM has arrived (the process is being stopped in order)."""
+    return _STOPPING.is_set()
+
+
 def _exit_on_sigterm(_signum: int, _frame: FrameType | None) -> None:
     # SIGTERM is how the launcher (or an operator) asks a process to stop: an orderly stop,
     # so exit 0 once the session is closed. State is never lost to it: every process writes
