@@ -277,15 +277,13 @@ def test_faults_matrix_table_agrees_with_the_runs_logs(tmp_path: Path) -> None:
 @pytest.mark.integration  # two deployments started and stopped
 @pytest.mark.timeout(300)
 def test_a_cell_past_its_timeout_is_stopped_and_recorded(tmp_path: Path) -> None:
-    """A 3-s timeout stops both deployments before they finish (2 training episodes and the 52
-    test days one at a time); the matrix goes on and says so. On a fast idle machine the first
-    episode can end before the timeout, so a cell may count 0 or more of its episodes."""
+    """A 1-s timeout stops both trainings during start-up; the matrix goes on and says so. (At
+    3 s a cell on an idle 2-core machine had finished its first episode.)"""
     out = tmp_path / "matrix"
-    argv = _matrix(out, fast_scenario(tmp_path, {"bid_deadline_s": 1.0}), "--timeout", "3")
+    argv = _matrix(out, fast_scenario(tmp_path, {"bid_deadline_s": 1.0}), "--timeout", "1")
     run = children.run(argv, capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stderr[-4000:]
     assert run.stderr.count("timed out in") == 2
     cells = json.loads((out / "matrix.json").read_text())["cells"]
-    assert [c["status"] for c in cells] == ["timeout"] * 2
-    assert all(0 <= c["episodes_counted"] <= 2 for c in cells)
-    assert run.stdout.count("| timeout (3 s) |") == 2
+    assert [(c["status"], c["episodes_counted"]) for c in cells] == [("timeout", 0)] * 2
+    assert run.stdout.count("| timeout (1 s) |") == 2
