@@ -11,6 +11,7 @@ from typing import TypeVar
 
 from pydantic import BaseModel
 
+from bus_schema.blas_threads import one_blas_thread
 from bus_schema.session import stopping
 
 Config = TypeVar("Config", bound=BaseModel)
@@ -36,6 +37,7 @@ def process_main(
 
     A missing or invalid file exits 2 with a message naming the file and the field.
     """
+    one_blas_thread()
     parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument(
         "--config", type=Path, required=True, help="this process's private config (JSON)"

@@ -27,6 +27,7 @@ from pathlib import Path
 import pytest
 
 from bus_schema import ANY_RUN
+from bus_schema.blas_threads import one_blas_thread
 from tests.runs import REPLAY_RUN, SharedRouter
 
 LONGEST = (  # --durations=25 of a whole-suite run (2026-12-17): 40-80 s each on this machine
@@ -38,6 +39,8 @@ LONGEST = (  # --durations=25 of a whole-suite run (2026-12-17): 40-80 s each on
     "test_a_tls_bundle_started_from_its_folders_trains_and_evaluates",  # 40-57 s at load 12
 )
 """Started first, so no worker ends the run alone on one of them."""
+
+one_blas_thread()  # as in every lcdm process: the tests' own solves and the processes they start
 
 
 def _order(item: pytest.Item) -> tuple[bool, bool]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from bus_schema.blas_threads import one_blas_thread
 from deploy.cli import bus, experiments, faults, recording, run, sites, view
 
 
@@ -33,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    one_blas_thread()  # before a handler imports numpy, so its processes inherit it too
     try:
         code: int = args.func(args)
         return code
