@@ -372,6 +372,10 @@ def test_simulate_gives_the_bus_runs_results(trained: Path) -> None:
     total = json.loads((trained / "eval.json").read_text())["total"]
     assert total["profit_usd_per_day"] == pytest.approx(out["result"]["eval_return"], rel=1e-9)
     assert total["emission_t_per_day"] == pytest.approx(out["result"]["eval_emission"], rel=1e-9)
+    assert total["violation_rate"] == pytest.approx(out["result"]["eval_violation_rate"], abs=1e-12)
+    assert total["mean_daily_excess"] == pytest.approx(
+        out["result"]["eval_mean_daily_excess"], rel=1e-9, abs=1e-12
+    )
 
 
 def _start_up(run_dir: Path, *extra: str) -> tuple[subprocess.Popen, dict[str, int]]:

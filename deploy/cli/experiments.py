@@ -56,7 +56,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         )  # fmt: skip
         print(
             f"ep {row['episode']:4d} return {row['team_return']:8.1f} emission "
-            f"{row['team_emission']:.3f} t violation {row['violation']:.3f} "
+            f"{row['team_emission']:.3f} t violation (paper) {100 * row['violation_rate']:.1f}% "
+            f"mean daily excess {100 * row['mean_daily_excess']:.1f}% "
             f"cases {row['cases']} {row['seconds']:.0f}s{seen}",
             file=sys.stderr,
             flush=True,

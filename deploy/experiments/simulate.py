@@ -43,7 +43,7 @@ from deploy.scenario.model import Scenario, load_scenario
 from deploy.scenario.processes import learner_spec, neighbours, speakers
 from dso_service.days import EpisodeDraw, draw_episode, eval_episodes, split_days
 from dso_service.opf_paths import OPFPath
-from load_agent.allowance import violation_rate
+from load_agent.allowance import mean_excess, violation_rate
 from load_agent.episode_loop import EpisodeLog, run_days
 from load_agent.learner_interface import AgentLearner
 from load_agent.learner_kind import learner_kind, make_learner
@@ -103,7 +103,14 @@ def episode_metrics(
 
 
 NO_EVALUATION = dict.fromkeys(
-    ["eval_return", "eval_emission", "eval_violation", "eval_agent_emission", "eval_start_hours"]
+    [
+        "eval_return",
+        "eval_emission",
+        "eval_violation_rate",
+        "eval_mean_daily_excess",
+        "eval_agent_emission",
+        "eval_start_hours",
+    ]
 )
 """The result's evaluation fields of a run without evaluation (``--no-eval``)."""
 
@@ -124,7 +131,8 @@ def evaluation(
     train_dlmp_usd_per_mwh: np.ndarray | None,
 ) -> dict[str, Any]:
     """The learners on every held-out test day (``n_envs`` per episode, default all at once),
-    deterministic, as ``lcdm eval`` runs them: team return, emission, violation, each agent's
+    deterministic, as ``lcdm eval`` runs them: team return, emission, the paper's violation
+    rate and the mean daily excess (``load_agent.allowance``), each agent's
     emission, and the start hours' report against the training days' DLMP [N, T, A] (None
     without training days) (the ``NO_EVALUATION`` keys)."""
     n_envs = n_envs or len(market.profiles.test_days)
@@ -147,7 +155,8 @@ def evaluation(
     return {
         "eval_return": float(np.mean([log.team_return for log in evals])),
         "eval_emission": float(day_cost.mean()),
-        "eval_violation": float(np.clip(day_cost - scn.allowance_total_t, 0, None).mean()),
+        "eval_violation_rate": violation_rate(day_cost, scn.allowance_total_t),
+        "eval_mean_daily_excess": mean_excess(day_cost, scn.allowance_total_t),
         "eval_agent_emission": agent_cost.round(4).tolist(),
         "eval_start_hours": starts,
     }
@@ -234,7 +243,8 @@ def simulate(
                 "episode": episode,
                 "team_return": log.team_return,
                 "team_emission": float(log.day_cost.mean()),
-                "violation": float(np.clip(log.day_cost - allowance, 0, None).mean()),
+                "violation_rate": violation_rate(log.day_cost, allowance),
+                "mean_daily_excess": mean_excess(log.day_cost, allowance),
                 "cases": [d.get("cpo_case", math.nan) for d in log.diagnostics],
                 "accepted": [d.get("accepted_fraction", math.nan) for d in log.diagnostics],
                 "c": [d.get("c", math.nan) for d in log.diagnostics],
