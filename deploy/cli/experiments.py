@@ -196,8 +196,8 @@ def add_reproduce(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "--eval-envs",
         type=int,
         default=0,
-        help="days per evaluation episode (default 0: all at once; ieee123 needs ~9 GB for "
-        "52, use 13)",
+        help="days per evaluation episode (default 0: all at once; the DSO's fast OPF path "
+        "clears ieee123's 52 test days in one batch in under 0.5 GB)",
     )
     rpr.add_argument(
         "--jobs",
