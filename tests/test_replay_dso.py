@@ -130,6 +130,20 @@ def test_the_recorded_scenario_clears_every_hour_as_recorded(
 
 
 @pytest.mark.integration
+def test_the_reference_opf_re_clears_a_fast_path_recording_within_their_agreement(
+    void_run: Path, tmp_path: Path
+) -> None:
+    """--opf reference: the recorded fast-path hours cleared again by the cvxpy reference,
+    every one of them, not to the same bits but within the two paths' agreement."""
+    diff = _replay(void_run, tmp_path / "ref", "--max", "--opf", "reference")
+    assert diff.opf == "reference" and diff.dso_exit == 0
+    assert len(diff.hours) == 4 * 24 and not diff.missing_hours and not diff.verdicts_differ
+    assert not diff.zero  # another solver: not the same bits
+    assert diff.worst["dlmp"].rel < 1e-4 and diff.worst["ci"].rel < 5e-4, diff.worst
+    assert all(w.hours_differing == 0 for w in diff.worst.values()), diff.worst
+
+
+@pytest.mark.integration
 def test_a_raised_voltage_limit_moves_the_prices_where_it_binds(
     void_run: Path, tmp_path: Path
 ) -> None:
@@ -186,6 +200,7 @@ def test_bad_replay_arguments_are_refused_before_anything_starts(
     for argv, message in [
         (["--set", "v_min_pu=0.9"], "--set: only with --into dso"),
         (["--record", str(tmp_path / "b.mcap")], "--record: only with --into dso"),
+        (["--opf", "reference"], "--opf: only with --into dso"),
         (["--into", "dso", "--keys", "agent/*/bid"], "--keys: not with --into dso"),
         (["--into", "dso", "--rate", "2", "--max"], "--rate and --max: give one"),
         (["--into", "dso", "--set", "vmin=0.9"], "--set vmin: not a grid field"),

@@ -47,6 +47,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from dso_service.opf_paths import OPF_PATHS
+
     pl = sub.add_parser(
         "replay",
         help="re-publish a recording through a router with its recorded timing",
@@ -134,6 +136,13 @@ def add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="--into dso: the recorded run's seed (default: the recording's metadata)",
     )
     pl.add_argument(
+        "--opf",
+        default=None,
+        choices=list(OPF_PATHS),
+        help="--into dso: the fresh DSO's OPF path (default fast); the path the recorded DSO "
+        "cleared on (lcdm up --opf) re-clears it exactly, the other within their agreement",
+    )
+    pl.add_argument(
         "--json",
         type=Path,
         default=None,
@@ -175,7 +184,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.into == "dso":
         return _replay_into_dso(args)
     for flag, given in (("--set", args.set), ("--seed", args.seed), ("--json", args.json),
-                        ("--record", args.record)):  # fmt: skip
+                        ("--record", args.record), ("--opf", args.opf)):  # fmt: skip
         if given:
             raise ValueError(f"{flag}: only with --into dso")
     opts = ReplayOptions(
@@ -272,6 +281,7 @@ def _replay_into_dso(args: argparse.Namespace) -> int:
         lambda m: print(m, file=sys.stderr, flush=True),
         args.record,
         args.transport or "tcp",
+        args.opf or "fast",
     )
     out = args.json or run_dir / REPORT_FILE
     atomic_write_text(out, diff.model_dump_json(indent=1))

@@ -7,9 +7,11 @@ timing and connection limits, the recording's seed, E, groups and split, and the
 ``GridChanges``), then plays the recorded agents' side into it in answer to its messages
 (``deploy.recording.follow``) and compares every hour of the new DSO's Signals with the
 recorded ones (``deploy.recording.compare``). With the recorded scenario and no change the
-difference is exactly 0: same bids, same imputation, same deterministic OPF. With a changed
-scenario or grid it is the what-if: the agents' bids are held as recorded (they do not react
-to the new prices), so it shows what the same demand costs and emits on the changed grid.
+difference is exactly 0: same bids, same imputation, same deterministic OPF (on the path the
+recorded DSO cleared on; on the other, the two paths' agreement, docs/experiments.md#fast-opf).
+With a changed scenario or grid it is the what-if: the agents' bids are held as recorded (they
+do not react to the new prices), so it shows what the same demand costs and emits on the
+changed grid.
 With ``record`` a recorder process records the replayed run (the bids played and everything
 the new DSO published, its per-bus results among them), which ``lcdm view RECORDED --compare
 OUT`` shows beside the recording.
@@ -38,6 +40,7 @@ from deploy.scenario.model import load_scenario
 from deploy.scenario.processes import speakers
 from dso_service.grid import load_grid
 from dso_service.grid_changes import GridChanges, changed_grid
+from dso_service.opf_paths import OPFPath
 
 REPORT_FILE = "replay_diff.json"
 
@@ -49,6 +52,7 @@ class ReplayDiff(BaseModel):
     file: str
     scenario: str
     grid_changes: GridChanges
+    opf: OPFPath = Field("fast", description="the OPF path the fresh DSO cleared on")
     run: str
     seed: int
     rate: float | None = Field(description="the pace (None: --max)")
@@ -87,11 +91,12 @@ def replay_into_dso(
     report: Callable[[str], None] = lambda _m: None,
     record: Path | None = None,
     transport: Transport = "tcp",
+    opf: OPFPath = "fast",
 ) -> ReplayDiff:
     """Replay ``path``'s agents' side into a fresh DSO of ``scenario`` (default the
-    recording's) with ``changes`` to its grid, over ``transport`` (tls: the replay and the
-    DSO each with a certificate of a CA made here); its files go under ``run_dir``;
-    ``record``: record the replayed run there."""
+    recording's) with ``changes`` to its grid, clearing on the ``opf`` path, over
+    ``transport`` (tls: the replay and the DSO each with a certificate of a CA made here); its
+    files go under ``run_dir``; ``record``: record the replayed run there."""
     script = read_script(path)
     meta = script.meta
     if seed is None:
@@ -133,6 +138,7 @@ def replay_into_dso(
         results_file=phase.dso_results,
         log_file=phase.logs / "dso.jsonl",
         grid_changes=changes,
+        opf=opf,
     )
     config = write_private(phase.private / "dso.json", cfg)
     logger = setup_logging("replay", phase.logs / "replay.jsonl")
@@ -178,6 +184,7 @@ def replay_into_dso(
         file=str(path),
         scenario=name,
         grid_changes=changes,
+        opf=opf,
         run=run,
         seed=seed,
         rate=None if follow.max_speed else follow.rate,
