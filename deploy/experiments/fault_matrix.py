@@ -6,8 +6,9 @@ every process that receives that family: a one-fault plan (seed = the run seed) 
 ``deploy.run.batch``; ``OUT/clean`` is the same training without a plan. A cell whose plan
 ``check_plan`` refuses (``corrupt`` on liveliness: a liveliness change has no bytes) is skipped
 with the check's reason. A cell past ``timeout_s`` is stopped and recorded as such; a cell
-with its ``wall.json`` and the same ``cell.json`` (the arguments it ran with) is kept on a
-re-run, any other is run again from scratch.
+with its ``wall.json`` (one it ended on its own, not interrupted by its batch) and the same
+``cell.json`` (the arguments it ran with) is kept on a re-run, any other is run again from
+scratch.
 
 Every number comes from the run's own evidence (``deploy.faults.evidence.fault_effects``:
 the DSO's ``episode done`` / ``episode void`` events, ``faults.json``; the agents' metrics CSVs
@@ -33,7 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from bus_schema.files import atomic_write_text
 from deploy.faults.evidence import fault_effects
 from deploy.faults.plan import MESSAGE_KINDS, check_for, parse_plan
-from deploy.run.batch import Batch, Wall, fmt_s
+from deploy.run.batch import Batch, Wall, earlier_wall, fmt_s
 from deploy.run.metrics import read_metrics
 from deploy.scenario.model import load_scenario
 
@@ -233,7 +234,8 @@ def run_matrix(
         run = CellRun(args=[*base_args, *faults], plan=where.plan)
         record = run_dir / "cell.json"
         if (
-            (run_dir / "wall.json").exists()
+            (wall := earlier_wall(run_dir)) is not None
+            and not wall.interrupted
             and record.exists()
             and CellRun.model_validate_json(record.read_text()) == run
         ):

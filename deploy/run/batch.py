@@ -3,8 +3,10 @@
 ``lcdm reproduce`` and ``lcdm faults matrix`` run many trainings the same way: one child
 ``python -m deploy.cli up ... --run-dir DIR`` per run (the same code path as a user's
 ``lcdm up``), up to ``jobs`` at once, its output kept in ``DIR/up.log`` and how long it ran and
-how it ended in ``DIR/wall.json``; a run past its time limit is stopped with SIGTERM (the
-launcher then stops its deployment). Interrupting the batch stops every running child.
+how it ended in ``DIR/wall.json``: over every part (a run its batch was stopped in is marked
+interrupted; the next batch resumes it and adds its time). A run past its time limit is
+stopped with SIGTERM (the launcher then stops its deployment). Interrupting the batch stops
+every running child.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from collections.abc import Callable, Hashable, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from bus_schema import children
 from bus_schema.files import atomic_write_text
@@ -32,13 +34,27 @@ STOP_GRACE_S = 90.0
 
 
 class Wall(BaseModel):
-    """``DIR/wall.json``: one child's wall time and how it ended."""
+    """``DIR/wall.json``: a run's wall time over every ``lcdm up`` it took, and how the last
+    one ended."""
 
-    wall_s: float
+    wall_s: float = Field(description="seconds over every part (a resumed run adds its own)")
     rc: int
-    started_at: float
+    started_at: float = Field(description="when its first part started (epoch s)")
     ended_at: float
     timed_out: bool = False
+    interrupted: bool = Field(
+        False, description="stopped by its batch, not ended on its own: to be resumed"
+    )
+    parts: int = Field(1, description="lcdm up runs it took")
+
+
+def earlier_wall(run_dir: Path) -> Wall | None:
+    """What earlier parts of the run in ``run_dir`` took (None: none, or no readable record)."""
+    path = run_dir / "wall.json"
+    try:
+        return Wall.model_validate_json(path.read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def fmt_s(seconds: float) -> str:
@@ -58,6 +74,7 @@ class Batch:
         self._lock = threading.Lock()
         self._tic = time.monotonic()
         self._running: list[subprocess.Popen[str]] = []
+        self._stopped: set[int] = set()  # pids of the children the batch stopped
 
     def report(self, head: str, line: str, key: Hashable, done: float) -> None:
         """Log ``head line`` with the elapsed time and the estimate left, ``key`` having
@@ -77,11 +94,14 @@ class Batch:
         timeout_s: float | None = None,
     ) -> Wall:
         """``lcdm up ARGS --run-dir RUN_DIR`` to its end (or SIGTERM past ``timeout_s``),
-        reporting each progress line; writes and returns ``RUN_DIR/wall.json``."""
+        reporting each progress line; writes and returns ``RUN_DIR/wall.json``, adding the
+        parts an earlier, interrupted batch left there."""
         run_dir.mkdir(parents=True, exist_ok=True)
         argv = [sys.executable, "-m", "deploy.cli", "up", *args, "--run-dir", str(run_dir)]
+        earlier = earlier_wall(run_dir)
         start, started_at = time.monotonic(), time.time()
         timed_out = threading.Event()
+        interrupted = False
         with (run_dir / "up.log").open("a", encoding="utf-8") as up_log:
             proc = children.spawn(argv, stderr=subprocess.PIPE, stdout=up_log, text=True)
             self._running.append(proc)
@@ -109,20 +129,23 @@ class Batch:
                         self.report(head, line.strip(), key, int(m.group(1)))
             finally:  # interrupted: stop the deployment too (it checkpoints; a rerun resumes)
                 if proc.poll() is None:
+                    interrupted = True
                     proc.terminate()
                     for line in proc.stderr:
                         up_log.write(line)
                 code = proc.wait()
                 for timer in timers:
                     timer.cancel()
-        wall = Wall(
-            wall_s=time.monotonic() - start,
-            rc=code,
-            started_at=started_at,
-            ended_at=time.time(),
-            timed_out=timed_out.is_set(),
-        )
-        atomic_write_text(run_dir / "wall.json", wall.model_dump_json())
+                wall = Wall(
+                    wall_s=time.monotonic() - start + (earlier.wall_s if earlier else 0.0),
+                    rc=code,
+                    started_at=earlier.started_at if earlier else started_at,
+                    ended_at=time.time(),
+                    timed_out=timed_out.is_set(),
+                    interrupted=interrupted or proc.pid in self._stopped,
+                    parts=earlier.parts + 1 if earlier else 1,
+                )
+                atomic_write_text(run_dir / "wall.json", wall.model_dump_json())
         return wall
 
     def run(self, todo: Sequence[tuple], run_one: Callable[..., None]) -> None:
@@ -140,6 +163,7 @@ class Batch:
                         f.cancel()
                     for proc in self._running:
                         if proc.poll() is None:
+                            self._stopped.add(proc.pid)
                             proc.terminate()
                     raise
         finally:
