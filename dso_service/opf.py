@@ -415,8 +415,18 @@ class OPF(OPFSolver):
         try:
             blk.problem.solve(solver=cp.CLARABEL, **self.opts)
             status = str(blk.problem.status)
+            solve_time = float(blk.problem.solver_stats.solve_time or 0.0) / n_envs
         except (cp.SolverError, ValueError, ArithmeticError) as exc:
-            status = f"solver_error: {type(exc).__name__}: {exc}"
+            status, solve_time = f"solver_error: {type(exc).__name__}: {exc}", 0.0
+        if status != "optimal" and n_envs > 1:
+            # One infeasible hour fails the whole block, and one near-degenerate hour (e.g. a
+            # price equal to k_re) can stall it just short of full accuracy: re-clear hour by
+            # hour, so each hour gets its own status, charging the block's time too.
+            singles = [
+                self.solve(p_load[e], q_load[e], avail[e], price[e], grid_ci[e])
+                for e in range(n_envs)
+            ]
+            return [replace(r, solve_time_s=r.solve_time_s + solve_time) for r in singles]
         if status not in ("optimal", "optimal_inaccurate"):
             if not status.startswith("solver_error"):
                 status = f"solver_error: {status}"
@@ -424,15 +434,6 @@ class OPF(OPFSolver):
                 self.failed(status, p_load[e], q_load[e], price[e], grid_ci[e])
                 for e in range(n_envs)
             ]
-        solve_time = float(blk.problem.solver_stats.solve_time or 0.0) / n_envs
-        if status == "optimal_inaccurate" and n_envs > 1:
-            # One near-degenerate hour (e.g. a price equal to k_re) can stall the whole block
-            # just short of full accuracy; re-clear hour by hour, charging the block's time too.
-            singles = [
-                self.solve(p_load[e], q_load[e], avail[e], price[e], grid_ci[e])
-                for e in range(n_envs)
-            ]
-            return [replace(r, solve_time_s=r.solve_time_s + solve_time) for r in singles]
 
         def val(var: cp.Expression) -> np.ndarray:
             return np.asarray(var.value).reshape(n_envs, -1)

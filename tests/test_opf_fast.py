@@ -149,16 +149,20 @@ def test_a_solver_without_an_answer_reports_the_references_status() -> None:
         assert [r.status for r in opf.solve_batch(*args)] == ["solver_error: user_limit"] * 2
 
 
-def test_an_infeasible_day_fails_alone_on_the_fast_path() -> None:
-    """The reference's block fails with its worst day; the fast path clears the others."""
+def test_an_infeasible_day_fails_alone_on_both_paths() -> None:
+    """One infeasible day in a block: the reference re-clears the block day by day, so on
+    both paths that day alone fails and the others clear, to the same prices."""
     g = load_grid("ieee33")
     rng = np.random.default_rng(1)
     good, bad = _hours(g, rng, 3), _hours(g, rng, 1, (6.0, 6.0))
     mixed = tuple(np.concatenate([a, b]) for a, b in zip(good, bad, strict=True))
     ref, fast = paths(g)
-    assert {r.status for r in ref.solve_batch(*mixed)} == {"solver_error: infeasible"}
-    got = [r.status for r in fast.solve_batch(*mixed)]
-    assert got == ["optimal"] * 3 + ["solver_error: infeasible"]
+    by_ref, by_fast = ref.solve_batch(*mixed), fast.solve_batch(*mixed)
+    for results in (by_ref, by_fast):
+        assert [r.status for r in results] == ["optimal"] * 3 + ["solver_error: infeasible"]
+    for r, f in zip(by_ref[:3], by_fast[:3], strict=True):
+        scale = np.abs(r.dlmp_usd_per_mwh).max()
+        assert np.abs(r.dlmp_usd_per_mwh - f.dlmp_usd_per_mwh).max() <= 1e-4 * scale
 
 
 def _same(a: list[OPFResult], b: list[OPFResult]) -> None:
