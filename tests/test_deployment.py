@@ -444,7 +444,7 @@ def test_sigkill_to_lcdm_up_leaves_no_process_it_started(tmp_path: Path, hosts: 
     finally:
         if up.poll() is None:
             up.kill()
-        if hosts == "netns":  # the namespaces stay: only a living lcdm up removes them
+        if hosts == "netns":  # the namespaces stay until the run is resumed (or removed here)
             run = json.loads((run_dir / "run.json").read_text())["run"]
             for ns in leftover(run):
                 children.run(["ip", "netns", "del", ns], check=True)

@@ -10,13 +10,15 @@ from __future__ import annotations
 import csv
 import ipaddress
 import json
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
 from bus_schema.jsonlog import read_log
-from deploy.bus.netns import SUBNET, leftover, unavailable
+from deploy.bus.netns import SUBNET, Hosts, leftover, unavailable
 from tests.runs import fast_scenario, trained_after, up_until
 
 pytestmark = [
@@ -80,3 +82,24 @@ def test_a_partitioned_agent_departs_and_rejoins_across_namespaces(tmp_path: Pat
         f"back {back['time'] - healed['time']:.1f} s after the link; missed "
         f"{ran - len(episodes)} of {ran} episodes, trained again in episode {again[0]}"
     )
+
+
+def test_namespaces_a_killed_run_left_are_cleared_unless_a_process_lives_in_one() -> None:
+    """A SIGKILLed ``lcdm up`` leaves its namespaces; the next deployment of the run (its
+    resumption) removes them and makes its own, but not while a process still lives in one."""
+    run = "rleft01"
+    names = ["dso", "agent-12"]
+    killed = Hosts(run, names)
+    killed.create()  # and never removed, as under SIGKILL
+    assert len(leftover(run)) == 3
+    with Hosts(run, names) as resumed:
+        assert len(leftover(run)) == 3
+        inside = subprocess.Popen(resumed.wrap("dso", ["sleep", "30"]))
+        try:
+            time.sleep(0.5)
+            with pytest.raises(RuntimeError, match=f"lcdm-{run}-dso of run {run} still holds"):
+                Hosts(run, names).create()
+        finally:
+            inside.kill()
+            inside.wait()
+    assert leftover(run) == []

@@ -4,7 +4,8 @@ The router's namespace holds a bridge with the router's address; every other pro
 namespace of its own, joined to the bridge by a veth pair, with its own address on the same
 subnet, so the processes talk over real IP links as they would across machines. A partition
 fault takes one process's link down (``link``). Everything is named after the run and removed
-on exit, also when the run fails. Needs root and ``ip netns`` (iproute2).
+on exit, also when the run fails; what a SIGKILLed run left is removed when it is resumed.
+Needs root and ``ip netns`` (iproute2).
 """
 
 from __future__ import annotations
@@ -78,6 +79,7 @@ class Hosts:
         (what was made is removed again)."""
         if (why := unavailable()) is not None:
             raise RuntimeError(why)
+        clear_leftovers(self.run)
         try:
             self._create()
         except BaseException:
@@ -123,3 +125,19 @@ def leftover(run: str) -> list[str]:
     """Namespaces of ``run`` that still exist (for tests: none after a run)."""
     names = Path("/var/run/netns")
     return sorted(p.name for p in names.glob(f"lcdm-{run}-*")) if names.exists() else []
+
+
+def clear_leftovers(run: str) -> None:
+    """Delete the namespaces a killed deployment of ``run`` left behind (SIGKILL gives it no
+    chance to), so the run can be resumed; RuntimeError naming the namespace if a process
+    still lives in one (the run is up elsewhere: its namespaces are not this one's to take)."""
+    stale = leftover(run)
+    for ns in stale:
+        pids = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True)
+        if pids.stdout.split():
+            raise RuntimeError(
+                f"--hosts netns: namespace {ns} of run {run} still holds processes "
+                f"{' '.join(pids.stdout.split())}: is this run up elsewhere?"
+            )
+    for ns in stale:
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
