@@ -121,14 +121,16 @@ class Batch:
                     timer.daemon = True
                     timer.start()
             assert proc.stderr is not None
+            read_to_end = False  # its stderr closes a moment before it exits: that is no stop
             try:
                 for line in proc.stderr:
                     up_log.write(line)
                     up_log.flush()
                     if m := PROGRESS.search(line):
                         self.report(head, line.strip(), key, int(m.group(1)))
+                read_to_end = True
             finally:  # interrupted: stop the deployment too (it checkpoints; a rerun resumes)
-                if proc.poll() is None:
+                if not read_to_end and proc.poll() is None:
                     interrupted = True
                     proc.terminate()
                     for line in proc.stderr:
