@@ -133,11 +133,11 @@ def clear_leftovers(run: str) -> None:
     still lives in one (the run is up elsewhere: its namespaces are not this one's to take)."""
     stale = leftover(run)
     for ns in stale:
-        pids = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True)
-        if pids.stdout.split():
+        done = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True)
+        if pids := done.stdout.split():
             raise RuntimeError(
                 f"--hosts netns: namespace {ns} of run {run} still holds processes "
-                f"{' '.join(pids.stdout.split())}: is this run up elsewhere?"
+                f"{' '.join(pids)}: is this run up elsewhere?"
             )
     for ns in stale:
         subprocess.run(["ip", "netns", "del", ns], capture_output=True)

@@ -101,7 +101,6 @@ class Batch:
         earlier = earlier_wall(run_dir)
         start, started_at = time.monotonic(), time.time()
         timed_out = threading.Event()
-        interrupted = False
         with (run_dir / "up.log").open("a", encoding="utf-8") as up_log:
             proc = children.spawn(argv, stderr=subprocess.PIPE, stdout=up_log, text=True)
             self._running.append(proc)
@@ -130,8 +129,8 @@ class Batch:
                         self.report(head, line.strip(), key, int(m.group(1)))
                 read_to_end = True
             finally:  # interrupted: stop the deployment too (it checkpoints; a rerun resumes)
-                if not read_to_end and proc.poll() is None:
-                    interrupted = True
+                interrupted = not read_to_end and proc.poll() is None
+                if interrupted:
                     proc.terminate()
                     for line in proc.stderr:
                         up_log.write(line)
